@@ -1,0 +1,29 @@
+"""Typed errors raised by core; the add-on and CLI turn them into one-line messages."""
+
+
+class ARSceneError(Exception):
+    """Base of every error the user can fix by changing the input."""
+
+
+class FootageError(ARSceneError):
+    """The footage is missing, unreadable, corrupt or too short."""
+
+
+class TrackingError(ARSceneError):
+    """The camera could not be solved from the footage (the message says why)."""
+
+
+class PointCloudError(ARSceneError):
+    """A point file is missing, malformed or unsupported."""
+
+
+class GalleryError(ARSceneError):
+    """A gallery folder or entry is missing, broken or of a newer schema."""
+
+
+class SidecarError(ARSceneError):
+    """A phone capture sidecar is malformed or does not match the footage."""
+
+
+class Cancelled(Exception):
+    """The user cancelled a running job; nothing was written."""
