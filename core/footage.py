@@ -37,7 +37,7 @@ class FootageInfo:
     height: int
     fps: float
     frame_count: int
-    rotation_deg: int = 0
+    rotation_deg: int = 0  # clockwise rotation applied to decoded frames to make them upright
     codec: str = ""
     timestamps_s: list[float] = field(default_factory=list)
     files: list[str] = field(default_factory=list)
@@ -119,11 +119,12 @@ def _probe_video(path: Path) -> FootageInfo:
         raise FootageError(f"{path}: file is not readable")
     if path.stat().st_size == 0:
         raise FootageError(f"{path}: file is empty")
-    cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
+    cap = _open_capture(path)
     try:
         if not cap.isOpened():
             raise FootageError(f"{path}: not a video FFmpeg can open (unknown container or unsupported codec)")
         rotation = int(round(cap.get(cv2.CAP_PROP_ORIENTATION_META) or 0)) % 360
+        declared = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
         codec = _fourcc_name(cap.get(cv2.CAP_PROP_FOURCC))
         # Walk the stream once for exact per-frame timestamps (variable frame rate, truncated files);
         # grab() demuxes and decodes without converting to BGR, which keeps this cheap.
@@ -138,8 +139,19 @@ def _probe_video(path: Path) -> FootageInfo:
             stamps.append(cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0)
     finally:
         cap.release()
+    if declared > 1 and len(stamps) < declared * 0.98:
+        raise FootageError(f"{path}: truncated or corrupt: the container declares {declared} frames "
+                           f"but only {len(stamps)} decode")
     fps = _average_fps(stamps)
     return FootageInfo(str(path), "video", int(width), int(height), fps, len(stamps), rotation, codec, stamps)
+
+
+def _open_capture(path) -> cv2.VideoCapture:
+    """FFmpeg capture that applies the display-matrix rotation, as players (and Blender) do."""
+    cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
+    if cap.isOpened():
+        cap.set(cv2.CAP_PROP_ORIENTATION_AUTO, 1)
+    return cap
 
 
 def _average_fps(stamps: list[float]) -> float:
@@ -174,7 +186,7 @@ def iter_frames(info: FootageInfo, frames: Iterator[int] | None = None, scale: f
             yield number, finish(img)
         return
 
-    cap = cv2.VideoCapture(info.path, cv2.CAP_FFMPEG)
+    cap = _open_capture(info.path)
     if not cap.isOpened():
         raise FootageError(f"{info.path}: could not be reopened")
     try:

@@ -1,0 +1,204 @@
+"""The `ar_scene` batch command: `blender -b -c ar_scene <subcommand> ...` and `./ar-scene`.
+
+Exit codes: 0 success, 2 bad arguments, 1 bad input (one-line error on stderr).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from ..core import pipeline
+from ..core.errors import ARSceneError, Cancelled
+
+
+class _UsageError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that raises instead of exiting, so Blender's process is not torn down."""
+
+    def error(self, message):
+        raise _UsageError(f"{self.prog}: error: {message}")
+
+    def exit(self, status=0, message=None):
+        if message:
+            (sys.stderr if status else sys.stdout).write(message)
+        raise SystemExit(status)
+
+
+def _frames(text: str) -> tuple[int, int]:
+    try:
+        return pipeline.parse_frame_range(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be > 0")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="ar-scene", description="Turn phone footage into an AR-ready Blender scene.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("process", help="run the whole pipeline on a clip",
+                       description="Track, orient, fit the gallery and write scene.blend + report.json.")
+    p.add_argument("footage", help="video file, image folder or sequence pattern (name_%%04d.jpg)")
+    p.add_argument("--gallery", metavar="DIR", help="scan gallery folder to fit objects from")
+    p.add_argument("--out", metavar="DIR", default="out", help="output folder (default: out)")
+    p.add_argument("--preview", action="store_true", help="render preview.mp4 (Cycles, CPU)")
+    p.add_argument("--simulate", action="store_true", help="simulate and bake rigid-body physics")
+    p.add_argument("--frames", metavar="A:B", type=_frames, help="only footage frames A..B (1-based)")
+    p.add_argument("--focal-mm", metavar="F", type=_positive, help="35 mm-equivalent focal length prior")
+
+    t = sub.add_parser("track", help="solve the camera only", description="Track the camera; write report.json, points.ply, scene.blend.")
+    t.add_argument("footage")
+    t.add_argument("--out", metavar="DIR", required=True)
+    t.add_argument("--frames", metavar="A:B", type=_frames)
+    t.add_argument("--focal-mm", metavar="F", type=_positive)
+
+    pl = sub.add_parser("planes", help="detect planes in a point file (PLY or PCD)",
+                        description="Detect planes in a point cloud and print them.")
+    pl.add_argument("points", help="a .ply or .pcd file")
+    pl.add_argument("--json", action="store_true", help='print {"planes": [...]} as JSON')
+
+    g = sub.add_parser("gallery", help="author a scan gallery", description="Create and maintain scan galleries.")
+    gsub = g.add_subparsers(dest="gallery_command", required=True, parser_class=_Parser)
+    ga = gsub.add_parser("add", help="add mesh files to a gallery")
+    ga.add_argument("files", nargs="+", metavar="FILE", help="OBJ, PLY, STL, GLB or glTF")
+    ga.add_argument("--gallery", metavar="DIR", required=True)
+    ga.add_argument("--name", help="display name (one file only)")
+    size = ga.add_mutually_exclusive_group()
+    size.add_argument("--size-m", type=_positive, metavar="X", help="real size in metres (largest extent)")
+    size.add_argument("--unit", choices=("m", "cm", "mm", "in"), help="unit of the file's coordinates")
+    ga.add_argument("--up", default="Z", choices=("X", "Y", "Z", "-X", "-Y", "-Z"), help="up axis of the file")
+    ga.add_argument("--symmetry", default="none", help="none | n-fold:AXIS:N | rotational:AXIS")
+    for name, helptext in (("list", "list the entries"), ("check", "verify every file and hash")):
+        gp = gsub.add_parser(name, help=helptext)
+        gp.add_argument("--gallery", metavar="DIR", required=True)
+    gr = gsub.add_parser("remove", help="remove an entry")
+    gr.add_argument("id")
+    gr.add_argument("--gallery", metavar="DIR", required=True)
+
+    d = sub.add_parser("demo", help="run the pipeline on the bundled sample clip",
+                       description="Process the bundled sample footage with the bundled gallery.")
+    d.add_argument("--out", metavar="DIR", default="out/demo")
+    d.add_argument("--no-preview", action="store_true", help="skip rendering preview.mp4")
+    return parser
+
+
+def _print_progress(fraction: float, message: str) -> None:
+    print(f"[{fraction * 100:5.1f}%] {message}", file=sys.stderr, flush=True)
+
+
+def _summary(report: dict, out: str) -> str:
+    frames = report["frames"]
+    registered = sum(f["registered"] for f in frames)
+    skipped = [k for k, v in report["stages"].items() if v["status"] == "skipped"]
+    line = f"wrote {Path(out) / 'report.json'}: {registered}/{len(frames)} frames registered"
+    if skipped:
+        line += f"; skipped: {', '.join(skipped)}"
+    return line
+
+
+def cmd_process(args) -> int:
+    from . import jobs
+
+    options = pipeline.ProcessOptions(frames=args.frames, focal_mm=args.focal_mm, gallery_dir=args.gallery,
+                                      preview=args.preview, simulate=args.simulate)
+    report = jobs.process(args.footage, args.out, options, progress=_print_progress)
+    print(_summary(report, args.out))
+    return 0
+
+
+def cmd_track(args) -> int:
+    from . import jobs
+
+    options = pipeline.ProcessOptions(frames=args.frames, focal_mm=args.focal_mm, track_only=True)
+    report = jobs.process(args.footage, args.out, options, progress=_print_progress)
+    print(_summary(report, args.out))
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from . import jobs
+
+    if not jobs.SAMPLE_FOOTAGE.is_file():
+        raise ARSceneError(f"the bundled sample clip is missing: {jobs.SAMPLE_FOOTAGE}")
+    gallery = str(jobs.SAMPLE_GALLERY) if (jobs.SAMPLE_GALLERY / "gallery.json").is_file() else None
+    options = pipeline.ProcessOptions(gallery_dir=gallery, preview=not args.no_preview, simulate=True)
+    report = jobs.process(str(jobs.SAMPLE_FOOTAGE), args.out, options, progress=_print_progress)
+    print(_summary(report, args.out))
+    return 0
+
+
+def cmd_planes(args) -> int:
+    from ..core.planes import planes_to_json
+
+    result = planes_to_json(args.points)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        for i, p in enumerate(result["planes"]):
+            print(f"plane {i}: {p['label']:<6} normal={p['normal']} offset={p['offset']:.4f} "
+                  f"inliers={p['inliers']} area={p['area_m2']:.3f}")
+    return 0
+
+
+def cmd_gallery(args) -> int:
+    from ..core.gallery import Gallery
+
+    if args.gallery_command == "add":
+        if args.name and len(args.files) > 1:
+            raise _UsageError("ar-scene gallery add: error: --name needs exactly one FILE")
+        gallery = Gallery.open_or_create(args.gallery)
+        for path in args.files:
+            unit = args.unit
+            entry = gallery.add(path, name=args.name, size_m=args.size_m, unit=unit, up=args.up,
+                                symmetry=args.symmetry)
+            print(f"added {entry.summary()}")
+    elif args.gallery_command == "list":
+        for entry in Gallery.open(args.gallery).entries:
+            print(entry.summary())
+    elif args.gallery_command == "remove":
+        Gallery.open(args.gallery).remove(args.id)
+        print(f"removed {args.id}")
+    elif args.gallery_command == "check":
+        problems = Gallery.open(args.gallery).check()
+        for problem in problems:
+            print(str(problem))
+        if problems:
+            print(f"{len(problems)} problem(s) found", file=sys.stderr)
+            return 1
+        print("gallery OK")
+    return 0
+
+
+COMMANDS = {"process": cmd_process, "track": cmd_track, "demo": cmd_demo, "planes": cmd_planes,
+            "gallery": cmd_gallery}
+
+
+def main(argv: list[str]) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        return COMMANDS[args.command](args)
+    except SystemExit as exc:  # --help
+        return int(exc.code or 0)
+    except _UsageError as exc:
+        print(str(exc), file=sys.stderr)
+        return 2
+    except Cancelled:
+        print("error: cancelled", file=sys.stderr)
+        return 1
+    except ARSceneError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1

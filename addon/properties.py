@@ -1,0 +1,39 @@
+"""Per-scene settings and state (`Scene.ar_scene`), shown by the panels and used by the operators."""
+from __future__ import annotations
+
+import bpy
+
+
+class ARSceneSettings(bpy.types.PropertyGroup):
+    footage_path: bpy.props.StringProperty(
+        name="Footage", subtype="FILE_PATH", description="The imported phone clip or image sequence")
+    focal_mm: bpy.props.FloatProperty(
+        name="Focal Length Prior", default=0.0, min=0.0, soft_max=200.0, unit="CAMERA",
+        description="35 mm-equivalent focal length to start the solve from; 0 uses the phone default (26 mm)")
+    frame_start: bpy.props.IntProperty(name="Start", default=1, min=1,
+                                       description="First footage frame to track (1 = first frame)")
+    frame_end: bpy.props.IntProperty(name="End", default=0, min=0,
+                                     description="Last footage frame to track; 0 tracks to the end")
+    gallery_dir: bpy.props.StringProperty(name="Gallery", subtype="DIR_PATH",
+                                          description="Scan gallery folder used by Gallery Fit")
+    output_dir: bpy.props.StringProperty(name="Output", subtype="DIR_PATH", default="//ar_scene",
+                                         description="Folder for report.json, points.ply and preview.mp4")
+    # State written by the jobs (read-only in the UI).
+    status: bpy.props.StringProperty(name="Status", default="", description="Result of the last step")
+    report_path: bpy.props.StringProperty(name="Report", subtype="FILE_PATH",
+                                          description="report.json of the last run")
+    frames_registered: bpy.props.IntProperty(name="Frames Registered", default=0,
+                                             description="Frames the camera solve registered")
+    solve_error_px: bpy.props.FloatProperty(name="Solve Error", default=0.0, precision=3,
+                                            description="Mean reprojection error of the solve, in pixels")
+
+
+CLASSES = (ARSceneSettings,)
+
+
+def register_extra() -> None:
+    bpy.types.Scene.ar_scene = bpy.props.PointerProperty(type=ARSceneSettings)
+
+
+def unregister_extra() -> None:
+    del bpy.types.Scene.ar_scene

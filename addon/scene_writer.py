@@ -1,0 +1,235 @@
+"""The one layer that turns core results into Blender data.
+
+Everything it creates lives in the add-on's generated collections under "AR Scene" and is
+tagged with the custom property GENERATED_TAG; a re-run replaces tagged objects only, so
+user objects are never deleted or moved.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import bpy
+import numpy as np
+from mathutils import Matrix
+
+from ..core.camera import SENSOR_WIDTH_MM, Intrinsics, blender_from_opencv_cam
+from ..core.footage import FootageInfo
+from ..core.reconstruction import Reconstruction
+
+GENERATED_TAG = "ar_scene_generated"
+ROOT_COLLECTION = "AR Scene"
+CAMERA_NAME = "AR Camera"
+
+
+# --- collections ------------------------------------------------------------------------------
+
+def generated_collection(scene: bpy.types.Scene, name: str | None = None) -> bpy.types.Collection:
+    """The add-on's root collection, or its child `name` (created on first use)."""
+    root = next((c for c in scene.collection.children if c.get(GENERATED_TAG) and c.name.startswith(ROOT_COLLECTION)), None)
+    if root is None:
+        root = bpy.data.collections.new(ROOT_COLLECTION)
+        root[GENERATED_TAG] = True
+        scene.collection.children.link(root)
+    if name is None:
+        return root
+    child = next((c for c in root.children if c.get(GENERATED_TAG) == name), None)
+    if child is None:
+        child = bpy.data.collections.new(f"AR {name.title()}")
+        child[GENERATED_TAG] = name
+        root.children.link(child)
+    return child
+
+
+def clear_generated(collection: bpy.types.Collection) -> None:
+    """Remove the objects this add-on generated in `collection`; leave anything else alone."""
+    for obj in list(collection.objects):
+        if obj.get(GENERATED_TAG):
+            data = obj.data
+            bpy.data.objects.remove(obj, do_unlink=True)
+            if data is not None and data.users == 0:
+                getattr(bpy.data, _data_collection(data)).remove(data)
+
+
+def _data_collection(data) -> str:
+    return {bpy.types.Mesh: "meshes", bpy.types.Camera: "cameras", bpy.types.PointCloud: "pointclouds"}.get(
+        type(data), "meshes")
+
+
+def _new_object(name: str, data, collection: bpy.types.Collection) -> bpy.types.Object:
+    obj = bpy.data.objects.new(name, data)
+    obj[GENERATED_TAG] = True
+    collection.objects.link(obj)
+    return obj
+
+
+# --- footage ----------------------------------------------------------------------------------
+
+def clip_filepath(info: FootageInfo) -> str:
+    """What Blender's MovieClip loader wants: the video, or the first file of a sequence."""
+    return info.files[0] if info.kind == "sequence" else str(Path(info.path).resolve())
+
+
+def load_footage(scene: bpy.types.Scene, info: FootageInfo) -> bpy.types.MovieClip:
+    """Load the clip, match the scene's frame range, fps and resolution to it."""
+    path = clip_filepath(info)
+    clip = next((c for c in bpy.data.movieclips if bpy.path.abspath(c.filepath) == path), None)
+    if clip is None:
+        clip = bpy.data.movieclips.load(path)
+    clip.frame_start = 1
+    scene.active_clip = clip
+    scene.frame_start = 1
+    scene.frame_end = info.frame_count
+    fps = info.fps
+    scene.render.fps = max(1, round(fps))
+    scene.render.fps_base = scene.render.fps / fps
+    scene.render.resolution_x = info.width
+    scene.render.resolution_y = info.height
+    scene.render.resolution_percentage = 100
+    scene.render.pixel_aspect_x = scene.render.pixel_aspect_y = 1.0
+    scene.ar_scene.footage_path = str(info.path)
+    return clip
+
+
+def ensure_camera(scene: bpy.types.Scene, clip: bpy.types.MovieClip | None) -> bpy.types.Object:
+    """The add-on's camera (created once, reused on re-runs), with the clip as background."""
+    coll = generated_collection(scene, "tracking")
+    cam_obj = next((o for o in coll.objects if o.get(GENERATED_TAG) and o.type == "CAMERA"), None)
+    if cam_obj is None:
+        cam_obj = _new_object(CAMERA_NAME, bpy.data.cameras.new(CAMERA_NAME), coll)
+    cam = cam_obj.data
+    if clip is not None:
+        cam.show_background_images = True
+        bg = cam.background_images[0] if len(cam.background_images) else cam.background_images.new()
+        bg.source = "MOVIE_CLIP"
+        bg.clip = clip
+        bg.alpha = 1.0
+        bg.clip_user.use_render_undistorted = False
+    scene.camera = cam_obj
+    return cam_obj
+
+
+def apply_intrinsics(cam_obj: bpy.types.Object, clip: bpy.types.MovieClip | None, intr: Intrinsics) -> None:
+    """Set lens, sensor and shift (and the clip's tracking camera) from OpenCV intrinsics.
+
+    Blender's shift is in units of the larger image side; a positive shift moves the view
+    right/up, i.e. the principal point left/down in OpenCV pixels.
+    """
+    cam = cam_obj.data
+    longer = max(intr.width, intr.height)
+    cam.sensor_fit = "HORIZONTAL" if intr.width >= intr.height else "VERTICAL"
+    cam.sensor_width = cam.sensor_height = SENSOR_WIDTH_MM
+    cam.lens = intr.fx * SENSOR_WIDTH_MM / longer
+    cam.shift_x = ((intr.width - 1) / 2.0 - intr.cx) / longer
+    cam.shift_y = (intr.cy - (intr.height - 1) / 2.0) / longer
+    if clip is None:
+        return
+    tcam = clip.tracking.camera
+    tcam.sensor_width = SENSOR_WIDTH_MM * intr.width / longer
+    tcam.units = "MILLIMETERS"
+    tcam.focal_length = cam.lens * intr.width / longer if intr.width < intr.height else cam.lens
+    tcam.principal_point_pixels = (intr.cx + 0.5, intr.height - (intr.cy + 0.5))
+    k = list(intr.distortion_params) + [0.0, 0.0]
+    tcam.distortion_model = "POLYNOMIAL"
+    tcam.k1, tcam.k2, tcam.k3 = k[0], k[1], 0.0
+
+
+# --- reconstruction ---------------------------------------------------------------------------
+
+def animate_camera(cam_obj: bpy.types.Object, rec: Reconstruction) -> None:
+    """Keyframe the camera on every registered frame, with continuous Euler angles."""
+    cam_obj.animation_data_clear()
+    cam_obj.rotation_mode = "XYZ"
+    poses = blender_from_opencv_cam(rec.world_from_cv_cam)
+    prev = None
+    for frame, pose in zip(rec.frames, poses):
+        m = Matrix([list(row) for row in pose])
+        loc, rot, _ = m.decompose()
+        euler = rot.to_euler("XYZ", prev) if prev is not None else rot.to_euler("XYZ")
+        prev = euler
+        cam_obj.location = loc
+        cam_obj.rotation_euler = euler
+        cam_obj.keyframe_insert("location", frame=int(frame))
+        cam_obj.keyframe_insert("rotation_euler", frame=int(frame))
+    _keyframe_quality(cam_obj, rec)
+
+
+def _keyframe_quality(cam_obj: bpy.types.Object, rec: Reconstruction) -> None:
+    """Per-frame solve quality as animated custom properties (visible in the Graph Editor)."""
+    cam_obj["ar_reprojection_error_px"] = 0.0
+    cam_obj["ar_track_count"] = 0
+    for frame, err, count in zip(rec.frames, rec.frame_error_px, rec.frame_track_count):
+        cam_obj["ar_reprojection_error_px"] = float(err)
+        cam_obj["ar_track_count"] = int(count)
+        cam_obj.keyframe_insert('["ar_reprojection_error_px"]', frame=int(frame))
+        cam_obj.keyframe_insert('["ar_track_count"]', frame=int(frame))
+
+
+def write_points(scene: bpy.types.Scene, rec: Reconstruction) -> bpy.types.Object:
+    """The sparse cloud as a point-cloud object with a colour attribute (not rendered)."""
+    coll = generated_collection(scene, "tracking")
+    for obj in list(coll.objects):
+        if obj.get(GENERATED_TAG) == "points":
+            bpy.data.objects.remove(obj, do_unlink=True)
+    mesh = bpy.data.meshes.new("AR Points")
+    n = len(rec.points_xyz)
+    mesh.vertices.add(n)
+    mesh.vertices.foreach_set("co", rec.points_xyz.astype(np.float32).ravel())
+    colour = mesh.color_attributes.new("Col", "FLOAT_COLOR", "POINT")
+    rgba = np.ones((n, 4), dtype=np.float32)
+    rgba[:, :3] = (rec.points_rgb.astype(np.float32) / 255.0) ** 2.2  # sRGB → linear (approx.)
+    colour.data.foreach_set("color", rgba.ravel())
+    err = mesh.attributes.new("reprojection_error_px", "FLOAT", "POINT")
+    err.data.foreach_set("value", rec.points_error_px.astype(np.float32))
+    mesh.update()
+    obj = _new_object("AR Points", mesh, coll)
+    obj[GENERATED_TAG] = "points"
+    obj.hide_render = True
+    _add_points_display(obj)
+    return obj
+
+
+def _add_points_display(obj: bpy.types.Object) -> None:
+    """Show the vertices as small points in the viewport (Mesh to Points geometry nodes)."""
+    group = bpy.data.node_groups.get("AR Points Display")
+    if group is None:
+        group = bpy.data.node_groups.new("AR Points Display", "GeometryNodeTree")
+        group.interface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
+        group.interface.new_socket("Geometry", in_out="OUTPUT", socket_type="NodeSocketGeometry")
+        n_in = group.nodes.new("NodeGroupInput")
+        n_out = group.nodes.new("NodeGroupOutput")
+        to_points = group.nodes.new("GeometryNodeMeshToPoints")
+        to_points.inputs["Radius"].default_value = 0.004
+        group.links.new(n_in.outputs[0], to_points.inputs["Mesh"])
+        group.links.new(to_points.outputs["Points"], n_out.inputs[0])
+    mod = obj.modifiers.new("AR Points Display", "NODES")
+    mod.node_group = group
+
+
+def write_tracks(clip: bpy.types.MovieClip, rec: Reconstruction, max_tracks: int = 800) -> int:
+    """Write the solve's 2D tracks into the clip so artists can inspect them in the Clip Editor.
+
+    Previously generated tracks (name prefix "AR_") are replaced; the artist's own tracks stay.
+    The longest tracks are kept when there are more than `max_tracks`.
+    """
+    tracks = clip.tracking.tracks
+    for t in list(tracks):
+        if t.name.startswith("AR_"):
+            tracks.remove(t)
+    obs = rec.observations
+    if not len(obs):
+        return 0
+    order = np.argsort(obs[:, 0], kind="stable")
+    obs = obs[order]
+    ids, starts, counts = np.unique(obs[:, 0].astype(np.int64), return_index=True, return_counts=True)
+    keep = np.argsort(-counts, kind="stable")[:max_tracks]
+    w, h = rec.intrinsics.width, rec.intrinsics.height
+    for k in sorted(keep):
+        rows = obs[starts[k]:starts[k] + counts[k]]
+        rows = rows[np.argsort(rows[:, 1])]
+        track = tracks.new(name=f"AR_{ids[k]}", frame=int(rows[0, 1]))
+        for _, frame, x, y in rows:
+            track.markers.insert_at(int(frame), ((x + 0.5) / w, 1.0 - (y + 0.5) / h))
+        last = int(rows[-1, 1])
+        if last < clip.frame_duration:
+            track.markers.insert_at(last + 1, ((rows[-1, 2] + 0.5) / w, 1.0 - (rows[-1, 3] + 0.5) / h)).mute = True
+    return len(keep)

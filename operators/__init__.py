@@ -1,0 +1,1 @@
+"""Thin `bpy.types.Operator` classes over the same job functions the batch command uses."""
