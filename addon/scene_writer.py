@@ -15,6 +15,7 @@ from mathutils import Matrix
 from ..core.camera import SENSOR_WIDTH_MM, Intrinsics, blender_from_opencv_cam
 from ..core.footage import FootageInfo
 from ..core.reconstruction import Reconstruction
+from .clip_context import delete_tracks
 
 GENERATED_TAG = "ar_scene_generated"
 ROOT_COLLECTION = "AR Scene"
@@ -212,9 +213,7 @@ def write_tracks(clip: bpy.types.MovieClip, rec: Reconstruction, max_tracks: int
     The longest tracks are kept when there are more than `max_tracks`.
     """
     tracks = clip.tracking.tracks
-    for t in list(tracks):
-        if t.name.startswith("AR_"):
-            tracks.remove(t)
+    delete_tracks(clip, {t.name for t in tracks if t.name.startswith("AR_")})
     obs = rec.observations
     if not len(obs):
         return 0
@@ -228,8 +227,8 @@ def write_tracks(clip: bpy.types.MovieClip, rec: Reconstruction, max_tracks: int
         rows = rows[np.argsort(rows[:, 1])]
         track = tracks.new(name=f"AR_{ids[k]}", frame=int(rows[0, 1]))
         for _, frame, x, y in rows:
-            track.markers.insert_at(int(frame), ((x + 0.5) / w, 1.0 - (y + 0.5) / h))
+            track.markers.insert_frame(int(frame), co=((x + 0.5) / w, 1.0 - (y + 0.5) / h))
         last = int(rows[-1, 1])
         if last < clip.frame_duration:
-            track.markers.insert_at(last + 1, ((rows[-1, 2] + 0.5) / w, 1.0 - (rows[-1, 3] + 0.5) / h)).mute = True
+            track.markers.insert_frame(last + 1, co=((rows[-1, 2] + 0.5) / w, 1.0 - (rows[-1, 3] + 0.5) / h)).mute = True
     return len(keep)
