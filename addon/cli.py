@@ -80,7 +80,9 @@ def build_parser() -> argparse.ArgumentParser:
     size = ga.add_mutually_exclusive_group()
     size.add_argument("--size-m", type=_positive, metavar="X", help="real size in metres (largest extent)")
     size.add_argument("--unit", choices=("m", "cm", "mm", "in"), help="unit of the file's coordinates")
-    ga.add_argument("--up", default="Z", choices=("X", "Y", "Z", "-X", "-Y", "-Z"), help="up axis of the file")
+    ga.add_argument("--up", choices=("X", "Y", "Z", "-X", "-Y", "-Z"),
+                    help="up axis of the file (default: Y for glTF/GLB, else Z)")
+    ga.add_argument("--replace", action="store_true", help="rebuild an entry that already exists")
     ga.add_argument("--symmetry", default="none", help="none | n-fold:AXIS:N | rotational:AXIS")
     for name, helptext in (("list", "list the entries"), ("check", "verify every file and hash")):
         gp = gsub.add_parser(name, help=helptext)
@@ -162,9 +164,8 @@ def cmd_gallery(args) -> int:
             raise _UsageError("ar-scene gallery add: error: --name needs exactly one FILE")
         gallery = Gallery.open_or_create(args.gallery)
         for path in args.files:
-            unit = args.unit
-            entry = gallery.add(path, name=args.name, size_m=args.size_m, unit=unit, up=args.up,
-                                symmetry=args.symmetry)
+            entry = gallery.add(path, name=args.name, size_m=args.size_m, unit=args.unit, up=args.up,
+                                symmetry=args.symmetry, replace=args.replace, progress=_print_progress)
             print(f"added {entry.summary()}")
     elif args.gallery_command == "list":
         for entry in Gallery.open(args.gallery).entries:

@@ -56,6 +56,9 @@ def apply_to_scene(scene: bpy.types.Scene, result: pipeline.CoreResult) -> Appli
         settings = scene.ar_scene
         settings.frames_registered = len(rec.frames)
         settings.solve_error_px = float(rec.quality.get("mean_reprojection_error_px", 0.0) or 0.0)
+    scene_writer.write_planes(scene, result.planes)
+    if result.gallery is not None:
+        scene_writer.write_fitted_objects(scene, result.objects, result.gallery)
     return applied
 
 
@@ -77,8 +80,8 @@ def save_outputs(result: pipeline.CoreResult, out_dir: str | Path, save_blend: b
         footage=result.footage, intrinsics=rec.intrinsics if rec is not None else result.intrinsics,
         intrinsics_source="solved" if rec is not None else result.intrinsics_source,
         version=extension_version(), frame_range=result.frame_range, reconstruction=rec,
-        points_file=outputs["points"], orientation=result.orientation, planes=result.planes,
-        objects=result.objects, stages=result.stages, outputs=outputs))
+        points_file=outputs["points"], orientation=result.orientation, planes=result.planes_report(),
+        objects=result.objects_report(), stages=result.stages, outputs=outputs))
     write_json(out / "report.json", report)
     return report
 

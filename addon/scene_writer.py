@@ -232,3 +232,106 @@ def write_tracks(clip: bpy.types.MovieClip, rec: Reconstruction, max_tracks: int
         if last < clip.frame_duration:
             track.markers.insert_frame(last + 1, co=((rows[-1, 2] + 0.5) / w, 1.0 - (rows[-1, 3] + 0.5) / h)).mute = True
     return len(keep)
+
+
+# --- meshes -----------------------------------------------------------------------------------
+
+def mesh_from_arrays(name: str, vertices: np.ndarray, faces: list | np.ndarray) -> bpy.types.Mesh:
+    """A Blender mesh from vertex positions and polygons (triangles or one n-gon per row/list)."""
+    mesh = bpy.data.meshes.new(name)
+    verts = np.asarray(vertices, dtype=np.float32).reshape(-1, 3)
+    polys = [list(map(int, f)) for f in faces]
+    mesh.vertices.add(len(verts))
+    mesh.vertices.foreach_set("co", verts.ravel())
+    loop_totals = np.array([len(p) for p in polys], dtype=np.int32)
+    mesh.loops.add(int(loop_totals.sum()))
+    mesh.loops.foreach_set("vertex_index", np.concatenate(polys).astype(np.int32) if polys else np.zeros(0, np.int32))
+    mesh.polygons.add(len(polys))
+    mesh.polygons.foreach_set("loop_start", np.concatenate([[0], np.cumsum(loop_totals)[:-1]]).astype(np.int32))
+    mesh.polygons.foreach_set("loop_total", loop_totals)
+    mesh.update(calc_edges=True)
+    mesh.validate()
+    return mesh
+
+
+def _matrix(m: np.ndarray) -> Matrix:
+    return Matrix([list(map(float, row)) for row in np.asarray(m)])
+
+
+# --- planes -----------------------------------------------------------------------------------
+
+#: Which plane labels catch shadows (virtual objects rest on them) and which hide virtual content.
+SHADOW_CATCHER_LABELS = {"floor", "table"}
+
+
+def write_planes(scene: bpy.types.Scene, planes: list) -> list[bpy.types.Object]:
+    """Each plane as a mesh of its boundary polygon: floors/tables catch shadows, the rest are holdouts."""
+    coll = generated_collection(scene, "planes")
+    clear_generated(coll)
+    objects = []
+    for i, plane in enumerate(planes):
+        polygon = np.asarray(plane.polygon, dtype=np.float64)
+        if len(polygon) < 3:
+            continue
+        obj = _new_object(f"AR Plane {i} ({plane.label})", mesh_from_arrays(f"AR Plane {i}", polygon,
+                                                                               [list(range(len(polygon)))]), coll)
+        normal = np.asarray(plane.normal, dtype=np.float64)
+        if np.dot(_newell_normal(polygon), normal) < 0:  # face the plane's normal (up for floors)
+            obj.data.flip_normals()
+        obj["ar_label"] = plane.label
+        obj["ar_normal"] = [float(v) for v in normal]
+        obj["ar_offset"] = float(plane.offset)
+        obj["ar_area_m2"] = float(plane.area_m2)
+        obj.is_shadow_catcher = plane.label in SHADOW_CATCHER_LABELS
+        obj.is_holdout = plane.label not in SHADOW_CATCHER_LABELS
+        objects.append(obj)
+    return objects
+
+
+def _newell_normal(polygon: np.ndarray) -> np.ndarray:
+    nxt = np.roll(polygon, -1, axis=0)
+    return np.array([
+        np.sum((polygon[:, 1] - nxt[:, 1]) * (polygon[:, 2] + nxt[:, 2])),
+        np.sum((polygon[:, 2] - nxt[:, 2]) * (polygon[:, 0] + nxt[:, 0])),
+        np.sum((polygon[:, 0] - nxt[:, 0]) * (polygon[:, 1] + nxt[:, 1])),
+    ])
+
+
+# --- fitted gallery objects -------------------------------------------------------------------
+
+def gallery_mesh(gallery, entry) -> bpy.types.Mesh:
+    """The entry's mesh.ply as one shared Blender mesh (fitted instances link to it)."""
+    import trimesh
+
+    name = f"AR Gallery {entry.id}"
+    mesh = bpy.data.meshes.get(name)
+    if mesh is not None and mesh.get("ar_gallery_updated") == entry.updated:
+        return mesh
+    tm = trimesh.load(str(Path(gallery.root) / entry.path("mesh")), force="mesh", process=False)
+    mesh = mesh_from_arrays(name, np.asarray(tm.vertices), np.asarray(tm.faces))
+    mesh["ar_gallery_updated"] = entry.updated
+    return mesh
+
+
+def write_fitted_objects(scene: bpy.types.Scene, objects: list, gallery) -> list[bpy.types.Object]:
+    """Each fitted object as a linked instance of its gallery mesh at its pose (not rendered:
+    the occluder stage adds the holdout version)."""
+    coll = generated_collection(scene, "objects")
+    clear_generated(coll)
+    written = []
+    for i, fit in enumerate(objects):
+        if fit.gallery_id is None:
+            continue
+        entry = gallery.get(fit.gallery_id)
+        obj = _new_object(f"AR {entry.name}", gallery_mesh(gallery, entry), coll)
+        obj.matrix_world = _matrix(fit.world_from_object)
+        obj["ar_gallery_id"] = entry.id
+        obj["ar_score"] = float(fit.score)
+        obj["ar_inlier_ratio"] = float(fit.inlier_ratio)
+        obj["ar_residual_m"] = float(fit.residual_m or 0.0)
+        obj["ar_object_index"] = i
+        proxies = entry.paths("proxy")
+        obj["ar_proxy"] = str(Path(gallery.root) / proxies[0]) if proxies else ""
+        obj.hide_render = True
+        written.append(obj)
+    return written

@@ -10,18 +10,22 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from .camera import Intrinsics
-from .errors import ARSceneError, FootageError
+from .errors import FootageError
 from .footage import FootageInfo, open_footage
-from .progress import CancelFn, ProgressFn, check_cancel, never_cancel, no_progress
+from .progress import CancelFn, ProgressFn, check_cancel, never_cancel, no_progress, sub_progress
 from .reconstruction import Reconstruction
-from .report import StageStatus
+from .report import STAGE_NAMES, StageStatus
+from .fitting import fit_gallery, scene_scale_m_per_unit
+from .gallery import Gallery
+from .orient import orient_scene, relabel_planes, transform_plane
+from .planes import detect_planes
+from .tracking import TrackOptions, track
 
 #: Stages whose code has not landed yet: reported as skipped, never faked.
 NOT_BUILT = {
-    "tracking": "camera tracking is not built in this version (issue #3)",
-    "orient": "planes, up and scale are not built in this version (issue #4)",
-    "gallery_fit": "gallery fitting is not built in this version (issue #5)",
     "occluders": "occluders are not built in this version (issue #6)",
     "physics": "physics is not built in this version (issue #6)",
     "preview": "the composite preview is not built in this version (issue #6)",
@@ -49,6 +53,25 @@ class CoreResult:
     planes: list = field(default_factory=list)
     objects: list = field(default_factory=list)
     stages: dict[str, StageStatus] = field(default_factory=dict)
+    world_from_recon: np.ndarray | None = None  # similarity from the tracker's frame to the oriented world
+    gallery: Gallery | None = None
+
+    def planes_report(self) -> list[dict]:
+        return [p.to_report() for p in self.planes]
+
+    def objects_report(self) -> list[dict]:
+        """report.json's objects: `world_from_object` maps the entry's source-mesh coordinates in metres."""
+        out = []
+        for obj in self.objects:
+            d = obj.to_report()
+            if obj.gallery_id is not None and self.gallery is not None:
+                entry = self.gallery.get(obj.gallery_id)
+                mesh_from_source_m = np.asarray(entry.mesh_from_source, dtype=np.float64) @ np.diag(
+                    [1.0 / entry.metres_per_unit] * 3 + [1.0])
+                d["world_from_object"] = (np.asarray(obj.world_from_object) @ mesh_from_source_m).tolist()
+                d["name"] = entry.name
+            out.append(d)
+        return out
 
 
 def parse_frame_range(text: str, frame_count: int | None = None) -> tuple[int, int]:
@@ -78,6 +101,75 @@ def resolve_frame_range(info: FootageInfo, frames: tuple[int, int] | None) -> tu
     return a, b
 
 
+def _track(result: CoreResult, options: ProcessOptions, progress: ProgressFn, should_cancel: CancelFn) -> None:
+    """Solve the camera; a TrackingError propagates (nothing is written), tripod mode is 'degraded'."""
+    t0 = time.perf_counter()
+    a, b = result.frame_range
+    rec = track(result.footage, TrackOptions(frame_start=a, frame_end=b, focal_mm=options.focal_mm),
+                progress, should_cancel)
+    result.reconstruction = rec
+    if rec.mode == "tripod":
+        reason = rec.quality.get("mode_reason") or "too little parallax: solved as a tripod (rotation-only) shot"
+        result.stages["tracking"] = StageStatus("degraded", reason, time.perf_counter() - t0)
+    else:
+        result.stages["tracking"] = StageStatus("done", seconds=time.perf_counter() - t0)
+
+
+def _orient_and_fit(result: CoreResult, options: ProcessOptions, progress: ProgressFn,
+                    should_cancel: CancelFn) -> None:
+    """Planes → Z-up metric world → gallery fits; a fitted known-size object sets the final scale.
+
+    The first orientation uses the best scale known without the gallery (default camera
+    height); fits are made with unknown scale in that frame, and the scale they imply is then
+    applied about the origin (which lies on the floor, so the floor stays at z = 0).
+    """
+    rec = result.reconstruction
+    t0 = time.perf_counter()
+    progress(0.0, "Detecting planes")
+    detection = detect_planes(rec.points_xyz, progress=sub_progress(progress, 0.0, 0.3), should_cancel=should_cancel)
+    orientation = orient_scene(rec.points_xyz, list(detection), rec.world_from_cv_cam)
+    world_from_recon = orientation.new_from_old
+    rec = rec.transformed(world_from_recon)
+    planes = relabel_planes([transform_plane(p, world_from_recon) for p in detection])
+    warnings = list(getattr(detection, "warnings", [])) + list(orientation.warnings)
+    report = orientation.to_report()
+    result.stages["orient"] = StageStatus("done" if planes else "degraded",
+                                          "; ".join(warnings) if warnings else "", time.perf_counter() - t0)
+    check_cancel(should_cancel)
+
+    objects = []
+    if options.gallery_dir:
+        t1 = time.perf_counter()
+        gallery = result.gallery = Gallery.open(options.gallery_dir)
+        cameras = [None] * result.footage.frame_count
+        for frame, pose in zip(rec.frames, rec.world_from_cv_cam):
+            cameras[frame - 1] = (pose, rec.intrinsics)
+        objects = fit_gallery(rec.points_xyz, planes, gallery, cameras, rec.observations, scale_known=False,
+                              progress=sub_progress(progress, 0.35, 1.0), should_cancel=should_cancel)
+        factor = scene_scale_m_per_unit(objects)
+        if factor:
+            rescale = np.diag([factor, factor, factor, 1.0])
+            rec = rec.transformed(rescale)
+            planes = [transform_plane(p, rescale) for p in planes]
+            for obj in objects:
+                obj.world_from_object = rescale @ obj.world_from_object
+                if obj.bbox_world is not None:
+                    obj.bbox_world = (obj.bbox_world[0] * factor, obj.bbox_world[1] * factor)
+            world_from_recon = rescale @ world_from_recon
+            report["scale"] = {"value": float(orientation.scale_m_per_unit * factor), "source": "gallery_object"}
+        fitted = sum(o.gallery_id is not None for o in objects)
+        result.stages["gallery_fit"] = StageStatus("done", f"{fitted} fitted, {len(objects) - fitted} unknown",
+                                                   time.perf_counter() - t1)
+    else:
+        result.stages["gallery_fit"] = StageStatus("skipped", "no gallery given (--gallery DIR)")
+    result.reconstruction = rec
+    result.planes = planes
+    result.objects = objects
+    result.orientation = report
+    result.world_from_recon = world_from_recon
+    progress(1.0, "Oriented")
+
+
 def run_core(footage_path: str | Path, options: ProcessOptions | None = None,
              progress: ProgressFn = no_progress, should_cancel: CancelFn = never_cancel) -> CoreResult:
     options = options or ProcessOptions()
@@ -90,10 +182,17 @@ def run_core(footage_path: str | Path, options: ProcessOptions | None = None,
     result = CoreResult(info, intrinsics, source, frame_range)
     result.stages["footage"] = StageStatus("done", seconds=time.perf_counter() - t0)
     check_cancel(should_cancel)
+    _track(result, options, sub_progress(progress, 0.02, 0.7), should_cancel)
+    if options.track_only:
+        for name in STAGE_NAMES[2:]:
+            result.stages[name] = StageStatus("skipped", "track only")
+    else:
+        check_cancel(should_cancel)
+        _orient_and_fit(result, options, sub_progress(progress, 0.7, 0.98), should_cancel)
     for name, reason in NOT_BUILT.items():
         result.stages.setdefault(name, StageStatus("skipped", reason))
     progress(1.0, "Done")
     return result
 
 
-__all__ = ["ProcessOptions", "CoreResult", "run_core", "parse_frame_range", "ARSceneError"]
+

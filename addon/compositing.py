@@ -1,0 +1,85 @@
+"""Composite virtual content over the footage: Cycles with a transparent film, alpha-over the clip.
+
+The node tree is left in the .blend so an artist can tweak it. Blender 5.0 moved the
+compositor to `Scene.compositing_node_group` (a node group with a Group Output); 4.2–4.5
+use `Scene.node_tree` with a Composite node — both are handled here, nowhere else.
+"""
+from __future__ import annotations
+
+import bpy
+
+TREE_NAME = "AR Composite"
+
+
+def setup_render(scene: bpy.types.Scene, samples: int = 16) -> None:
+    """Cycles on the CPU, transparent film, footage-sized output; shadow catchers need Cycles."""
+    scene.render.engine = "CYCLES"
+    cycles = scene.cycles
+    cycles.device = "CPU"
+    cycles.samples = samples
+    cycles.use_adaptive_sampling = True
+    cycles.use_denoising = False
+    cycles.max_bounces = 4
+    cycles.use_auto_tile = False
+    scene.render.film_transparent = True
+    scene.render.use_persistent_data = True
+
+
+def _new_tree(scene: bpy.types.Scene):
+    """(tree, output node, output socket name) for this Blender version."""
+    if hasattr(scene, "compositing_node_group"):  # Blender ≥ 5.0
+        tree = bpy.data.node_groups.get(TREE_NAME) or bpy.data.node_groups.new(TREE_NAME, "CompositorNodeTree")
+        tree.nodes.clear()
+        if not any(s.in_out == "OUTPUT" for s in tree.interface.items_tree):
+            tree.interface.new_socket("Image", in_out="OUTPUT", socket_type="NodeSocketColor")
+        scene.compositing_node_group = tree
+        out = tree.nodes.new("NodeGroupOutput")
+        return tree, out, 0
+    scene.use_nodes = True
+    tree = scene.node_tree
+    tree.nodes.clear()
+    out = tree.nodes.new("CompositorNodeComposite")
+    return tree, out, "Image"
+
+
+def setup_compositor(scene: bpy.types.Scene, clip: bpy.types.MovieClip, distorted: bool) -> bpy.types.NodeTree:
+    """Render layers alpha-over the movie clip; re-distort the render when the solve has distortion."""
+    tree, out, out_socket = _new_tree(scene)
+    nodes, links = tree.nodes, tree.links
+    footage = nodes.new("CompositorNodeMovieClip")
+    footage.clip = clip
+    footage.location = (-500, 200)
+    layers = nodes.new("CompositorNodeRLayers")
+    layers.scene = scene
+    layers.location = (-500, -100)
+    virtual = layers.outputs["Image"]
+    if distorted:  # the render is of an ideal pinhole camera; the footage is distorted
+        distort = nodes.new("CompositorNodeMovieDistortion")
+        distort.clip = clip
+        distort.distortion_type = "DISTORT"
+        distort.location = (-250, -100)
+        links.new(virtual, distort.inputs["Image"])
+        virtual = distort.outputs["Image"]
+    over = nodes.new("CompositorNodeAlphaOver")
+    over.location = (0, 0)
+    background, foreground = [s for s in over.inputs if s.type == "RGBA"][:2]
+    links.new(footage.outputs["Image"], background)
+    links.new(virtual, foreground)
+    out.location = (250, 0)
+    links.new(over.outputs["Image"], out.inputs[out_socket])
+    return tree
+
+
+def setup_video_output(scene: bpy.types.Scene, filepath: str) -> None:
+    """H.264 MP4 at the scene's size and fps (Blender 5.0 wants media_type before file_format)."""
+    settings = scene.render.image_settings
+    if hasattr(settings, "media_type"):
+        settings.media_type = "VIDEO"
+    settings.file_format = "FFMPEG"
+    ff = scene.render.ffmpeg
+    ff.format = "MPEG4"
+    ff.codec = "H264"
+    ff.constant_rate_factor = "MEDIUM"
+    ff.audio_codec = "NONE"
+    scene.render.filepath = filepath
+    scene.render.use_file_extension = False

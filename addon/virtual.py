@@ -1,0 +1,74 @@
+"""Virtual content: the user's objects in the "Virtual" collection are what gets composited.
+
+The demo's sample objects are built here procedurally (a monkey head and a ball with simple
+materials), so they work in every Blender from 4.2 on without appending a version-specific .blend.
+"""
+from __future__ import annotations
+
+import bmesh
+import bpy
+import numpy as np
+from mathutils import Matrix
+
+from .scene_writer import GENERATED_TAG
+
+VIRTUAL_COLLECTION = "Virtual"
+
+
+def virtual_collection(scene: bpy.types.Scene) -> bpy.types.Collection:
+    """The user's "Virtual" collection (created empty if missing; never cleared by a re-run)."""
+    coll = bpy.data.collections.get(VIRTUAL_COLLECTION)
+    if coll is None:
+        coll = bpy.data.collections.new(VIRTUAL_COLLECTION)
+    if coll.name not in scene.collection.children:
+        scene.collection.children.link(coll)
+    return coll
+
+
+def virtual_objects(scene: bpy.types.Scene) -> list[bpy.types.Object]:
+    coll = bpy.data.collections.get(VIRTUAL_COLLECTION)
+    return [o for o in coll.all_objects if o.type == "MESH"] if coll else []
+
+
+def _material(name: str, rgb: tuple[float, float, float], roughness: float) -> bpy.types.Material:
+    mat = bpy.data.materials.get(name) or bpy.data.materials.new(name)
+    mat.use_nodes = True
+    bsdf = next(n for n in mat.node_tree.nodes if n.type == "BSDF_PRINCIPLED")
+    bsdf.inputs["Base Color"].default_value = (*rgb, 1.0)
+    bsdf.inputs["Roughness"].default_value = roughness
+    mat.diffuse_color = (*rgb, 1.0)
+    return mat
+
+
+def _mesh_object(name: str, build, material: bpy.types.Material, coll) -> bpy.types.Object:
+    mesh = bpy.data.meshes.new(name)
+    bm = bmesh.new()
+    build(bm)
+    bm.to_mesh(mesh)
+    bm.free()
+    for poly in mesh.polygons:
+        poly.use_smooth = True
+    mesh.materials.append(material)
+    obj = bpy.data.objects.new(name, mesh)
+    obj[GENERATED_TAG] = "virtual_sample"
+    coll.objects.link(obj)
+    return obj
+
+
+def add_demo_samples(scene: bpy.types.Scene, behind_point: np.ndarray, drop_point: np.ndarray,
+                     size_m: float = 0.12) -> list[bpy.types.Object]:
+    """A monkey head standing at `behind_point` (partly hidden by a real object) and a ball
+    above `drop_point` to fall onto the table. Re-running replaces only these samples."""
+    coll = virtual_collection(scene)
+    for obj in list(coll.objects):
+        if obj.get(GENERATED_TAG) == "virtual_sample":
+            bpy.data.objects.remove(obj, do_unlink=True)
+    monkey = _mesh_object("Sample Monkey",
+                          lambda bm: bmesh.ops.create_monkey(bm, matrix=Matrix.Scale(size_m / 2, 4)),
+                          _material("Sample Orange", (0.9, 0.35, 0.05), 0.35), coll)
+    monkey.location = (float(behind_point[0]), float(behind_point[1]), float(behind_point[2]) + size_m * 0.35)
+    ball = _mesh_object("Sample Ball",
+                        lambda bm: bmesh.ops.create_uvsphere(bm, u_segments=32, v_segments=16, radius=size_m * 0.3),
+                        _material("Sample Blue", (0.1, 0.3, 0.9), 0.2), coll)
+    ball.location = (float(drop_point[0]), float(drop_point[1]), float(drop_point[2]) + 0.3)
+    return [monkey, ball]

@@ -1,0 +1,298 @@
+"""Benchmark of gallery fitting on simulated SfM-like scenes → bench/results/gallery.md.
+
+Scenes: 3–6 YCB objects from a 10-entry gallery (all ten scans) plus procedural distractors that are not in the
+gallery, resting on a floor plane in random stable poses and yaws. Each object contributes points on the part of
+its surface the cameras of an orbit can see (ray-cast against its closed occluder), with Gaussian noise, plus
+noise points scattered in its bounding box; the floor contributes plane points (its inliers).
+Run: `python bench/gallery.py [--scenes N] [--quick]` (the gallery is built once into bench/.cache).
+
+YCB scans: Calli et al., "The YCB Object and Model Set", CC BY 4.0.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from core.fitting import FitOptions, fit_gallery, scene_scale_m_per_unit  # noqa: E402
+from core.gallery import Gallery  # noqa: E402
+from core.gallery_mesh import SolidGrid, make_occluder  # noqa: E402
+from core.gallery_symmetry import combine_symmetry, rotation_error_deg  # noqa: E402
+from core.planes import Plane  # noqa: E402
+
+YCB = Path(os.environ.get("AR_SHARED", REPO.parent / "shared")) / "data" / "ycb"
+#: Symmetries a gallery author would declare for the ten scans (cans are turned shapes).
+YCB_SYMMETRY = {"YcbMasterChefCan": "rotational:Z", "YcbTomatoSoupCan": "rotational:Z"}
+
+
+def build_ycb_gallery(folder: Path, names: list[str] | None = None) -> Gallery:
+    """The YCB gallery in `folder`, built once (entries already present are kept)."""
+    gallery = Gallery.open_or_create(folder)
+    have = {e.id for e in gallery.entries}
+    for obj in sorted(p.parent for p in YCB.glob("*/model.obj")):
+        if names is not None and obj.name not in names:
+            continue
+        if obj.name.lower() not in have:
+            gallery.add(obj / "model.obj", name=obj.name, symmetry=YCB_SYMMETRY.get(obj.name, "none"))
+    return gallery
+
+
+@dataclass
+class TruthObject:
+    gallery_id: str | None  # None for a distractor
+    world_from_object: np.ndarray  # (with the scene scale)
+    mesh_points: np.ndarray  # surface samples in the object frame (metres)
+    center: np.ndarray
+    symmetry: str  # declared ∪ detected: rotation error is measured up to it
+    surface_points: int  # simulated points on its visible surface
+
+
+@dataclass
+class Scene:
+    points: np.ndarray
+    planes: list
+    truth: list[TruthObject]
+    units_per_m: float
+
+
+def make_distractor(rng: np.random.Generator) -> trimesh.Trimesh:
+    """A procedural shape of hand-held size that is not in the gallery."""
+    kind = rng.choice(["box", "cylinder", "sphere", "capsule", "cone"])
+    if kind == "box":
+        mesh = trimesh.creation.box(rng.uniform(0.04, 0.2, 3))
+    elif kind == "cylinder":
+        mesh = trimesh.creation.cylinder(rng.uniform(0.02, 0.07), rng.uniform(0.04, 0.22), sections=48)
+    elif kind == "sphere":
+        mesh = trimesh.creation.icosphere(3, rng.uniform(0.03, 0.08))
+    elif kind == "capsule":
+        mesh = trimesh.creation.capsule(rng.uniform(0.04, 0.15), rng.uniform(0.02, 0.05))
+    else:
+        mesh = trimesh.creation.cone(rng.uniform(0.03, 0.08), rng.uniform(0.05, 0.2), sections=48)
+    mesh.apply_translation([0.0, 0.0, -mesh.bounds[0, 2]])
+    return mesh
+
+
+def _visible(solid: SolidGrid, pts_obj: np.ndarray, cams_obj: np.ndarray) -> np.ndarray:
+    """Points some camera sees: no solid voxel between the camera and the point (mesh frame)."""
+    seen = np.zeros(len(pts_obj), dtype=bool)
+    for cam in cams_obj:
+        d = pts_obj - cam
+        length = np.linalg.norm(d, axis=1)
+        d /= length[:, None]
+        t_max = np.maximum(length - 1.5 * solid.pitch, 0.0)
+        seen |= ~np.isfinite(solid.first_hit(np.repeat(cam[None], len(d), 0), d, np.zeros(len(d)), t_max))
+    return seen
+
+
+def simulate_scene(gallery: Gallery, rng: np.random.Generator, n_objects: int, n_distractors: int = 1,
+                   points_per_object: tuple[int, int] = (150, 400), noise_sigma_m: float = 0.0025,
+                   noise_fraction: tuple[float, float] = (0.3, 0.6), units_per_m: float = 1.0,
+                   entry_ids: list[str] | None = None, plane_points: int = 1500) -> Scene:
+    """A floor with objects in random stable poses; points in scene units (metres × units_per_m)."""
+    ids = list(entry_ids or [e.id for e in gallery.entries])
+    chosen = list(rng.choice(ids, size=min(n_objects, len(ids)), replace=False))
+    items: list[tuple[str | None, SolidGrid, np.ndarray, np.ndarray, np.ndarray, str]] = []
+    for entry_id in chosen:
+        model = gallery.load_model(entry_id)
+        k = rng.choice(len(model.stable_probs), p=model.stable_probs / model.stable_probs.sum())
+        items.append((entry_id, model.solid, model.points, model.stable_transforms[k], model.center,
+                      combine_symmetry(model.entry.symmetry, model.entry.detected_symmetry)))
+    for _ in range(n_distractors):
+        mesh = make_distractor(rng)
+        pts, _ = trimesh.sample.sample_surface(mesh, 20000, seed=int(rng.integers(1 << 30)))
+        items.append((None, make_occluder(mesh)[1], pts, np.eye(4), (mesh.bounds[0] + mesh.bounds[1]) / 2.0, "none"))
+
+    placed: list[tuple[np.ndarray, float]] = []
+    truth, clouds = [], []
+    cam_angles = np.linspace(0.0, 2.0 * np.pi, 8, endpoint=False)
+    for entry_id, solid, mesh_pts, rest, center, symmetry in items:
+        yaw = rng.uniform(0.0, 2.0 * np.pi)
+        rz = np.eye(4)
+        rz[:3, :3] = trimesh.transformations.rotation_matrix(yaw, [0, 0, 1])[:3, :3]
+        obj = rz @ rest
+        radius = 0.5 * float(np.linalg.norm(np.ptp(trimesh.transform_points(mesh_pts, obj), axis=0)[:2]))
+        for _ in range(500):
+            xy = rng.uniform(-0.45, 0.45, 2)
+            if all(np.linalg.norm(xy - c) > radius + r + 0.05 for c, r in placed):
+                break
+        placed.append((xy, radius))
+        world_from_object = np.eye(4)
+        world_from_object[:2, 3] = xy
+        world_from_object = world_from_object @ obj
+        cand = mesh_pts[rng.choice(len(mesh_pts), 2000, replace=False)]
+        cand_world = trimesh.transform_points(cand, world_from_object)
+        centre_w = trimesh.transform_points(center[None], world_from_object)[0]
+        elev = rng.uniform(0.4, 0.9)
+        cams = centre_w + 0.6 * np.stack([np.cos(cam_angles) * np.cos(elev), np.sin(cam_angles) * np.cos(elev),
+                                          np.full(8, np.sin(elev))], axis=1)
+        cams_obj = trimesh.transform_points(cams, np.linalg.inv(world_from_object))
+        vis = cand_world[_visible(solid, cand, cams_obj) & (cand_world[:, 2] > 0.004)]
+        n_surface = min(len(vis), int(rng.integers(*points_per_object)))
+        surf = vis[rng.choice(len(vis), n_surface, replace=False)] + rng.normal(0.0, noise_sigma_m, (n_surface, 3))
+        frac = rng.uniform(*noise_fraction)
+        n_noise = int(round(n_surface * frac / (1.0 - frac)))
+        lo, hi = cand_world.min(axis=0) - 0.01, cand_world.max(axis=0) + 0.01
+        lo[2] = 0.0
+        noise = rng.uniform(lo, hi, (n_noise, 3))
+        clouds.append(np.concatenate([surf, noise]))
+        truth.append(TruthObject(entry_id, world_from_object, mesh_pts, center, symmetry, n_surface))
+    floor = np.column_stack([rng.uniform(-0.7, 0.7, (plane_points, 2)), rng.normal(0.0, noise_sigma_m * 0.5, plane_points)])
+    points = np.concatenate([floor] + clouds) * units_per_m
+    scale = np.diag([units_per_m] * 3 + [1.0])
+    for t in truth:
+        t.world_from_object = scale @ t.world_from_object
+    polygon = np.array([[-0.7, -0.7, 0], [0.7, -0.7, 0], [0.7, 0.7, 0], [-0.7, 0.7, 0]]) * units_per_m
+    planes = [Plane(normal=np.array([0.0, 0.0, 1.0]), offset=0.0, inlier_indices=np.arange(plane_points),
+                    polygon=polygon, area_m2=1.96, label="floor")]
+    return Scene(points, planes, truth, units_per_m)
+
+
+def pose_errors(truth: TruthObject, world_from_object: np.ndarray, units_per_m: float) -> dict:
+    """Rotation error (deg, up to the declared symmetry), centre translation error and ADD-S (metres)."""
+    s_true = np.cbrt(np.linalg.det(truth.world_from_object[:3, :3]))
+    s_est = np.cbrt(np.linalg.det(world_from_object[:3, :3]))
+    r_true = truth.world_from_object[:3, :3] / s_true
+    r_est = world_from_object[:3, :3] / s_est
+    c_true = trimesh.transform_points(truth.center[None], truth.world_from_object)[0]
+    c_est = trimesh.transform_points(truth.center[None], world_from_object)[0]
+    sub = truth.mesh_points[:: max(1, len(truth.mesh_points) // 2000)]
+    a = trimesh.transform_points(sub, truth.world_from_object) / units_per_m
+    b = trimesh.transform_points(sub, world_from_object) / units_per_m
+    from scipy.spatial import cKDTree
+
+    adds = float(np.mean(cKDTree(b).query(a)[0]))
+    return {"rot_deg": rotation_error_deg(r_est, r_true, truth.symmetry),
+            "trans_m": float(np.linalg.norm(c_true - c_est)) / units_per_m, "adds_m": adds,
+            "scale_err": abs(s_est / s_true - 1.0)}
+
+
+def evaluate(scene: Scene, fits: list) -> list[dict]:
+    """Match each true object to the fit whose centre is nearest (within 5 cm) and measure it."""
+    rows = []
+    used = set()
+    for t in scene.truth:
+        c_true = trimesh.transform_points(t.center[None], t.world_from_object)[0] / scene.units_per_m
+        best, best_d = None, 0.05
+        for i, f in enumerate(fits):
+            if i in used:
+                continue
+            if f.gallery_id is not None:
+                c = trimesh.transform_points(t.center[None], f.world_from_object)[0] / scene.units_per_m
+            else:
+                c = (f.bbox_world[0] + f.bbox_world[1]) / 2.0 / scene.units_per_m
+            d = float(np.linalg.norm((c - c_true)[:2]))
+            if d < best_d:
+                best, best_d = i, d
+        row = {"truth": t.gallery_id, "points": t.surface_points, "fit": None, "errors": None}
+        if best is not None:
+            used.add(best)
+            f = fits[best]
+            row["fit"] = f.gallery_id
+            if f.gallery_id is not None and f.gallery_id == t.gallery_id:
+                row["errors"] = pose_errors(t, f.world_from_object, scene.units_per_m)
+        rows.append(row)
+    return rows
+
+
+def run(gallery: Gallery, n_scenes: int, scale_known: bool, points_per_object, seed: int) -> dict:
+    rng = np.random.default_rng(seed)
+    rows, times, n_clusters, scale_errs = [], [], 0, []
+    for _ in range(n_scenes):
+        units = 1.0 if scale_known else float(rng.uniform(0.3, 5.0))
+        scene = simulate_scene(gallery, rng, int(rng.integers(3, 7)), int(rng.integers(1, 3)),
+                               points_per_object=points_per_object, units_per_m=units)
+        t0 = time.perf_counter()
+        fits = fit_gallery(scene.points, scene.planes, gallery, scale_known=scale_known, options=FitOptions())
+        times.append(time.perf_counter() - t0)
+        n_clusters += len(fits)
+        if not scale_known:
+            s = scene_scale_m_per_unit(fits)
+            if s is not None:
+                scale_errs.append(abs(s * units - 1.0))
+        rows += evaluate(scene, fits)
+    gal = [r for r in rows if r["truth"] is not None]
+    dis = [r for r in rows if r["truth"] is None]
+    correct = [r for r in gal if r["fit"] == r["truth"]]
+    errs = [r["errors"] for r in correct]
+    rot = np.array([e["rot_deg"] for e in errs]) if errs else np.array([np.nan])
+    tr = np.array([e["trans_m"] for e in errs]) if errs else np.array([np.nan])
+    adds = np.array([e["adds_m"] for e in errs]) if errs else np.array([np.nan])
+    within = [e for e in errs if e["rot_deg"] <= 5 and e["trans_m"] <= 0.01 and e["adds_m"] <= 0.01]
+    wrong = [r for r in gal if r["fit"] not in (None, r["truth"])]
+    return {
+        "objects": len(gal), "identified": len(correct), "wrong_entry": len(wrong),
+        "missed": len(gal) - len(correct) - len(wrong), "within_all_targets": len(within),
+        "rot_median": float(np.median(rot)), "rot_p95": float(np.percentile(rot, 95)),
+        "trans_median_mm": 1000 * float(np.median(tr)), "trans_p95_mm": 1000 * float(np.percentile(tr, 95)),
+        "adds_median_mm": 1000 * float(np.median(adds)), "adds_p95_mm": 1000 * float(np.percentile(adds, 95)),
+        "distractors": len(dis), "false_fits": sum(r["fit"] is not None for r in dis),
+        "sec_per_cluster": float(np.sum(times) / max(n_clusters, 1)),
+        "scene_scale_err_median": float(np.median(scale_errs)) if scale_errs else None,
+        "failures": [(r["truth"], r["fit"], r["points"]) for r in gal if r["fit"] != r["truth"]]
+                    + [(None, r["fit"], r["points"]) for r in dis if r["fit"] is not None],
+        "outliers": [(r["truth"], {k: round(v, 4) for k, v in r["errors"].items()}) for r in correct
+                     if not (r["errors"]["rot_deg"] <= 5 and r["errors"]["trans_m"] <= 0.01 and r["errors"]["adds_m"] <= 0.01)],
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenes", type=int, default=12)
+    ap.add_argument("--quick", action="store_true", help="3 scenes per case")
+    ap.add_argument("--out", default=str(REPO / "bench" / "results" / "gallery.md"))
+    args = ap.parse_args()
+    n = 3 if args.quick else args.scenes
+    gallery = build_ycb_gallery(REPO / "bench" / ".cache" / "ycb_gallery")
+    cases = [("known scale", True, (150, 400)), ("unknown scale", False, (150, 400)),
+             ("known scale, thin (30–90 pts)", True, (30, 90)), ("unknown scale, thin (30–90 pts)", False, (30, 90))]
+    results = []
+    for i, (name, known, ppo) in enumerate(cases):
+        r = run(gallery, n, known, ppo, seed=100 + i)
+        results.append((name, r))
+        print(name, {k: v for k, v in r.items() if k not in ("failures", "outliers")}, flush=True)
+        print("  failures:", r["failures"], "\n  outliers:", r["outliers"], flush=True)
+    write_report(Path(args.out), results, n)
+
+
+def write_report(path: Path, results: list, n_scenes: int) -> None:
+    lines = [
+        "# Gallery fitting benchmark", "",
+        f"`python bench/gallery.py` — {n_scenes} simulated scenes per case, each with 3–6 of the ten YCB objects "
+        "(gallery of all ten) and 1–2 procedural distractors (box, cylinder, sphere, capsule, cone; not in the "
+        "gallery) resting on a floor in random stable poses. Points: the orbit-visible surface with σ = 2.5 mm noise, "
+        "30–60 % noise points in each object's bounding box, 1500 floor points. Unknown scale: the scene is scaled by "
+        "a random 0.3–5 units per metre. Machine: 2 cores (shared). YCB scans: Calli et al., CC BY 4.0.", "",
+        "Errors are over correctly identified objects; rotation error is up to the declared symmetry (cans: "
+        "rotational:Z); translation is of the bounding-box centre; ADD-S is the mean closest-point distance.", "",
+        "| case | objects | identified | wrong entry | missed | within 5°/1 cm/1 cm | rot median / p95 (°) | "
+        "trans median / p95 (mm) | ADD-S median / p95 (mm) | distractors → false fits | s / cluster | scene scale error |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, r in results:
+        sc = "—" if r["scene_scale_err_median"] is None else f"{100 * r['scene_scale_err_median']:.2f} %"
+        lines.append(
+            f"| {name} | {r['objects']} | {r['identified']} ({100 * r['identified'] / max(r['objects'], 1):.0f} %) | "
+            f"{r['wrong_entry']} | {r['missed']} | {r['within_all_targets']} | {r['rot_median']:.1f} / {r['rot_p95']:.1f} | "
+            f"{r['trans_median_mm']:.1f} / {r['trans_p95_mm']:.1f} | {r['adds_median_mm']:.1f} / {r['adds_p95_mm']:.1f} | "
+            f"{r['distractors']} → {r['false_fits']} | {r['sec_per_cluster']:.2f} | {sc} |")
+    lines += ["", "Targets: ≥ 95 % identified, rotation ≤ 5°, translation ≤ 1 cm, ADD-S ≤ 1 cm, no false fits on "
+              "distractors, ≤ 2 s per cluster.", ""]
+    for name, r in results:
+        if r["failures"] or r["outliers"]:
+            lines.append(f"- {name}: misses/wrong (truth, fit, surface points): {r['failures']}; "
+                         f"over a target: {r['outliers']}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+
+
+if __name__ == "__main__":
+    main()

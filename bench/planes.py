@@ -1,0 +1,340 @@
+"""Benchmark of plane detection, up direction and metric scale → bench/results/planes.md.
+
+Cases (ground-truth planes known exactly):
+- synthetic rooms (floor, wall, table top, shelf; 3 mm noise, outliers, spheres as clutter) at SfM-like density
+  (20,000 points) and depth-camera density (300,000 points, noise growing with range, `DEPTH_NOISE`), each
+  moved into arbitrary reconstruction units by a random similarity, with a hand-held camera path;
+- a mat 1 cm above the floor next to a shelf (near-parallel planes, 1 mm noise);
+- every generated clip under bench/work/clips with a depth pass (tools/gen_clip.py --depth): depth maps of a
+  few frames back-projected with the true cameras, range-dependent noise added (a depth camera's cloud).
+For each case: planes found / missed / spurious (every true plane with >= 30 supporting points must be found),
+normal and offset errors in metres, the up direction from `orient_scene` (planes + cameras), the scale error when a
+user distance between two cloud points (about 2 m apart) sets it, and the detection time.
+Run: `python bench/planes.py [--quick]`.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from core.camera import blender_from_opencv_cam  # noqa: E402
+from core.orient import ScaleHint, orient_scene  # noqa: E402
+from core.planes import detect_planes  # noqa: E402
+
+RESULTS = REPO / "bench" / "results" / "planes.md"
+CLIPS = REPO / "bench" / "work" / "clips"
+MIN_SUPPORT = 30
+TARGETS = {"normal_deg": 1.0, "offset_m": 0.01, "up_deg": 0.5, "scale": 0.02, "t20k_s": 1.0, "t300k_s": 3.0}
+
+
+@dataclass
+class TruePlane:
+    label: str
+    normal: np.ndarray
+    offset: float
+    polygon: np.ndarray  # (P, 3) metres
+
+    @property
+    def centre(self) -> np.ndarray:
+        return self.polygon.mean(axis=0)
+
+
+@dataclass
+class Case:
+    name: str
+    points_m: np.ndarray  # metric, Z up (ground truth frame)
+    truth: list[TruePlane]
+    world_from_cv_cam: np.ndarray  # metric poses
+    noise: str
+    rows: dict = field(default_factory=dict)
+
+
+# --- synthetic scenes -----------------------------------------------------------------------------
+
+def _rect(rng, n, origin, u, v):
+    origin, u, v = (np.asarray(x, dtype=np.float64) for x in (origin, u, v))
+    ab = rng.random((n, 2))
+    pts = origin + ab[:, :1] * u + ab[:, 1:] * v
+    normal = np.cross(u, v) / np.linalg.norm(np.cross(u, v))
+    poly = np.array([origin, origin + u, origin + u + v, origin + v])
+    return pts, normal, float(-normal @ origin), poly
+
+
+def _look_at(eye, target):
+    z = np.asarray(target, float) - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    pose = np.eye(4)
+    pose[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
+    pose[:3, 3] = eye
+    return pose
+
+
+def _handheld_path(rng, frames=30):
+    """Orbit-like arc at 1.2-1.6 m around the table, looking at it."""
+    angles = np.linspace(-0.9, 0.6, frames)
+    eyes = np.stack([2.1 + 2.2 * np.cos(angles), 1.9 + 2.2 * np.sin(angles), 1.4 + 0.2 * np.sin(3 * angles)], 1)
+    return np.array([_look_at(e + rng.normal(0, 0.02, 3), [2.1, 1.9, 0.6]) for e in eyes])
+
+
+#: Depth noise along the viewing ray, sigma(range): a phone LiDAR / time-of-flight camera, and the much
+#: noisier structured light of a Kinect v1 (Khoshelham & Elberink 2012: ~1.5 mm at 1 m, ~4 cm at 5 m).
+DEPTH_NOISE = {
+    "tof": (lambda r: 0.002 + 0.002 * r, "ToF-like 2 mm + 2 mm/m of range"),
+    "kinect1": (lambda r: 0.0015 * r**2, "Kinect-v1-like 1.5 mm x range^2"),
+}
+
+
+def _range_noise(rng, rays, model: str) -> np.ndarray:
+    """Offsets along each viewing ray with the model's range-dependent sigma."""
+    r = np.linalg.norm(rays, axis=1, keepdims=True)
+    return rays / r * rng.normal(0, 1, (len(rays), 1)) * DEPTH_NOISE[model][0](r)
+
+
+def synthetic_room(rng, n_points: int, range_noise: str | None, outlier_frac=0.04, clutter_frac=0.1):
+    """Floor 4.5 x 4 m, wall, table top at 0.72 m, shelf at 0.40 m, spheres on floor and table, outliers."""
+    specs = [("floor", [0, 0, 0], [4.5, 0, 0], [0, 4, 0], 0.50),
+             ("wall", [0, 0, 0], [0, 4, 0], [0, 0, 2.5], 0.28),
+             ("table", [1.5, 1.5, 0.72], [1.2, 0, 0], [0, 0.8, 0], 0.14),
+             ("table", [3.3, 3.0, 0.40], [0.6, 0, 0], [0, 0.5, 0], 0.08)]
+    n_planes = int(n_points * (1 - outlier_frac - clutter_frac))
+    parts, truth = [], []
+    for label, o, u, v, share in specs:
+        pts, normal, offset, poly = _rect(rng, int(n_planes * share), o, u, v)
+        parts.append(pts)
+        truth.append(TruePlane(label, normal, offset, poly))
+    centres = np.array([[1.0, 3.0, 0.12], [3.8, 1.0, 0.15], [0.8, 0.8, 0.1], [2.1, 1.9, 0.80]])
+    radii = np.array([0.12, 0.15, 0.1, 0.08])
+    m = int(n_points * clutter_frac)
+    which = rng.integers(0, len(centres), m)
+    d = rng.normal(size=(m, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    parts.append(centres[which] + d * radii[which, None])
+    parts.append(rng.random((n_points - sum(len(p) for p in parts), 3)) * [4.5, 4, 2.5])
+    points = np.concatenate(parts)
+    cams = _handheld_path(rng)
+    if range_noise:
+        points = points + _range_noise(rng, points - cams[0, :3, 3], range_noise)
+        noise = DEPTH_NOISE[range_noise][1]
+    else:
+        points = points + rng.normal(0, 0.003, points.shape)
+        noise = "3 mm isotropic"
+    return points, truth, cams, noise
+
+
+def near_parallel(rng):
+    floor, nf, of, pf = _rect(rng, 9000, [0, 0, 0], [3, 0, 0], [0, 3, 0])
+    under = (floor[:, 0] > 1) & (floor[:, 0] < 1.6) & (floor[:, 1] > 1) & (floor[:, 1] < 1.6)
+    mat, nm, om, pm = _rect(rng, 600, [1, 1, 0.01], [0.6, 0, 0], [0, 0.6, 0])
+    shelf, ns, os_, ps = _rect(rng, 600, [2, 2, 0.3], [0.6, 0, 0], [0, 0.6, 0])
+    table, nt, ot, pt = _rect(rng, 1200, [0.2, 2.0, 0.7], [1.0, 0, 0], [0, 0.8, 0])
+    pts = np.concatenate([floor[~under], mat, shelf, table])
+    pts = pts + rng.normal(0, 0.001, pts.shape)
+    truth = [TruePlane("floor", nf, of, pf), TruePlane("table", nm, om, pm),
+             TruePlane("table", ns, os_, ps), TruePlane("table", nt, ot, pt)]
+    cams = np.array([_look_at(np.array([1.5 + 0.1 * i, -1.0, 1.4]), [1.5, 1.5, 0.0]) for i in range(10)])
+    return pts, truth, cams, "1 mm isotropic"
+
+
+# --- generated clips --------------------------------------------------------------------------------
+
+def clip_case(clip: Path, rng, model="tof", frames_used=8, max_points=300_000) -> Case | None:
+    gt = json.loads((clip / "ground_truth.json").read_text())
+    if not (gt.get("passes") or {}).get("depth"):
+        return None
+    k = gt["intrinsics"]
+    blender_poses = np.array([f["world_from_cam"] for f in gt["frames"]])
+    chosen = np.linspace(0, len(blender_poses) - 1, frames_used).round().astype(int)
+    clouds = []
+    for i in chosen:
+        depth = np.load(clip / (gt["passes"]["depth"] % (i + 1))).astype(np.float64)
+        v, u = np.nonzero(np.isfinite(depth) & (depth < 100.0))
+        z = depth[v, u]
+        cam = np.stack([(u - k["cx"]) / k["fx"] * z, -(v - k["cy"]) / k["fy"] * z, -z], axis=1)
+        cam += _range_noise(rng, cam, model)
+        pose = blender_poses[i]
+        clouds.append(cam @ pose[:3, :3].T + pose[:3, 3])
+    points = np.concatenate(clouds)
+    if len(points) > max_points:
+        points = points[rng.choice(len(points), max_points, replace=False)]
+    truth = [TruePlane(p["label"], np.array(p["normal"], float), float(p["offset"]), np.array(p["polygon"], float))
+             for p in gt["planes"]]
+    return Case(f"clip {clip.name} (depth, {frames_used} frames)", points, truth,
+                blender_from_opencv_cam(blender_poses), DEPTH_NOISE[model][1])
+
+
+# --- evaluation --------------------------------------------------------------------------------------
+
+def support(points_m, plane: TruePlane, tol=0.01) -> int:
+    """Points within `tol` of a true plane and inside its outline (its supporting points)."""
+    near = np.abs(points_m @ plane.normal + plane.offset) < tol
+    basis = np.linalg.svd(plane.polygon - plane.centre)[2][:2]
+    uv = (points_m[near] - plane.centre) @ basis.T
+    poly = (plane.polygon - plane.centre) @ basis.T
+    lo, hi = poly.min(axis=0) - tol, poly.max(axis=0) + tol  # the outlines are rectangles
+    return int(np.all((uv >= lo) & (uv <= hi), axis=1).sum())
+
+
+def evaluate(case: Case, rng, repeats: int) -> dict:
+    # Move the metric scene into arbitrary units: x_old = s R x + t (what an SfM solve hands over).
+    s = float(np.exp(rng.uniform(np.log(0.2), np.log(5.0))))
+    rot = Rotation.random(random_state=int(rng.integers(1 << 31))).as_matrix()
+    shift = rng.normal(0, 3, 3)
+    old_from_metric = np.eye(4)
+    old_from_metric[:3, :3], old_from_metric[:3, 3] = s * rot, shift
+    pts_old = case.points_m @ (s * rot).T + shift
+    poses_old = old_from_metric @ case.world_from_cv_cam
+    poses_old[:, :3, :3] /= s
+
+    times, cpu = [], []
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), time.process_time()
+        planes = detect_planes(pts_old)
+        times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    detected = []
+    for p in planes:  # back to metric for the errors: n_m = R^T n, offset_m = (d + n.t) / s
+        n_m = rot.T @ p.normal
+        detected.append((n_m, (p.offset + p.normal @ shift) / s, p))
+
+    wanted = [tp for tp in case.truth if support(case.points_m, tp) >= MIN_SUPPORT]
+    used, normal_err, offset_err, missed = set(), [], [], []
+    for tp in wanted:
+        best = None
+        for j, (n_m, d_m, _) in enumerate(detected):
+            if j in used:
+                continue
+            angle = np.degrees(np.arccos(min(1.0, abs(n_m @ tp.normal))))
+            dist = abs(n_m @ tp.centre + d_m)
+            if angle < 5.0 and dist < 0.05 and (best is None or dist < best[2]):
+                best = (j, angle, dist)
+        if best is None:
+            missed.append(tp.label)
+            continue
+        used.add(best[0])
+        normal_err.append(best[1])
+        offset_err.append(best[2])
+    spurious = [detected[j][2] for j in range(len(detected)) if j not in used]
+
+    o = orient_scene(pts_old, planes, poses_old, None)
+    up_true = rot @ [0.0, 0.0, 1.0]
+    up_err = float(np.degrees(np.arccos(min(1.0, o.up @ up_true))))
+    # user distance: two cloud points on the floor about 2 m apart (their noise included)
+    floor_idx = np.flatnonzero(np.abs(case.points_m[:, 2]) < 0.02)
+    a = floor_idx[np.argmin(np.linalg.norm(case.points_m[floor_idx, :2] - [1.0, 0.8], axis=1))]
+    b = floor_idx[np.argmin(np.linalg.norm(case.points_m[floor_idx, :2] - [1.0, 2.8], axis=1))]
+    true_d = float(np.linalg.norm(case.points_m[a] - case.points_m[b]))
+    hint = ScaleHint(point_a=pts_old[a], point_b=pts_old[b], distance_m=round(true_d, 2))  # typed to 1 cm
+    o_user = orient_scene(pts_old, planes, poses_old, hint)
+    scale_err = abs(o_user.scale_m_per_unit * s - 1.0)
+    floor_z = None
+    fi = o.floor_plane
+    if fi is not None:
+        m = o_user.new_from_old
+        z = (pts_old[planes[fi].inlier_indices] @ m[:3, :3].T + m[:3, 3])[:, 2]
+        floor_z = float(np.median(z))
+    default_err = abs(o.scale_m_per_unit * s - 1.0)
+    return {
+        "points": len(pts_old), "units": s, "noise": case.noise,
+        "true": len(wanted), "found": len(normal_err), "missed": missed, "spurious": len(spurious),
+        "spurious_detail": [(p.label, len(p.inlier_indices)) for p in spurious],
+        "normal_deg": max(normal_err, default=float("nan")),
+        "offset_m": max(offset_err, default=float("nan")),
+        "up_deg": up_err, "up_source": o.up_source,
+        "scale_err": scale_err, "default_scale_err": default_err, "floor_z_m": floor_z,
+        "time_s": float(np.min(times)), "cpu_s": float(np.min(cpu)), "threshold_m": planes.distance_threshold / s,
+    }
+
+
+def render(rows: list[tuple[str, dict]], quick: bool) -> str:
+    t = TARGETS
+    lines = [
+        "# Planes benchmark", "",
+        f"`python bench/planes.py{' --quick' if quick else ''}` on this machine (2 cores). Each cloud is moved into "
+        "arbitrary units by a random similarity before detection (the units column is that scale); errors are "
+        "converted back to metres with the true scale. Normal/offset errors are the worst over the true planes with "
+        f">= {MIN_SUPPORT} supporting points; offset error = distance of the true surface's centre from the "
+        "detected plane. Up: `orient_scene` from planes + camera path (no gravity). Scale: a user distance between "
+        "two cloud points ~2 m apart, typed to the centimetre; default: the 1.4 m camera-height fallback.", "",
+        f"Targets: normal <= {t['normal_deg']} deg, offset <= {t['offset_m'] * 100:.0f} cm, no spurious plane, up "
+        f"<= {t['up_deg']} deg, scale <= {t['scale'] * 100:.0f} %, <= {t['t20k_s']} s for 20k points, "
+        f"<= {t['t300k_s']} s for 300k.", "",
+        "| case | points | noise | units | true planes | found | spurious | normal err (deg) | offset err (mm) "
+        "| up err (deg) | scale err (user dist) | scale err (1.4 m default) | floor z (mm) | band (mm) | time (s) "
+        "| CPU (s) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, r in rows:
+        floor_z = "—" if r["floor_z_m"] is None else f"{r['floor_z_m'] * 1000:.2f}"
+        missed = f" (missed: {', '.join(r['missed'])})" if r["missed"] else ""
+        spur = f"{r['spurious']}" + (f" {r['spurious_detail']}" if r["spurious"] else "")
+        lines.append(
+            f"| {name} | {r['points']:,} | {r['noise']} | {r['units']:.3g} | {r['true']} | {r['found']}{missed} "
+            f"| {spur} | {r['normal_deg']:.3f} | {r['offset_m'] * 1000:.2f} | {r['up_deg']:.3f} "
+            f"| {r['scale_err'] * 100:.2f} % | {r['default_scale_err'] * 100:.1f} % | {floor_z} "
+            f"| {r['threshold_m'] * 1000:.1f} | {r['time_s']:.2f} | {r['cpu_s']:.2f} |")
+    ok = all(r["found"] == r["true"] and r["spurious"] == 0 and r["normal_deg"] <= t["normal_deg"]
+             and r["offset_m"] <= t["offset_m"] and r["up_deg"] <= t["up_deg"] and r["scale_err"] <= t["scale"]
+             for _, r in rows)
+    t20 = [r["time_s"] for _, r in rows if r["points"] <= 25_000]
+    t300 = [r["time_s"] for _, r in rows if r["points"] > 100_000]
+    ok_rows = [name for name, r in rows if r["found"] == r["true"] and r["spurious"] == 0
+               and r["normal_deg"] <= t["normal_deg"] and r["offset_m"] <= t["offset_m"]
+               and r["up_deg"] <= t["up_deg"] and r["scale_err"] <= t["scale"]]
+    lines += ["", f"All accuracy targets met: **{'yes' if ok else 'no'}** ({len(ok_rows)}/{len(rows)} cases). "
+              "Time: wall clock (best of 3 for 20k points, one run for 300k) on a machine shared with other jobs; "
+              "CPU is this process's CPU time (the k-NN queries use both cores). Slowest 20k-point case: "
+              f"{max(t20, default=float('nan')):.2f} s; slowest 300k-point case: {max(t300, default=float('nan')):.2f} s.",
+              "", "The 1.4 m default scale is a fallback (its error is how far the true camera height is from 1.4 m);"
+              " the report names its source so a user knows to give a distance."]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="one synthetic room of each density, no clips")
+    args = ap.parse_args(argv)
+    rng = np.random.default_rng(0)
+    cases = []
+    for seed in range(1 if args.quick else 3):
+        pts, truth, cams, noise = synthetic_room(np.random.default_rng(seed), 20_000, range_noise=None)
+        cases.append(Case(f"room SfM-like #{seed}", pts, truth, cams, noise))
+    for seed in range(1 if args.quick else 2):
+        pts, truth, cams, noise = synthetic_room(np.random.default_rng(100 + seed), 300_000, range_noise="tof")
+        cases.append(Case(f"room depth-camera #{seed}", pts, truth, cams, noise))
+    if not args.quick:  # the known limit: 2-4 cm noise on far walls
+        pts, truth, cams, noise = synthetic_room(np.random.default_rng(200), 300_000, range_noise="kinect1")
+        cases.append(Case("room Kinect-v1-like (limit)", pts, truth, cams, noise))
+    pts, truth, cams, noise = near_parallel(np.random.default_rng(7))
+    cases.append(Case("mat 1 cm over floor, shelf 30 cm, table 70 cm", pts, truth, cams, noise))
+    if not args.quick and CLIPS.is_dir():
+        for clip in sorted(p for p in CLIPS.iterdir() if (p / "ground_truth.json").is_file()):
+            case = clip_case(clip, np.random.default_rng(1))
+            if case is not None:
+                cases.append(case)
+    rows = []
+    for case in cases:
+        r = evaluate(case, rng, repeats=3 if len(case.points_m) <= 25_000 else 1)
+        rows.append((case.name, r))
+        print(f"{case.name}: found {r['found']}/{r['true']} spurious {r['spurious']} normal {r['normal_deg']:.3f} deg "
+              f"offset {r['offset_m'] * 1000:.2f} mm up {r['up_deg']:.3f} deg scale {r['scale_err'] * 100:.2f} % "
+              f"time {r['time_s']:.2f} s", flush=True)
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(render(rows, args.quick))
+    print(f"wrote {RESULTS}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

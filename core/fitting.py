@@ -1,0 +1,270 @@
+"""Fit scan-gallery objects to the sparse cloud: which gallery object each cluster is, and where it stands.
+
+Pipeline: points off the planes → Euclidean clusters above their support plane → for every gallery entry a
+search over its stable rest poses × yaw (× scale) with robust ICP on the plane (`fitting_search`) → the best entry
+is accepted only if it explains enough of the cluster, clearly beats the other entries, and does not block
+sight lines the cameras had (`fitting_verify`). Anything else stays an *unknown* object with a bounding box.
+
+Scale: with `scale_known=False` each cluster is first fitted with a free scale; the scene's scale is the
+score-weighted median of the accepted fits, all clusters are fitted again at that scale (so similar shapes of
+different sizes are told apart), and each accepted fit finally refines its own scale to report the scale it
+implies (`scale_m_per_unit`).
+
+Not done: detecting objects that moved during the clip (a static cloud cannot show it; `moving` is always False)
+and fitting objects that rest on no detected plane (they are reported as unknown, with a warning).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .camera import invert_rigid
+from .errors import GalleryError
+from .fitting_cluster import Cluster, find_clusters
+from .fitting_search import PlaneFit, _icp, _to_mesh, fit_on_plane, plane_from_object, truncated_score
+from .fitting_verify import free_space_violations
+from .gallery import Gallery, GalleryModel
+from .gallery_symmetry import continuous_axes
+from .progress import CancelFn, ProgressFn, check_cancel, never_cancel, no_progress, sub_progress
+
+
+@dataclass
+class FitOptions:
+    inlier_m: float = 0.006  # a point within this of the surface is an inlier (≈ 2σ of SfM noise)
+    min_cluster_points: int = 20  # smaller clusters are noise, not objects
+    min_inliers: int = 15
+    min_score: float = 0.3  # truncated-quadratic score of the whole cluster
+    min_inlier_ratio: float = 0.35
+    min_coverage: float = 0.75  # of the model's exposed surface, the fraction with inliers nearby
+    ambiguity_margin: float = 0.04  # the best entry must beat the runner-up by this score
+    max_blocked_ratio: float = 0.1  # of the sight lines passing the object, at most this many may go through it
+    min_blocked: int = 3
+    yaw_step_deg: float = 15.0
+    n_refine: int = 4
+    max_cluster_points: int = 800  # larger clusters are subsampled for speed
+    entries: list[str] | None = None  # restrict to these gallery ids
+    seed: int = 0
+
+
+@dataclass
+class FittedObject:
+    gallery_id: str | None  # None: an unknown object (no gallery entry fits)
+    world_from_object: np.ndarray  # 4×4: mesh.ply coordinates (metres) → world; carries the scale if not known
+    score: float
+    inlier_ratio: float
+    residual_m: float | None
+    point_indices: np.ndarray  # fits: the cluster points on the fitted surface; unknowns: the whole cluster
+    bbox_world: tuple[np.ndarray, np.ndarray] | None = None  # (min, max) for unknown objects
+    scale_m_per_unit: float | None = None  # what this fit implies for the scene (unknown scale only)
+    moving: bool = False
+    warnings: list[str] = field(default_factory=list)
+    support_plane: str | None = None
+    stable_pose: int | None = None
+
+    def to_report(self) -> dict:
+        d = {
+            "gallery_id": self.gallery_id,
+            "world_from_object": np.asarray(self.world_from_object, dtype=float).tolist(),
+            "score": float(self.score),
+            "inlier_ratio": float(self.inlier_ratio),
+            "residual_m": None if self.residual_m is None or not np.isfinite(self.residual_m) else float(self.residual_m),
+            "points": [int(i) for i in self.point_indices],
+            "bbox": None if self.bbox_world is None else {"min": [float(v) for v in self.bbox_world[0]],
+                                                          "max": [float(v) for v in self.bbox_world[1]]},
+            "moving": bool(self.moving),
+            "warnings": list(self.warnings),
+        }
+        if self.scale_m_per_unit is not None:
+            d["scale_m_per_unit"] = float(self.scale_m_per_unit)
+        return d
+
+
+def scene_scale_m_per_unit(objects: list[FittedObject]) -> float | None:
+    """Score-weighted median of the scales the accepted fits imply (None if no fit carries one)."""
+    fits = [o for o in objects if o.gallery_id is not None and o.scale_m_per_unit]
+    if not fits:
+        return None
+    return _weighted_median(np.array([o.scale_m_per_unit for o in fits]), np.array([o.score for o in fits]))
+
+
+def _weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
+    order = np.argsort(values)
+    cum = np.cumsum(weights[order])
+    return float(values[order][np.searchsorted(cum, 0.5 * cum[-1])])
+
+
+@dataclass
+class _Candidate:
+    entry_id: str
+    fit: PlaneFit
+    world_from_object: np.ndarray
+
+    @property
+    def rank(self) -> float:
+        """Entries compete on points explained × surface covered: a wrong model loses on one or the other."""
+        return self.fit.score * self.fit.coverage
+
+
+def _unknown(points: np.ndarray, idx: np.ndarray, cluster: Cluster, warnings: list[str]) -> FittedObject:
+    lo, hi = np.percentile(points[idx], [2, 98], axis=0)
+    world = np.eye(4)
+    world[:3, 3] = (lo + hi) / 2.0
+    return FittedObject(None, world, 0.0, 0.0, None, idx, (lo, hi), warnings=warnings,
+                        support_plane=cluster.support.label if cluster.support else None)
+
+
+def _symmetry_warnings(model: GalleryModel, fit: PlaneFit) -> list[str]:
+    """Say which parts of the rotation the cloud cannot fix, instead of reporting spurious precision."""
+    out = []
+    e = model.entry
+    rest = model.stable_transforms[fit.stable_index][:3, :3]
+    for axis in continuous_axes(e.symmetry):
+        up = abs(float((rest @ axis)[2]))
+        what = "yaw" if up > 0.95 else "rotation about its symmetry axis"
+        out.append(f"{what} not determined: {e.id} is rotationally symmetric ({e.symmetry}); the reported angle is arbitrary")
+    extra = [t for t in e.detected_symmetry.split(",") if t != "none" and t not in e.symmetry.split(",")]
+    if extra:
+        out.append(f"{e.id} looks nearly the same under {', '.join(extra)} (within the cloud's noise): "
+                   "the rotation may be one of those turns away")
+    return out
+
+
+class _ClusterFitter:
+    def __init__(self, points, gallery: Gallery, ids: list[str], options: FitOptions, cameras, observations):
+        self.points = points
+        self.models = {i: gallery.load_model(i) for i in ids}
+        self.opts = options
+        self.cameras = cameras
+        self.observations = observations
+        self.rng = np.random.default_rng(options.seed)
+
+    def candidates(self, cluster: Cluster, scale: float | None, should_cancel) -> tuple[np.ndarray, np.ndarray, list[_Candidate]]:
+        idx = cluster.indices
+        if len(idx) > self.opts.max_cluster_points:
+            idx = np.sort(self.rng.choice(idx, self.opts.max_cluster_points, replace=False))
+        pts = self.points[idx]
+        world_from_plane = cluster.support.world_from_plane(np.median(pts, axis=0))
+        plane_from_world = invert_rigid(world_from_plane)
+        data = pts @ plane_from_world[:3, :3].T + plane_from_world[:3, 3]
+        found = []
+        for entry_id, model in self.models.items():
+            check_cancel(should_cancel)
+            fit = fit_on_plane(model, data, scale, self.opts.inlier_m, self.opts.yaw_step_deg, self.opts.n_refine,
+                               rng=self.rng)
+            if fit is not None:
+                found.append(_Candidate(entry_id, fit, world_from_plane @ fit.plane_from_object))
+        found.sort(key=lambda c: -c.rank)
+        return idx, data, found
+
+    def decide(self, cluster: Cluster, idx: np.ndarray, found: list[_Candidate]) -> FittedObject:
+        o = self.opts
+        if not found:
+            return _unknown(self.points, cluster.indices, cluster, ["no gallery entry is the size of this cluster"])
+        best = found[0]
+        f = best.fit
+        n_inl = int(np.sum(f.dist_m < o.inlier_m))
+        why = None
+        if f.score < o.min_score or f.inlier_ratio < o.min_inlier_ratio or n_inl < o.min_inliers:
+            why = (f"best match {best.entry_id} explains too little (score {f.score:.2f}, "
+                   f"{f.inlier_ratio:.0%} of {len(idx)} points within {o.inlier_m * 1000:.0f} mm)")
+        elif f.coverage < o.min_coverage:
+            why = (f"best match {best.entry_id} leaves {1 - f.coverage:.0%} of its surface without points "
+                   f"(coverage {f.coverage:.2f} < {o.min_coverage:.2f})")
+        elif len(found) > 1 and best.rank - found[1].rank < o.ambiguity_margin:
+            why = (f"ambiguous: {best.entry_id} (rank {best.rank:.2f}) and {found[1].entry_id} "
+                   f"({found[1].rank:.2f}) fit equally well")
+        model = self.models[best.entry_id]
+        on_surface = idx[f.dist_m < 2.0 * o.inlier_m]
+        if why is None and self.cameras is not None and self.observations is not None:
+            passing, blocked = free_space_violations(model, best.world_from_object, self.points, cluster.indices,
+                                                     self.cameras, self.observations, 2.0 * o.inlier_m, rng=self.rng)
+            if blocked >= max(o.min_blocked, o.max_blocked_ratio * passing):
+                why = (f"best match {best.entry_id} would hide {blocked} of {passing} points the cameras saw "
+                       "behind it (free-space violation)")
+        if why is not None:
+            return _unknown(self.points, cluster.indices, cluster, [why])
+        warnings = _symmetry_warnings(model, f)
+        if self.cameras is not None and self.observations is None:
+            warnings.append("no observations given: free-space check skipped")
+        return FittedObject(best.entry_id, best.world_from_object, f.score, f.inlier_ratio, f.residual_m, on_surface,
+                            warnings=warnings, support_plane=cluster.support.label, stable_pose=f.stable_index,
+                            scale_m_per_unit=None)
+
+
+def fit_gallery(points_xyz, planes: list, gallery: Gallery, cameras: list | None = None, observations=None,
+                scale_known: bool = True, up=(0.0, 0.0, 1.0), options: FitOptions | None = None,
+                progress: ProgressFn = no_progress, should_cancel: CancelFn = never_cancel) -> list[FittedObject]:
+    """Gallery fits and unknown objects for the clusters of `points_xyz` that rest on `planes`.
+
+    cameras: per frame (1-based frame f → cameras[f − 1]) a (world_from_cv_cam 4×4, Intrinsics) or None;
+    observations: (M, 4) rows [point index, frame, x, y]. Both enable the free-space check.
+    """
+    opts = options or FitOptions()
+    points = np.asarray(points_xyz, dtype=np.float64).reshape(-1, 3)
+    if not np.all(np.isfinite(points)):
+        raise ValueError("points_xyz holds non-finite coordinates")
+    up = np.asarray(up, dtype=np.float64)
+    up = up / np.linalg.norm(up)
+    ids = opts.entries if opts.entries is not None else [e.id for e in gallery.entries]
+    for i in ids:
+        gallery.get(i)
+    if not ids:
+        raise GalleryError(f"gallery {gallery.root} has no entries to fit")
+    obs = None if observations is None else np.asarray(observations)
+    progress(0.0, "clustering points off the planes")
+    clusters = find_clusters(points, planes, up, scale_known, opts.min_cluster_points)
+    fitter = _ClusterFitter(points, gallery, ids, opts, cameras, obs)
+    supported = [c for c in clusters if c.support is not None]
+    results: dict[int, FittedObject] = {
+        i: _unknown(points, c.indices, c, ["rests on no detected plane: fitted only as an unknown object"])
+        for i, c in enumerate(clusters) if c.support is None}
+
+    def run(scale, prog) -> dict[int, tuple[np.ndarray, list[_Candidate], FittedObject]]:
+        out = {}
+        todo = [(i, c) for i, c in enumerate(clusters) if c.support is not None]
+        for n, (i, c) in enumerate(todo):
+            prog(n / max(len(todo), 1), f"fitting cluster {n + 1} of {len(todo)}")
+            idx, _, found = fitter.candidates(c, scale, should_cancel)
+            out[i] = (idx, found, fitter.decide(c, idx, found))
+        return out
+
+    if scale_known or not supported:
+        for i, (_, _, obj) in run(1.0, sub_progress(progress, 0.05, 1.0)).items():
+            results[i] = obj
+    else:
+        first = run(None, sub_progress(progress, 0.05, 0.5))
+        accepted = [(found[0].fit.scale, obj.score) for _, found, obj in first.values() if obj.gallery_id]
+        if not accepted:
+            for i, (_, _, obj) in first.items():
+                results[i] = obj
+        else:
+            scale = _weighted_median(np.array([a[0] for a in accepted]), np.array([a[1] for a in accepted]))
+            second = run(scale, sub_progress(progress, 0.5, 0.95))
+            for i, (idx, found, obj) in second.items():
+                if obj.gallery_id is not None:
+                    obj = _refine_scale(fitter, clusters[i], idx, found[0], obj)
+                results[i] = obj
+    progress(1.0, f"{sum(o.gallery_id is not None for o in results.values())} gallery objects, "
+                  f"{sum(o.gallery_id is None for o in results.values())} unknown")
+    return [results[i] for i in sorted(results)]
+
+
+def _refine_scale(fitter: _ClusterFitter, cluster: Cluster, idx: np.ndarray, cand: _Candidate,
+                  obj: FittedObject) -> FittedObject:
+    """Free the scale of a fit made at the scene's consensus scale, to report the scale this object implies."""
+    model = fitter.models[cand.entry_id]
+    f = cand.fit
+    pts = fitter.points[idx]
+    world_from_plane = cluster.support.world_from_plane(np.median(pts, axis=0))
+    plane_from_world = invert_rigid(world_from_plane)
+    data = pts @ plane_from_world[:3, :3].T + plane_from_world[:3, 3]
+    rest = model.stable_transforms[f.stable_index]
+    yaw, t_xy, s = _icp(model, data, rest, f.yaw, f.t_xy, f.scale, True, fitter.opts.inlier_m, 10)
+    p_from_o = plane_from_object(rest, yaw, t_xy, s)
+    dist, _ = model.tree.query(_to_mesh(data, p_from_o))
+    if truncated_score(dist, fitter.opts.inlier_m) < f.score - 0.02:
+        s, p_from_o = f.scale, f.plane_from_object  # freeing the scale made it worse: keep the consensus fit
+    obj.world_from_object = world_from_plane @ p_from_o
+    obj.scale_m_per_unit = 1.0 / s
+    return obj

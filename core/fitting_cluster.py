@@ -1,0 +1,130 @@
+"""Points not explained by planes, grouped into object clusters, each with the support plane it rests on.
+
+Everything is scale-free (tolerances come from the planes' own inlier spread and the cloud's point spacing),
+so the same code runs on metric clouds and on SfM clouds of unknown scale.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+
+@dataclass
+class SupportPlane:
+    normal: np.ndarray  # unit, pointing up (normal · up > 0)
+    offset: float  # normal · x + offset = 0
+    tolerance: float  # points closer than this belong to the plane (scene units)
+    label: str = ""
+
+    def height(self, points: np.ndarray) -> np.ndarray:
+        return points @ self.normal + self.offset
+
+    def world_from_plane(self, near: np.ndarray) -> np.ndarray:
+        """Frame with z along the normal and its origin on the plane below `near`."""
+        n = self.normal
+        x = np.cross([0.0, 1.0, 0.0], n) if abs(n[1]) < 0.9 else np.cross([1.0, 0.0, 0.0], n)
+        x /= np.linalg.norm(x)
+        tf = np.eye(4)
+        tf[:3, 0], tf[:3, 1], tf[:3, 2] = x, np.cross(n, x), n
+        tf[:3, 3] = near - self.height(near[None])[0] * n
+        return tf
+
+
+@dataclass
+class Cluster:
+    indices: np.ndarray  # into the caller's points
+    support: SupportPlane | None
+
+
+def _plane_tolerance(points: np.ndarray, normal: np.ndarray, offset: float, inliers, metric: bool) -> float:
+    """Three robust sigmas of the plane's inlier distances (clamped to 2 mm–1.5 cm on metric clouds)."""
+    idx = np.asarray(inliers if inliers is not None else [], dtype=np.int64)
+    if len(idx) >= 10:
+        d = np.abs(points[idx] @ normal + offset)
+        tol = 3.0 * 1.4826 * float(np.median(d))
+    else:
+        tol = 0.003 if metric else 0.0
+    return float(np.clip(tol, 0.002, 0.015)) if metric else tol
+
+
+def prepare_planes(points: np.ndarray, planes: list, up: np.ndarray, metric: bool, max_tilt_deg: float = 25.0):
+    """(all planes as SupportPlane, the horizontal ones) with normals turned upwards."""
+    all_planes, horizontal = [], []
+    for p in planes:
+        n = np.asarray(p.normal, dtype=np.float64)
+        norm = np.linalg.norm(n)
+        n, d = n / norm, float(p.offset) / norm
+        if n @ up < 0:
+            n, d = -n, -d
+        sp = SupportPlane(n, d, _plane_tolerance(points, n, d, getattr(p, "inlier_indices", None), metric),
+                          str(getattr(p, "label", "")))
+        all_planes.append(sp)
+        if n @ up >= np.cos(np.radians(max_tilt_deg)):
+            horizontal.append(sp)
+    return all_planes, horizontal
+
+
+def object_candidates(points: np.ndarray, planes: list, all_planes: list[SupportPlane]) -> np.ndarray:
+    """Indices of points that are no plane's inliers and not on (or just under) any plane."""
+    keep = np.ones(len(points), dtype=bool)
+    for p, sp in zip(planes, all_planes):
+        idx = np.asarray(getattr(p, "inlier_indices", None) if getattr(p, "inlier_indices", None) is not None else [],
+                         dtype=np.int64)
+        keep[idx] = False
+        keep &= np.abs(sp.height(points)) > sp.tolerance
+    return np.flatnonzero(keep)
+
+
+def cluster_radius(points: np.ndarray, metric: bool) -> float:
+    """Linking distance: 3× the median distance to the 3rd neighbour (1–4 cm on metric clouds)."""
+    if len(points) < 5:
+        return 0.02 if metric else 1.0
+    d, _ = cKDTree(points).query(points, k=4)
+    r = 3.0 * float(np.median(d[:, 3]))
+    return float(np.clip(r, 0.01, 0.04)) if metric else r
+
+
+def euclidean_clusters(points: np.ndarray, radius: float, min_points: int) -> list[np.ndarray]:
+    """Connected components of the radius graph, largest first (positions into `points`)."""
+    if len(points) == 0:
+        return []
+    pairs = cKDTree(points).query_pairs(radius, output_type="ndarray")
+    n = len(points)
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    count, labels = connected_components(graph, directed=False)
+    groups = [np.flatnonzero(labels == k) for k in range(count)]
+    groups = [g for g in groups if len(g) >= min_points]
+    return sorted(groups, key=len, reverse=True)
+
+
+def find_support(cluster_points: np.ndarray, horizontal: list[SupportPlane]) -> SupportPlane | None:
+    """The horizontal plane the cluster rests on: its lowest points are just above it."""
+    best, best_gap = None, np.inf
+    for sp in horizontal:
+        h = sp.height(cluster_points)
+        low, mid = np.percentile(h, 3), np.median(h)
+        if mid <= 0:
+            continue
+        gap = abs(low)
+        # Resting means the bottom is within a fraction of the cluster's own height above the plane.
+        if low > -3.0 * sp.tolerance and low < 0.25 * (np.percentile(h, 97) - low) + 3.0 * sp.tolerance and gap < best_gap:
+            best, best_gap = sp, gap
+    return best
+
+
+def find_clusters(points: np.ndarray, planes: list, up: np.ndarray, metric: bool, min_points: int) -> list[Cluster]:
+    all_planes, horizontal = prepare_planes(points, planes, up, metric)
+    cand = object_candidates(points, planes, all_planes)
+    if len(cand) == 0:
+        return []
+    # Points under the lowest horizontal plane are noise (or the other side of the floor).
+    if horizontal:
+        lowest = min(horizontal, key=lambda sp: -sp.offset)
+        cand = cand[lowest.height(points[cand]) > 0]
+    sub = points[cand]
+    radius = cluster_radius(sub, metric)
+    return [Cluster(cand[g], find_support(sub[g], horizontal)) for g in euclidean_clusters(sub, radius, min_points)]

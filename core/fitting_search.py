@@ -1,0 +1,177 @@
+"""Pose search of one gallery model against one cluster resting on a support plane.
+
+The AR prior does most of the work: an object lying on a plane rests in one of its few stable poses, so the
+unknowns are the yaw about the plane normal, the position on the plane and (when the scene's scale is not
+known) one scale factor. Each stable pose × yaw × scale start is scored in one batched nearest-neighbour query;
+the best starts are refined by a robust point-to-plane ICP restricted to those 3 (or 4) parameters.
+
+Inside this module the pose is p_plane = s·Rz(yaw)·q_rest + (tx, ty, 0), with q_rest = rest_from_mesh · q_mesh
+and s in scene units per metre. Distances are measured in the mesh frame, so they are metres at any scene scale.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .gallery import GalleryModel
+from .gallery_symmetry import fold_about
+
+
+@dataclass
+class PlaneFit:
+    stable_index: int
+    yaw: float
+    t_xy: np.ndarray
+    scale: float  # scene units per metre
+    score: float
+    inlier_ratio: float
+    residual_m: float
+    coverage: float  # of the exposed model surface, the fraction with inliers nearby
+    dist_m: np.ndarray  # per cluster point, distance to the model surface (metres)
+    plane_from_object: np.ndarray  # 4×4 (with scale)
+
+
+def _rz(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def plane_from_object(rest_from_mesh: np.ndarray, yaw: float, t_xy: np.ndarray, scale: float) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, :3] = scale * _rz(yaw)
+    m[:2, 3] = t_xy
+    return m @ rest_from_mesh
+
+
+def truncated_score(dist_m: np.ndarray, tau_m: float) -> float:
+    """Mean of max(0, 1 − (d/τ)²): 1 for points on the surface, 0 beyond τ."""
+    return float(np.mean(np.clip(1.0 - (dist_m / tau_m) ** 2, 0.0, None)))
+
+
+def surface_coverage(model: GalleryModel, rest_from_mesh: np.ndarray, inliers_mesh: np.ndarray,
+                     clearance_m: float = 0.01, n_samples: int = 1500) -> float:
+    """Fraction of the model's exposed surface (all but what touches the plane) that has an inlier nearby.
+
+    The search radius adapts to how densely the inliers could cover that surface, so sparse clouds are not
+    penalised; a wrong model explains only the patches where its surface happens to cross the real one.
+    """
+    if len(inliers_mesh) < 3:
+        return 0.0
+    step = max(1, len(model.points) // n_samples)
+    pts = model.points[::step]
+    height = pts @ rest_from_mesh[2, :3] + rest_from_mesh[2, 3]
+    exposed = pts[height > clearance_m]
+    if len(exposed) == 0:
+        return 0.0
+    area = model.area_m2 * len(exposed) / len(pts)
+    radius = float(np.clip(np.sqrt(area / len(inliers_mesh)), 0.008, 0.03))
+    d, _ = cKDTree(inliers_mesh).query(exposed, distance_upper_bound=radius)
+    return float(np.mean(np.isfinite(d)))
+
+
+def _to_mesh(points_plane: np.ndarray, p_from_o: np.ndarray) -> np.ndarray:
+    """Inverse of a similarity (s·R, t) without a general matrix inverse: (p − t)·R / s."""
+    lin = p_from_o[:3, :3]
+    return (points_plane - p_from_o[:3, 3]) @ lin / float(lin[:, 0] @ lin[:, 0])
+
+
+def _icp(model: GalleryModel, data: np.ndarray, rest: np.ndarray, yaw: float, t_xy: np.ndarray, scale: float,
+         free_scale: bool, tau_m: float, iterations: int) -> tuple[float, np.ndarray, float]:
+    """Robust point-to-plane Gauss–Newton over (yaw, tx, ty[, log scale]) with shrinking Tukey weights."""
+    r_rest, t_rest = rest[:3, :3], rest[:3, 3]
+    t_xy = np.array(t_xy, dtype=np.float64)
+    for it in range(iterations):
+        p_from_o = plane_from_object(rest, yaw, t_xy, scale)
+        dist, idx = model.coarse_tree.query(_to_mesh(data, p_from_o), distance_upper_bound=8.0 * tau_m)
+        ok = np.isfinite(dist)
+        cutoff = tau_m * (5.0 - 3.0 * it / max(iterations - 1, 1))  # 5τ → 2τ
+        w = np.where(ok & (dist < cutoff), (1.0 - (np.minimum(dist, cutoff) / cutoff) ** 2) ** 2, 0.0)
+        if w.sum() < 4:
+            break
+        sel = w > 0
+        rz = _rz(yaw)
+        q = model.coarse_points[idx[sel]] @ r_rest.T + t_rest
+        n = model.coarse_normals[idx[sel]] @ r_rest.T @ rz.T
+        rel = scale * q @ rz.T  # p − t
+        p = rel.copy()
+        p[:, :2] += t_xy
+        e = np.einsum("ij,ij->i", n, p - data[sel])
+        d_yaw = n[:, 1] * rel[:, 0] - n[:, 0] * rel[:, 1]  # n · (ẑ × (p − t))
+        cols = [d_yaw, n[:, 0], n[:, 1]] + ([np.einsum("ij,ij->i", n, rel)] if free_scale else [])
+        j = np.column_stack(cols)
+        ws = w[sel]
+        a = j.T @ (j * ws[:, None])
+        b = -j.T @ (e * ws)
+        a += np.eye(len(b)) * (1e-6 * np.trace(a) / len(b) + 1e-12)
+        step = np.linalg.solve(a, b)
+        yaw += step[0]
+        t_xy = t_xy + step[1:3]
+        if free_scale:
+            scale *= float(np.exp(np.clip(step[3], -0.2, 0.2)))
+        if np.abs(step[0]) < 1e-5 and np.abs(step[1:3]).max() < 1e-5 * scale:
+            break
+    return yaw, t_xy, scale
+
+
+def fit_on_plane(model: GalleryModel, data_plane: np.ndarray, scale: float | None, tau_m: float,
+                 yaw_step_deg: float = 15.0, n_refine: int = 4, icp_iterations: int = 12,
+                 max_coarse_points: int = 150, rng: np.random.Generator | None = None) -> PlaneFit | None:
+    """Best resting pose of `model` for the cluster `data_plane` (plane frame); `scale=None` also fits the scale."""
+    rng = rng or np.random.default_rng(0)
+    coarse = data_plane
+    if len(coarse) > max_coarse_points:
+        coarse = coarse[rng.choice(len(coarse), max_coarse_points, replace=False)]
+    lo, hi = np.percentile(data_plane, [5, 95], axis=0)
+    centre_xy = (lo[:2] + hi[:2]) / 2.0
+    top = float(np.percentile(data_plane[:, 2], 97))
+    sub = model.points[:: max(1, len(model.points) // 2000)]
+    starts = []  # (stable index, yaw, t_xy, scale)
+    for k, rest in enumerate(model.stable_transforms):
+        q = sub @ rest[:3, :3].T + rest[:3, 3]
+        height = float(q[:, 2].max())
+        if scale is None:
+            scales = [top / height * f for f in (0.92, 1.0, 1.08)]
+        else:
+            if not (0.7 < top / (scale * height) < 1.3):
+                continue  # the cluster is not as tall as the object lying this way
+            scales = [scale]
+        up_in_mesh = rest[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+        fold = fold_about(model.entry.symmetry, up_in_mesh)
+        span = 0.0 if fold == 0 else 2.0 * np.pi / fold
+        yaws = [0.0] if fold == 0 else np.arange(0.0, span - 1e-9, np.radians(yaw_step_deg))
+        for yaw in yaws:
+            qxy = q[:, :2] @ _rz(yaw)[:2, :2].T
+            mid = (qxy.min(axis=0) + qxy.max(axis=0)) / 2.0
+            for s in scales:
+                starts.append((k, float(yaw), centre_xy - s * mid, s))
+    if not starts:
+        return None
+    mesh_pts = np.concatenate([_to_mesh(coarse, plane_from_object(model.stable_transforms[k], y, t, s))
+                               for k, y, t, s in starts])
+    d, _ = model.coarse_tree.query(mesh_pts, distance_upper_bound=2.0 * tau_m)
+    d = np.minimum(d, 2.0 * tau_m).reshape(len(starts), len(coarse))
+    coarse_scores = np.clip(1.0 - (d / (2.0 * tau_m)) ** 2, 0.0, None).mean(axis=1)
+    best: PlaneFit | None = None
+    for i in np.argsort(-coarse_scores)[:n_refine]:
+        k, yaw, t_xy, s = starts[i]
+        rest = model.stable_transforms[k]
+        yaw, t_xy, s = _icp(model, data_plane, rest, yaw, t_xy, s, scale is None, tau_m, icp_iterations)
+        p_from_o = plane_from_object(rest, yaw, t_xy, s)
+        fit = evaluate_fit(model, data_plane, k, yaw, t_xy, s, tau_m)
+        if best is None or fit.score > best.score:
+            best = fit
+    return best
+
+
+def evaluate_fit(model: GalleryModel, data_plane: np.ndarray, k: int, yaw: float, t_xy: np.ndarray, scale: float,
+                 tau_m: float) -> PlaneFit:
+    rest = model.stable_transforms[k]
+    p_from_o = plane_from_object(rest, yaw, t_xy, scale)
+    data_mesh = _to_mesh(data_plane, p_from_o)
+    dist, _ = model.tree.query(data_mesh)
+    inl = dist < tau_m
+    return PlaneFit(k, yaw, np.asarray(t_xy), scale, truncated_score(dist, tau_m), float(inl.mean()),
+                    float(np.sqrt(np.mean(dist[inl] ** 2))) if inl.any() else float("nan"),
+                    surface_coverage(model, rest, data_mesh[inl]), dist, p_from_o)

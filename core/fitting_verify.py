@@ -1,0 +1,57 @@
+"""Free-space check of a fitted object against the camera views.
+
+A point the cameras saw *through* the place where the fit puts a solid object contradicts the fit: for every
+observation (point, frame) whose sight line from the camera crosses the object's bounding sphere, march the ray
+through the entry's solid voxels (mesh frame) and count the points seen clearly behind its first solid voxel.
+"""
+from __future__ import annotations
+
+import numpy as np
+from .camera import invert_rigid
+from .gallery import GalleryModel
+
+
+def free_space_violations(model: GalleryModel, world_from_object: np.ndarray, points_world: np.ndarray,
+                          own_points: np.ndarray, cameras: list, observations: np.ndarray, margin_m: float,
+                          max_rays: int = 4000, rng: np.random.Generator | None = None) -> tuple[int, int]:
+    """(sight lines that pass the object, of which seen through it). `own_points` are skipped (they lie on it)."""
+    obs = np.asarray(observations)
+    if obs.ndim != 2 or len(obs) == 0:
+        return 0, 0
+    point_idx = obs[:, 0].astype(np.int64)
+    frame = obs[:, 1].astype(np.int64)
+    valid = (point_idx >= 0) & (point_idx < len(points_world)) & (frame >= 1) & (frame <= len(cameras))
+    valid[valid] &= ~np.isin(point_idx[valid], own_points)
+    point_idx, frame = point_idx[valid], frame[valid]
+    centres = np.full((len(cameras), 3), np.nan)
+    for i, cam in enumerate(cameras):
+        if cam is not None:
+            centres[i] = np.asarray(cam[0], dtype=np.float64)[:3, 3]
+    origin = centres[frame - 1]
+    target = points_world[point_idx]
+    keep = np.all(np.isfinite(origin), axis=1)
+    origin, target = origin[keep], target[keep]
+
+    object_from_world = invert_rigid(world_from_object)
+    o = origin @ object_from_world[:3, :3].T + object_from_world[:3, 3]
+    x = target @ object_from_world[:3, :3].T + object_from_world[:3, 3]
+    centre = model.center
+    radius = 0.5 * float(np.linalg.norm(model.extents))
+    seg = x - o
+    length = np.linalg.norm(seg, axis=1)
+    direction = seg / np.maximum(length, 1e-12)[:, None]
+    along = np.einsum("ij,ij->i", centre - o, direction)
+    closest = np.linalg.norm(o + direction * along[:, None] - centre, axis=1)
+    # The sight line passes the sphere and the point lies beyond the object's near side.
+    passing = (closest < radius) & (along > 0) & (length > along - radius)
+    o, direction, length = o[passing], direction[passing], length[passing]
+    if len(o) > max_rays:
+        pick = (rng or np.random.default_rng(0)).choice(len(o), max_rays, replace=False)
+        o, direction, length = o[pick], direction[pick], length[pick]
+    if len(o) == 0:
+        return 0, 0
+    along = np.einsum("ij,ij->i", centre - o, direction)
+    t_min = np.maximum(along - radius, 0.0)
+    t_max = np.maximum(np.minimum(along + radius, length - margin_m), t_min)
+    first = model.solid.first_hit(o, direction, t_min, t_max)
+    return int(len(o)), int(np.sum(first < length - margin_m))

@@ -1,0 +1,425 @@
+"""Closed holdout meshes for the real things that hide virtual objects: planes, fitted gallery objects and
+unknown objects seen only as a point cluster.
+
+Every mesh is watertight with outward normals, in world metres: a renderer's holdout needs a solid, and the same
+meshes serve as passive rigid bodies. Planes become thin slabs behind their surface; an unknown object resting on a
+support plane becomes a height field over its footprint, closed down to the plane (its far side is never seen, so
+the column under the top surface is the honest guess); without a support plane it becomes the convex hull.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import trimesh
+from scipy import ndimage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import QhullError, cKDTree
+
+KINDS = ("gallery", "plane", "unknown")
+
+
+@dataclass
+class OccluderMesh:
+    name: str
+    kind: str  # "gallery" | "plane" | "unknown"
+    vertices: np.ndarray  # (V, 3) float64, world metres
+    faces: np.ndarray  # (F, 3) int, counter-clockwise seen from outside
+    source: dict = field(default_factory=dict)
+    dilation_m: float = 0.0
+
+    def trimesh(self) -> trimesh.Trimesh:
+        return trimesh.Trimesh(self.vertices, self.faces, process=False)
+
+    def is_closed(self) -> bool:
+        """Watertight, consistently wound and enclosing a positive volume (normals point out)."""
+        mesh = self.trimesh()
+        return bool(len(self.faces) >= 4 and mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0)
+
+    def to_report(self) -> dict:
+        return {
+            "name": self.name,
+            "kind": self.kind,
+            "vertices": int(len(self.vertices)),
+            "faces": int(len(self.faces)),
+            "closed": self.is_closed(),
+            "dilation_mm": float(self.dilation_m * 1000.0),
+            "source": dict(self.source),
+        }
+
+
+# ------------------------------------------------------------------ planes
+
+def plane_basis(normal: np.ndarray) -> np.ndarray:
+    """(2, 3) rows u, v with u × v = normal, so counter-clockwise in (u, v) is counter-clockwise about the normal."""
+    n = np.asarray(normal, dtype=np.float64)
+    n = n / np.linalg.norm(n)
+    seed = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(seed, n)
+    u /= np.linalg.norm(u)
+    return np.stack([u, np.cross(n, u)])
+
+
+def _signed_area(xy: np.ndarray) -> float:
+    x, y = xy[:, 0], xy[:, 1]
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
+
+
+def _cross2(o: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    return float((a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]))
+
+
+def clean_polygon(xy: np.ndarray, tolerance: float) -> np.ndarray:
+    """Indices of the vertices left after dropping repeats and corners that deviate less than `tolerance`
+    from the line through their neighbours (they would make zero-area ears)."""
+    keep = list(range(len(xy)))
+    changed = True
+    while changed and len(keep) > 3:
+        changed = False
+        for k in range(len(keep)):
+            a, b, c = xy[keep[k - 1]], xy[keep[k]], xy[keep[(k + 1) % len(keep)]]
+            base = np.linalg.norm(c - a)
+            if np.linalg.norm(b - a) <= tolerance or abs(_cross2(a, b, c)) <= tolerance * max(base, tolerance):
+                del keep[k]
+                changed = True
+                break
+    return np.array(keep, dtype=np.int64)
+
+
+def triangulate_polygon(xy: np.ndarray) -> np.ndarray:
+    """Ear-clipping triangulation of a simple polygon (concave allowed), (P-2, 3) indices, counter-clockwise.
+
+    Uses every vertex exactly once, so a slab built from it is closed even when the outline touches itself
+    (then the least-bad corner is clipped when no clean ear is left).
+    """
+    xy = np.asarray(xy, dtype=np.float64)
+    order = list(range(len(xy)))
+    if _signed_area(xy) < 0:
+        order.reverse()
+    triangles = []
+    while len(order) > 3:
+        m = len(order)
+        best, best_cross = None, -np.inf
+        for k in range(m):
+            i, j, l = order[k - 1], order[k], order[(k + 1) % m]
+            cross = _cross2(xy[i], xy[j], xy[l])
+            if cross <= 0.0:
+                continue
+            if cross > best_cross:
+                best, best_cross = k, cross
+            tri = xy[[i, j, l]]
+            others = [o for o in order if o not in (i, j, l)]
+            if not others or not _points_in_triangle(xy[others], tri).any():
+                best = k
+                break
+        if best is None:  # no convex corner (degenerate outline): clip anywhere to keep the topology
+            best = 0
+        triangles.append([order[best - 1], order[best], order[(best + 1) % m]])
+        del order[best]
+    triangles.append(order)
+    return np.array(triangles, dtype=np.int64)
+
+
+def _points_in_triangle(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """Points inside or on a counter-clockwise triangle (on the boundary counts, so touching outlines stay valid
+    only when the ear really is empty)."""
+    a, b, c = tri
+    d1 = (b[0] - a[0]) * (points[:, 1] - a[1]) - (b[1] - a[1]) * (points[:, 0] - a[0])
+    d2 = (c[0] - b[0]) * (points[:, 1] - b[1]) - (c[1] - b[1]) * (points[:, 0] - b[0])
+    d3 = (a[0] - c[0]) * (points[:, 1] - c[1]) - (a[1] - c[1]) * (points[:, 0] - c[0])
+    return (d1 >= 0) & (d2 >= 0) & (d3 >= 0)
+
+
+def _prism(xy: np.ndarray, top: np.ndarray, bottom: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Closed prism over a counter-clockwise outline: `top` and `bottom` (P, 3) are the outline's two copies."""
+    p = len(xy)
+    tris = triangulate_polygon(xy)
+    ring = np.arange(p)
+    nxt = np.roll(ring, -1)
+    sides = np.concatenate([np.stack([ring + p, nxt + p, nxt], 1), np.stack([ring + p, nxt, ring], 1)])
+    faces = np.concatenate([tris, tris[:, ::-1] + p, sides])
+    return np.concatenate([top, bottom]), faces
+
+
+def plane_occluder(polygon: np.ndarray, normal: np.ndarray, thickness_m: float = 0.02,
+                   name: str = "plane") -> OccluderMesh:
+    """Closed slab whose front face is the plane's outline and which extends `thickness_m` behind it.
+
+    `normal` points to the free side (up for floors and tables, into the room for walls), so virtual objects
+    resting on or leaning against the plane touch the slab's front face and never sink into a gap.
+    """
+    polygon = np.asarray(polygon, dtype=np.float64)
+    normal = np.asarray(normal, dtype=np.float64)
+    normal = normal / np.linalg.norm(normal)
+    if len(polygon) < 3 or thickness_m <= 0:
+        raise ValueError("a plane occluder needs an outline of at least 3 points and a positive thickness")
+    basis = plane_basis(normal)
+    height = float(np.mean(polygon @ normal))
+    xy = polygon @ basis.T
+    extent = float(np.ptp(xy, axis=0).max())
+    xy = xy[clean_polygon(xy, 1e-6 * max(extent, 1e-9))]
+    if len(xy) < 3 or abs(_signed_area(xy)) <= 1e-12 * max(extent, 1e-9) ** 2:
+        raise ValueError("the plane outline encloses no area")
+    if _signed_area(xy) < 0:
+        xy = xy[::-1]
+    front = xy @ basis + height * normal
+    vertices, faces = _prism(xy, front, front - thickness_m * normal)
+    return OccluderMesh(name, "plane", vertices, faces, {"points": int(len(polygon)), "thickness_m": float(thickness_m)})
+
+
+# ------------------------------------------------------------------ dilation
+
+def offset_vertices(vertices: np.ndarray, faces: np.ndarray, face_offsets: np.ndarray) -> np.ndarray:
+    """Move each vertex so that its faces move out along their normals by `face_offsets` (metres).
+
+    Per vertex, the least-squares displacement d with n_f · d = offset_f over its faces (angle-weighted),
+    ignoring directions the faces do not constrain: flat and smooth regions move along the vertex normal, box
+    edges and corners move diagonally so that each face really grows by its offset.
+    """
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    normals = mesh.face_normals
+    weights = mesh.face_angles  # (F, 3)
+    outer = np.einsum("fi,fj->fij", normals, normals)
+    a = np.zeros((len(vertices), 3, 3))
+    b = np.zeros((len(vertices), 3))
+    for corner in range(3):
+        w = weights[:, corner]
+        np.add.at(a, faces[:, corner], w[:, None, None] * outer)
+        np.add.at(b, faces[:, corner], (w * face_offsets)[:, None] * normals)
+    lam, q = np.linalg.eigh(a)
+    keep = lam > 0.05 * lam[:, -1:]
+    coef = np.einsum("vij,vi->vj", q, b) / np.where(keep, lam, 1.0)
+    coef[~keep] = 0.0
+    disp = np.einsum("vij,vj->vi", q, coef)
+    limit = 3.0 * float(np.max(np.abs(face_offsets))) if len(face_offsets) else 0.0
+    length = np.linalg.norm(disp, axis=1, keepdims=True)
+    disp *= np.minimum(1.0, limit / np.maximum(length, 1e-300))
+    return vertices + disp
+
+
+def dilate(mesh: OccluderMesh, dilation_m: float) -> OccluderMesh:
+    """The mesh grown outward by `dilation_m` everywhere (same topology, so it stays closed)."""
+    if dilation_m == 0.0:
+        return mesh
+    offsets = np.full(len(mesh.faces), float(dilation_m))
+    vertices = offset_vertices(mesh.vertices, mesh.faces, offsets)
+    return OccluderMesh(mesh.name, mesh.kind, vertices, mesh.faces, mesh.source, mesh.dilation_m + dilation_m)
+
+
+# ------------------------------------------------------------------ gallery objects
+
+def gallery_occluder(occluder_vertices: np.ndarray, occluder_faces: np.ndarray, world_from_object: np.ndarray,
+                     dilation_m: float = 0.0, name: str = "gallery", gallery_id: str | None = None) -> OccluderMesh:
+    """The gallery entry's closed occluder (object frame) posed in the world, optionally grown by `dilation_m`."""
+    world_from_object = np.asarray(world_from_object, dtype=np.float64)
+    vertices = np.asarray(occluder_vertices, dtype=np.float64) @ world_from_object[:3, :3].T + world_from_object[:3, 3]
+    faces = np.asarray(occluder_faces, dtype=np.int64)
+    if np.linalg.det(world_from_object[:3, :3]) < 0:  # a mirroring pose turns the winding inside out
+        faces = faces[:, ::-1]
+    source = {"gallery_id": gallery_id} if gallery_id is not None else {}
+    mesh = OccluderMesh(name, "gallery", vertices, faces, source)
+    if not mesh.is_closed():  # a damaged entry: its hull still hides what is behind it
+        hull = trimesh.Trimesh(vertices, faces, process=True).convex_hull
+        mesh = OccluderMesh(name, "gallery", np.asarray(hull.vertices), np.asarray(hull.faces),
+                            {**source, "fallback": "convex_hull"})
+    return dilate(mesh, dilation_m)
+
+
+# ------------------------------------------------------------------ unknown objects
+
+def remove_outliers(points: np.ndarray, k: int = 8, n_sigma: float = 3.0) -> np.ndarray:
+    """Indices of the points kept by statistical outlier removal, followed by dropping small islands.
+
+    A point goes when its mean distance to its k nearest neighbours exceeds the median by `n_sigma` robust
+    standard deviations (MAD), so a fifth of stray points does not inflate the threshold as a plain std would.
+    Survivors that are still isolated (a few strays near each other) are dropped as small connected islands.
+    """
+    n = len(points)
+    if n <= k:
+        return np.arange(n)
+    tree = cKDTree(points)
+    dist, _ = tree.query(points, k=k + 1)
+    mean = dist[:, 1:].mean(axis=1)
+    med = float(np.median(mean))
+    mad = 1.4826 * float(np.median(np.abs(mean - med)))
+    kept = np.flatnonzero(mean <= med + n_sigma * max(mad, 0.05 * med))
+    if len(kept) < 3:
+        return kept
+    radius = 2.5 * float(np.median(mean[kept]))
+    pairs = cKDTree(points[kept]).query_pairs(radius, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(kept), len(kept)))
+    _, labels = connected_components(graph, directed=False)
+    sizes = np.bincount(labels)
+    return kept[sizes[labels] >= max(3, 0.05 * sizes.max())]
+
+
+def _clear_diagonal_contacts(mask: np.ndarray) -> np.ndarray:
+    """Fill cells where two footprint cells touch only at a corner (the closed surface would be non-manifold)."""
+    mask = mask.copy()
+    for _ in range(50):
+        p, q, r, t = mask[:-1, :-1], mask[1:, 1:], mask[1:, :-1], mask[:-1, 1:]
+        diag = p & q & ~r & ~t
+        anti = r & t & ~p & ~q
+        if not (diag.any() or anti.any()):
+            break
+        mask[1:, :-1] |= diag
+        mask[:-1, :-1] |= anti
+    return mask
+
+
+def _height_field_mesh(cells: np.ndarray, corner_height: np.ndarray, origin_xy: np.ndarray, cell_m: float,
+                       basis: np.ndarray, normal: np.ndarray, plane_point: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Closed surface over the footprint `cells` (ny, nx): top at `corner_height` (ny+1, nx+1), bottom on the plane.
+
+    Returns (vertices, faces, bottom_face_mask). Cell (i, j) spans origin + cell·([j, j+1] u, [i, i+1] v).
+    """
+    ny, nx = cells.shape
+    corners_used = np.zeros((ny + 1, nx + 1), bool)
+    for di in (0, 1):
+        for dj in (0, 1):
+            corners_used[di:ny + di, dj:nx + dj] |= cells
+    ci, cj = np.nonzero(corners_used)
+    top_id = -np.ones((ny + 1, nx + 1), np.int64)
+    top_id[ci, cj] = np.arange(len(ci))
+    bot_id = top_id + len(ci)
+    bot_id[top_id < 0] = -1
+    xy = origin_xy + cell_m * np.stack([cj, ci], axis=1).astype(np.float64)
+    base = plane_point + xy @ basis
+    vertices = np.concatenate([base + corner_height[ci, cj, None] * normal, base])
+
+    i, j = np.nonzero(cells)
+    a, b, c, d = (i, j), (i, j + 1), (i + 1, j + 1), (i + 1, j)  # counter-clockwise in (u, v)
+    top = np.concatenate([np.stack([top_id[a], top_id[b], top_id[c]], 1), np.stack([top_id[a], top_id[c], top_id[d]], 1)])
+    bottom = np.concatenate([np.stack([bot_id[a], bot_id[c], bot_id[b]], 1), np.stack([bot_id[a], bot_id[d], bot_id[c]], 1)])
+
+    padded = np.pad(cells, 1)
+    starts, ends = [], []
+    # Edges along u on row line i (between cells (i-1, j) and (i, j)); interior must lie left of p0 -> p1.
+    above, below = padded[1:, 1:-1], padded[:-1, 1:-1]  # (ny+1, nx)
+    for mask, forward in ((above & ~below, True), (below & ~above, False)):
+        ei, ej = np.nonzero(mask)
+        p0, p1 = (ei, ej), (ei, ej + 1)
+        starts.append(np.stack(p0 if forward else p1, 1))
+        ends.append(np.stack(p1 if forward else p0, 1))
+    # Edges along v on column line j (between cells (i, j-1) and (i, j)); left of +v is the -u side.
+    left, right = padded[1:-1, :-1], padded[1:-1, 1:]  # (ny, nx+1)
+    for mask, forward in ((left & ~right, True), (right & ~left, False)):
+        ei, ej = np.nonzero(mask)
+        p0, p1 = (ei, ej), (ei + 1, ej)
+        starts.append(np.stack(p0 if forward else p1, 1))
+        ends.append(np.stack(p1 if forward else p0, 1))
+    s, e = np.concatenate(starts), np.concatenate(ends)
+    s_top, e_top = top_id[s[:, 0], s[:, 1]], top_id[e[:, 0], e[:, 1]]
+    s_bot, e_bot = bot_id[s[:, 0], s[:, 1]], bot_id[e[:, 0], e[:, 1]]
+    sides = np.concatenate([np.stack([s_bot, e_bot, e_top], 1), np.stack([s_bot, e_top, s_top], 1)])
+    faces = np.concatenate([top, bottom, sides])
+    is_bottom = np.zeros(len(faces), bool)
+    is_bottom[len(top):len(top) + len(bottom)] = True
+    return vertices, faces, is_bottom
+
+
+def _support(support_plane, up: np.ndarray) -> tuple[np.ndarray, float] | None:
+    if support_plane is None:
+        return None
+    if hasattr(support_plane, "normal"):
+        normal, offset = support_plane.normal, support_plane.offset
+    else:
+        normal, offset = support_plane
+    normal = np.asarray(normal, dtype=np.float64)
+    scale = float(np.linalg.norm(normal))
+    normal, offset = normal / scale, float(offset) / scale
+    if normal @ up < 0:
+        normal, offset = -normal, -offset
+    return normal, offset
+
+
+def unknown_object_occluder(points_xyz: np.ndarray, support_plane, up: np.ndarray, dilation_m: float = 0.0,
+                            name: str = "unknown", cell_m: float | None = None, min_points: int = 20,
+                            reasons: list[str] | None = None) -> OccluderMesh | None:
+    """Closed occluder for an object known only from its points, or None (the reason appended to `reasons`).
+
+    `support_plane` is `(normal, offset)` (or anything with `.normal`/`.offset`) of the plane the object rests
+    on, or None. With a support plane: points are binned over the plane at `cell_m` (default: from their
+    spacing), the footprint is the occupied cells with gaps closed, the top is the cells' maximum height
+    (median-smoothed against strays) and the sides go straight down to the plane. Without one: the convex hull.
+    """
+    points = np.asarray(points_xyz, dtype=np.float64).reshape(-1, 3)
+    points = points[np.all(np.isfinite(points), axis=1)]
+    up = np.asarray(up, dtype=np.float64)
+    up = up / np.linalg.norm(up)
+    cluster = len(points)
+
+    def fail(reason: str) -> None:
+        if reasons is not None:
+            reasons.append(f"{name}: {reason}")
+        return None
+
+    if cluster < min_points:
+        return fail(f"only {cluster} points (need {min_points}) for an occluder")
+    kept = points[remove_outliers(points)]
+    source = {"cluster_points": int(cluster), "kept_points": int(len(kept))}
+    if len(kept) < min_points:
+        return fail(f"only {len(kept)} of {cluster} points left after removing outliers (need {min_points})")
+
+    plane = _support(support_plane, up)
+    if plane is None:
+        try:
+            hull = trimesh.convex.convex_hull(kept)
+        except QhullError:
+            return fail("the points are flat or collinear, so they enclose no volume")
+        occ = OccluderMesh(name, "unknown", np.asarray(hull.vertices), np.asarray(hull.faces),
+                           {**source, "method": "convex_hull"})
+        return dilate(occ, dilation_m)
+
+    normal, offset = plane
+    height = kept @ normal + offset
+    spacing = float(np.median(cKDTree(kept).query(kept, k=2)[0][:, 1]))
+    above = height > max(0.25 * spacing, 1e-4)
+    if above.sum() < min_points:
+        return fail(f"only {int(above.sum())} points stand above the support plane (need {min_points})")
+    kept, height = kept[above], height[above]
+    basis = plane_basis(normal)
+    xy = kept @ basis.T
+    extent = float(np.ptp(xy, axis=0).max())
+    if cell_m is None:
+        cell_m = float(np.clip(spacing, extent / 96.0, extent / 8.0))
+    pad = 2
+    # Centre the points' extent in whole cells: the footprint reaches at most half a cell beyond them.
+    slack = np.ceil(np.ptp(xy, axis=0) / cell_m + 1e-9) * cell_m - np.ptp(xy, axis=0)
+    origin_xy = xy.min(axis=0) - pad * cell_m - 0.5 * slack
+    ij = np.floor((xy - origin_xy) / cell_m).astype(np.int64)[:, ::-1]  # (row along v, column along u)
+    shape = tuple(ij.max(axis=0) + pad + 1)
+    top = np.full(shape, -np.inf)
+    np.maximum.at(top, (ij[:, 0], ij[:, 1]), height)
+    occupied = np.isfinite(top)
+    # Footprint: where the points are dense, so the fringe of noisy points around the edges does not widen it.
+    count = np.zeros(shape)
+    np.add.at(count, (ij[:, 0], ij[:, 1]), 1.0)
+    window = 2 * max(1, int(round(spacing / cell_m))) + 1
+    density = ndimage.uniform_filter(count, size=window, mode="constant")
+    dense = occupied & (density >= 0.25 * float(np.median(density[occupied])))
+    gap = max(1, int(np.ceil(1.5 * spacing / cell_m)))
+    disk = np.hypot(*np.mgrid[-gap:gap + 1, -gap:gap + 1]) <= gap
+    cells = ndimage.binary_closing(np.pad(dense, gap), structure=disk)[gap:-gap, gap:-gap] | dense
+    cells = ndimage.binary_fill_holes(cells)
+    cells = _clear_diagonal_contacts(cells)
+    # Heights everywhere from the nearest occupied cell, then a median over about a point spacing.
+    _, (ni, nj) = ndimage.distance_transform_edt(~occupied, return_indices=True)
+    filled = top[ni, nj]
+    size = 2 * max(1, int(round(spacing / cell_m))) + 1
+    smooth = ndimage.median_filter(filled, size=size, mode="nearest")
+    cell_height = np.where(cells, np.maximum(smooth, 1e-3), 0.0)
+    # Corner heights: mean over the footprint cells that share the corner.
+    padded_h, padded_c = np.pad(cell_height, 1), np.pad(cells, 1).astype(np.float64)
+    total = padded_h[:-1, :-1] + padded_h[1:, :-1] + padded_h[:-1, 1:] + padded_h[1:, 1:]
+    count = padded_c[:-1, :-1] + padded_c[1:, :-1] + padded_c[:-1, 1:] + padded_c[1:, 1:]
+    corner_height = total / np.maximum(count, 1.0)
+    plane_point = -offset * normal
+    vertices, faces, is_bottom = _height_field_mesh(cells, corner_height, origin_xy, cell_m, basis, normal, plane_point)
+    if dilation_m:
+        # Grow sides and top; the bottom stays on the plane the object stands on.
+        vertices = offset_vertices(vertices, faces, np.where(is_bottom, 0.0, float(dilation_m)))
+    source = {**source, "method": "height_field", "cell_m": float(cell_m),
+              "footprint_m2": float(cells.sum() * cell_m ** 2)}
+    return OccluderMesh(name, "unknown", vertices, faces, source, float(dilation_m))

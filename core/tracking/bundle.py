@@ -1,0 +1,134 @@
+"""Bundle adjustment through pycolmap's Ceres bundle adjuster (robust loss, sparse Schur solver).
+
+The map lives in numpy arrays (cam_from_world rotations/translations, points, observations);
+each call builds a throw-away `pycolmap.Reconstruction`, which keeps the tracker's own state
+simple while the heavy lifting runs in C++.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pycolmap
+
+
+@dataclass
+class CameraModel:
+    """One shared camera for the whole clip: SIMPLE_RADIAL (f, cx, cy, k1) in tracking pixels."""
+
+    f: float
+    cx: float
+    cy: float
+    k1: float = 0.0
+    width: int = 0
+    height: int = 0
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.f, 0.0, self.cx], [0.0, self.f, self.cy], [0.0, 0.0, 1.0]])
+
+    def project(self, R: np.ndarray, t: np.ndarray, X: np.ndarray) -> np.ndarray:
+        """Pixels of world points X (N, 3) in per-point cameras R (N, 3, 3), t (N, 3); NaN behind."""
+        cam = np.einsum("nij,nj->ni", R, X) + t
+        z = cam[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xn = cam[:, :2] / z[:, None]
+        radial = 1.0 + self.k1 * (xn**2).sum(axis=1)
+        uv = xn * radial[:, None] * self.f + np.array([self.cx, self.cy])
+        uv[~(z > 1e-9)] = np.nan
+        return uv
+
+    def undistort(self, uv: np.ndarray) -> np.ndarray:
+        """Pixels with the radial term removed (pinhole pixels of the same camera)."""
+        if self.k1 == 0.0:
+            return np.asarray(uv, dtype=np.float64)
+        xd = (np.asarray(uv, dtype=np.float64) - [self.cx, self.cy]) / self.f
+        xn = xd.copy()
+        for _ in range(8):  # fixed-point inversion of x_d = x_n (1 + k1 |x_n|^2)
+            xn = xd / (1.0 + self.k1 * (xn**2).sum(axis=1))[:, None]
+        return xn * self.f + [self.cx, self.cy]
+
+
+def reprojection_errors(cam: CameraModel, R, t, X, obs_cam, obs_pt, obs_xy) -> np.ndarray:
+    """Per-observation reprojection error in pixels (inf behind the camera)."""
+    uv = cam.project(R[obs_cam], t[obs_cam], X[obs_pt])
+    err = np.linalg.norm(uv - obs_xy, axis=1)
+    return np.where(np.isfinite(err), err, np.inf)
+
+
+def bundle_adjust(cam: CameraModel, R: np.ndarray, t: np.ndarray, X: np.ndarray,
+                  obs_cam: np.ndarray, obs_pt: np.ndarray, obs_xy: np.ndarray, *,
+                  constant_cams: np.ndarray | None = None, constant_points: np.ndarray | None = None,
+                  refine_focal: bool = False, refine_k1: bool = False, loss_scale_px: float = 1.0,
+                  max_iterations: int = 50, fix_gauge: bool = True):
+    """Refine poses, points and optionally f/k1 with a Cauchy loss; returns (cam, R, t, X) copies.
+
+    constant_cams / constant_points are boolean masks; with no constant camera the gauge is fixed
+    by COLMAP's two-camera rule. Cameras without observations and points seen once keep their values.
+    """
+    n_cams, n_pts = len(R), len(X)
+    constant_cams = np.zeros(n_cams, bool) if constant_cams is None else np.asarray(constant_cams, bool)
+    constant_points = np.zeros(n_pts, bool) if constant_points is None else np.asarray(constant_points, bool)
+    obs_cam = np.asarray(obs_cam, np.int64)
+    obs_pt = np.asarray(obs_pt, np.int64)
+    obs_xy = np.asarray(obs_xy, np.float64)
+
+    rec = pycolmap.Reconstruction()
+    rec.add_camera_with_trivial_rig(pycolmap.Camera(
+        model="SIMPLE_RADIAL", width=max(cam.width, 1), height=max(cam.height, 1),
+        params=[cam.f, cam.cx, cam.cy, cam.k1], camera_id=1))
+    order = np.argsort(obs_cam, kind="stable")
+    counts = np.bincount(obs_cam, minlength=n_cams)
+    starts = np.concatenate([[0], np.cumsum(counts)])
+    point2d_idx = np.empty(len(obs_cam), np.int64)  # index of each observation inside its image
+    config = pycolmap.BundleAdjustmentConfig()
+    for c in range(n_cams):
+        rows = order[starts[c]:starts[c + 1]]
+        if not len(rows):
+            continue
+        point2d_idx[rows] = np.arange(len(rows))
+        image = pycolmap.Image(name=str(c), keypoints=obs_xy[rows], camera_id=1, image_id=c + 1)
+        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(np.hstack([R[c], t[c][:, None]])))
+        config.add_image(c + 1)
+        if constant_cams[c]:
+            config.set_constant_rig_from_world_pose(c + 1)
+    pt_order = np.argsort(obs_pt, kind="stable")
+    pt_counts = np.bincount(obs_pt, minlength=n_pts)
+    pt_starts = np.concatenate([[0], np.cumsum(pt_counts)])
+    point_ids = np.full(n_pts, -1, np.int64)
+    for p in range(n_pts):
+        rows = pt_order[pt_starts[p]:pt_starts[p + 1]]
+        if len(rows) < 2:  # Ceres needs two views to constrain a point
+            continue
+        track = pycolmap.Track()
+        for r in rows:
+            track.add_element(int(obs_cam[r]) + 1, int(point2d_idx[r]))
+        point_ids[p] = rec.add_point3D(X[p], track)
+        if constant_points[p]:
+            config.add_constant_point(int(point_ids[p]))
+    if not (refine_focal or refine_k1):
+        config.set_constant_cam_intrinsics(1)
+    if fix_gauge and not constant_cams[np.unique(obs_cam)].any():
+        config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length = refine_focal
+    options.refine_principal_point = False
+    options.refine_extra_params = refine_k1
+    options.print_summary = False
+    options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    options.ceres.loss_function_scale = float(loss_scale_px)
+    options.ceres.solver_options.max_num_iterations = int(max_iterations)
+    options.ceres.solver_options.num_threads = 2
+    options.ceres.solver_options.function_tolerance = 1e-7
+    pycolmap.create_default_bundle_adjuster(options, config, rec).solve()
+
+    R_out, t_out, X_out = R.copy(), t.copy(), X.copy()
+    for c in range(n_cams):
+        if counts[c]:
+            m = rec.image(c + 1).cam_from_world().matrix()
+            R_out[c], t_out[c] = m[:, :3], m[:, 3]
+    for p in np.flatnonzero(point_ids >= 0):
+        X_out[p] = rec.point3D(int(point_ids[p])).xyz
+    f, cx, cy, k1 = rec.camera(1).params
+    return CameraModel(float(f), cam.cx, cam.cy, float(k1), cam.width, cam.height), R_out, t_out, X_out

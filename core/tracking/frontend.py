@@ -1,0 +1,156 @@
+"""2D front end: pyramidal KLT with a forward-backward check, grid re-detection and descriptor
+re-finding of lost tracks. Streams frames; keeps only the previous frame and one remembered view.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from . import relocalize
+from .tracks import TrackTable
+
+_LK = dict(winSize=(21, 21), maxLevel=3,
+           criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
+
+
+@dataclass
+class FrontEndResult:
+    tracks: TrackTable
+    frames: list[int]
+    textureless_frames: list[int] = field(default_factory=list)
+    refound_frames: list[int] = field(default_factory=list)  # tracks continued by descriptor matching
+    lost_frames: list[int] = field(default_factory=list)  # tracking broke and nothing was re-found
+
+
+class FrontEnd:
+    """Feeds frames one at a time; `finish()` returns the track table."""
+
+    def __init__(self, width: int, height: int, max_tracks: int = 900, cells_long_side: int = 20,
+                 fb_max_px: float = 0.7, relocalize_frames: int = 30) -> None:
+        self.size = (width, height)
+        self.cell = max(width, height) / cells_long_side
+        self.grid = (int(np.ceil(width / self.cell)), int(np.ceil(height / self.cell)))
+        self.per_cell = max(1, int(round(max_tracks / (self.grid[0] * self.grid[1]))))
+        self.min_dist = max(4.0, self.cell / (2.0 * np.sqrt(self.per_cell)))
+        self.max_tracks = max_tracks
+        self._row_cell = np.minimum((np.arange(height) / self.cell).astype(int), self.grid[1] - 1)
+        self._col_cell = np.minimum((np.arange(width) / self.cell).astype(int), self.grid[0] - 1)
+        self.fb_max_px = fb_max_px
+        self.relocalize_frames = relocalize_frames
+        self.table = TrackTable()
+        self.result = FrontEndResult(self.table, [])
+        self.prev_gray = None
+        self.prev_frame = None
+        self.pts = np.zeros((0, 2), np.float32)
+        self.ids = np.zeros(0, np.int64)
+        self.prev_count = 0
+        self.remembered: relocalize.View | None = None  # last good view while tracking is broken
+
+    def add_frame(self, frame: int, bgr: np.ndarray) -> None:
+        gray = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY) if bgr.ndim == 3 else bgr
+        self.result.frames.append(frame)
+        if self.prev_gray is not None and len(self.pts):
+            self._flow(gray)
+        broken = self.prev_count >= 40 and len(self.pts) < 0.4 * self.prev_count
+        cur_view = None
+        if broken or self.remembered is not None:
+            cur_view = relocalize.describe(frame, gray, self.pts, self.ids)
+            self._refind(frame, gray, bgr, cur_view, broken)
+        self._detect(gray, bgr)
+        if len(self.pts) < 10:
+            self.result.textureless_frames.append(frame)
+        self.table.add(frame, self.ids, self.pts)
+        self.prev_gray, self.prev_frame, self.prev_count = gray, frame, len(self.pts)
+
+    def finish(self) -> FrontEndResult:
+        return self.result
+
+    # -- steps ---------------------------------------------------------------------------------
+    def _flow(self, gray: np.ndarray) -> None:
+        p0 = self.pts.reshape(-1, 1, 2)
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(self.prev_gray, gray, p0, None, **_LK)
+        p0b, st2, _ = cv2.calcOpticalFlowPyrLK(gray, self.prev_gray, p1, None, **_LK)
+        fb = np.linalg.norm((p0b - p0).reshape(-1, 2), axis=1)
+        p1 = p1.reshape(-1, 2)
+        w, h = self.size
+        ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < self.fb_max_px)
+        ok &= (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= h - 1)
+        self.pts, self.ids = p1[ok].astype(np.float32), self.ids[ok]
+
+    def _refind(self, frame: int, gray: np.ndarray, bgr: np.ndarray, cur: relocalize.View, broken: bool) -> None:
+        """Continue lost tracks by ORB matching against the previous frame or a remembered view."""
+        if broken and self.remembered is None:
+            prev_pts = self._prev_positions()
+            self.remembered = relocalize.describe(self.prev_frame, self.prev_gray, *prev_pts)
+        view = self.remembered
+        ia, ib = relocalize.match(view, cur)
+        if len(ia):
+            self._continue(frame, bgr, view, cur, ia, ib)
+            self.result.refound_frames.append(frame)
+            self.remembered = None
+        elif frame - view.frame > self.relocalize_frames:
+            self.result.lost_frames.append(view.frame)
+            self.remembered = None
+
+    def _prev_positions(self) -> tuple[np.ndarray, np.ndarray]:
+        ids, frames, xy = self.table.arrays()
+        sel = frames == self.prev_frame
+        return xy[sel], ids[sel]
+
+    def _continue(self, frame, bgr, view, cur, ia, ib) -> None:
+        live = set(self.ids.tolist())
+        old_ids = view.track_ids[ia].copy()
+        fresh = old_ids < 0
+        if fresh.any():  # matched features with no track yet start one at the remembered frame
+            new_ids = self.table.new_tracks(_sample_rgb(bgr, cur.xy[ib[fresh]]))
+            old_ids[fresh] = new_ids
+            self.table.add(view.frame, new_ids, view.xy[ia[fresh]])
+        keep = np.array([i not in live for i in old_ids.tolist()], bool)
+        if keep.any():
+            self.pts = np.vstack([self.pts, cur.xy[ib[keep]].astype(np.float32)])
+            self.ids = np.concatenate([self.ids, old_ids[keep]])
+
+    def _detect(self, gray: np.ndarray, bgr: np.ndarray) -> None:
+        """New corners in grid cells that hold fewer tracks than their share."""
+        gx, gy = self.grid
+        cx = np.clip((self.pts[:, 0] / self.cell).astype(int), 0, gx - 1)
+        cy = np.clip((self.pts[:, 1] / self.cell).astype(int), 0, gy - 1)
+        counts = np.bincount(cy * gx + cx, minlength=gx * gy).reshape(gy, gx)
+        starving = counts < self.per_cell
+        if not starving.any() or len(self.pts) >= self.max_tracks:
+            return
+        mask = starving[self._row_cell[:, None], self._col_cell[None, :]].astype(np.uint8) * 255
+        for p in self.pts:  # keep new corners away from live tracks
+            cv2.circle(mask, (int(round(p[0])), int(round(p[1]))), int(self.min_dist), 0, -1)
+        want = int(starving.sum()) * self.per_cell
+        corners = cv2.goodFeaturesToTrack(gray, want, 0.01, self.min_dist, mask=mask, blockSize=5)
+        if corners is None:
+            return
+        corners = corners.reshape(-1, 2)
+        ccx = np.clip((corners[:, 0] / self.cell).astype(int), 0, gx - 1)
+        ccy = np.clip((corners[:, 1] / self.cell).astype(int), 0, gy - 1)
+        cell = ccy * gx + ccx
+        # limit each cell to its share (goodFeaturesToTrack returns strongest first)
+        rank = np.zeros(len(cell), int)
+        seen: dict[int, int] = {}
+        for i, c in enumerate(cell.tolist()):
+            rank[i] = seen.get(c, 0)
+            seen[c] = rank[i] + 1
+        room = self.per_cell - counts.ravel()[cell]
+        corners = corners[rank < room]
+        if len(corners):
+            ids = self.table.new_tracks(_sample_rgb(bgr, corners))
+            self.pts = np.vstack([self.pts, corners.astype(np.float32)])
+            self.ids = np.concatenate([self.ids, ids])
+
+
+def _sample_rgb(bgr: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    h, w = bgr.shape[:2]
+    x = np.clip(np.round(xy[:, 0]).astype(int), 0, w - 1)
+    y = np.clip(np.round(xy[:, 1]).astype(int), 0, h - 1)
+    px = bgr[y, x]
+    if px.ndim == 1:
+        return np.repeat(px[:, None], 3, axis=1)
+    return px[:, ::-1]

@@ -1,0 +1,105 @@
+"""Two-view and multi-view geometry on pinhole pixels: essential matrix, PnP, triangulation.
+
+Poses are cam_from_world (R, t). Pixels passed here are already undistorted.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass
+class TwoView:
+    R: np.ndarray  # cam1_from_cam0 rotation
+    t: np.ndarray  # unit translation
+    inliers: np.ndarray  # bool mask over the input correspondences
+    median_angle_deg: float  # triangulation angle of the inliers
+    homography_ratio: float  # share of essential inliers a homography also explains
+
+
+def two_view(xy0: np.ndarray, xy1: np.ndarray, K: np.ndarray, threshold_px: float = 1.0) -> TwoView | None:
+    """Relative pose from a robust essential matrix (MAGSAC), or None when degenerate."""
+    if len(xy0) < 15:
+        return None
+    E, mask = cv2.findEssentialMat(xy0, xy1, K, method=cv2.USAC_MAGSAC, prob=0.9999, threshold=threshold_px)
+    if E is None or E.shape != (3, 3) or mask is None:
+        return None
+    inl = mask.ravel().astype(bool)
+    n, R, t, pose_mask = cv2.recoverPose(E, xy0[inl], xy1[inl], K)
+    if n < 15:
+        return None
+    good = np.zeros(len(xy0), bool)
+    good[np.flatnonzero(inl)[pose_mask.ravel() > 0]] = True
+    t = t.ravel() / np.linalg.norm(t)
+    X = triangulate(K, np.eye(3), np.zeros(3), R, t, xy0[good], xy1[good])
+    angles = triangulation_angle_deg(np.zeros(3), -R.T @ t, X)
+    H, hmask = cv2.findHomography(xy0[good], xy1[good], cv2.USAC_MAGSAC, threshold_px)
+    h_ratio = float(hmask.mean()) if hmask is not None else 0.0
+    return TwoView(R, t, good, float(np.median(angles)), h_ratio)
+
+
+def triangulate(K, R0, t0, R1, t1, xy0, xy1) -> np.ndarray:
+    """Linear (DLT) triangulation of correspondences between two cameras."""
+    P0 = K @ np.hstack([R0, np.asarray(t0).reshape(3, 1)])
+    P1 = K @ np.hstack([R1, np.asarray(t1).reshape(3, 1)])
+    Xh = cv2.triangulatePoints(P0, P1, np.asarray(xy0, np.float64).T, np.asarray(xy1, np.float64).T)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return (Xh[:3] / Xh[3]).T
+
+
+def triangulate_pairs(K, R0, t0, R1, t1, xy0, xy1) -> np.ndarray:
+    """DLT triangulation with a different camera pair per point: R* (N, 3, 3), t* (N, 3)."""
+    P0 = K @ np.concatenate([R0, t0[:, :, None]], axis=2)
+    P1 = K @ np.concatenate([R1, t1[:, :, None]], axis=2)
+    A = np.stack([
+        xy0[:, 0, None] * P0[:, 2] - P0[:, 0], xy0[:, 1, None] * P0[:, 2] - P0[:, 1],
+        xy1[:, 0, None] * P1[:, 2] - P1[:, 0], xy1[:, 1, None] * P1[:, 2] - P1[:, 1],
+    ], axis=1)
+    A /= np.linalg.norm(A, axis=2, keepdims=True)
+    Xh = np.linalg.svd(A)[2][:, -1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return Xh[:, :3] / Xh[:, 3:]
+
+
+def triangulation_angle_deg(c0: np.ndarray, c1: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """Angle at each point between the rays to camera centres c0 and c1 (each (3,) or (N, 3))."""
+    a = np.asarray(c0) - X
+    b = np.asarray(c1) - X
+    cos = (a * b).sum(axis=1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1) + 1e-300)
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def project_pinhole(K, R, t, X) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels and depths of X (N, 3) in one camera."""
+    cam = X @ R.T + t
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = cam[:, :2] / cam[:, 2:3] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    return uv, cam[:, 2]
+
+
+def pnp(X: np.ndarray, xy: np.ndarray, K: np.ndarray, threshold_px: float = 2.0,
+        min_inliers: int = 12) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Camera pose from 2D-3D matches: USAC MAGSAC PnP, then Levenberg-Marquardt on the inliers."""
+    if len(X) < min_inliers:
+        return None
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(
+        np.ascontiguousarray(X, np.float64), np.ascontiguousarray(xy, np.float64), K, None,
+        reprojectionError=threshold_px, confidence=0.9999, iterationsCount=2000, flags=cv2.USAC_MAGSAC)
+    if not ok or inl is None or len(inl) < min_inliers:
+        return None
+    R, t = refine_pose(X[inl.ravel()], xy[inl.ravel()], K, cv2.Rodrigues(rvec)[0], tvec.ravel())
+    uv, z = project_pinhole(K, R, t, X)
+    err = np.linalg.norm(uv - xy, axis=1)
+    inliers = (z > 0) & (err < threshold_px)
+    if inliers.sum() < min_inliers:
+        return None
+    return R, t, inliers
+
+
+def refine_pose(X, xy, K, R, t) -> tuple[np.ndarray, np.ndarray]:
+    """Motion-only least squares (map fixed) from an initial pose."""
+    rvec, tvec = cv2.solvePnPRefineLM(np.ascontiguousarray(X, np.float64), np.ascontiguousarray(xy, np.float64),
+                                      K, None, cv2.Rodrigues(R)[0], np.asarray(t, np.float64).reshape(3, 1))
+    return cv2.Rodrigues(rvec)[0], tvec.ravel()

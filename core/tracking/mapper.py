@@ -1,0 +1,329 @@
+"""Incremental 6-DoF structure from motion over the track table.
+
+Keyframes are solved first (two-view init, PnP registration, triangulation, local and periodic
+global bundle adjustment with focal/k1 self-calibration); every other frame is then registered
+by PnP against the map and refined, and a final bundle adjustment polishes the whole track.
+"""
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from ..progress import check_cancel
+from . import geometry
+from .bundle import CameraModel, bundle_adjust, reprojection_errors
+from .observations import Observations
+
+
+@dataclass
+class MapperSettings:
+    max_reprojection_px: float = 2.0
+    min_triangulation_angle_deg: float = 1.0
+    min_init_angle_deg: float = 2.0
+    refine_focal: bool = True
+    refine_k1: bool = True
+    local_window: int = 6
+    bundle_all_frames: bool = False
+
+
+@dataclass
+class InitPair:
+    frame_a: int
+    frame_b: int
+    view: geometry.TwoView
+    rows_a: np.ndarray
+    rows_b: np.ndarray
+
+
+def find_init_pair(obs: Observations, keyframes: list[int], K: np.ndarray, min_angle_deg: float,
+                   max_candidates: int = 6) -> tuple[InitPair | None, float]:
+    """The first keyframe pair with a clear 6-DoF signal; also returns the best angle seen."""
+    best_angle = 0.0
+    for i, a in enumerate(keyframes[:-1]):
+        best = None
+        for b in keyframes[i + 1: i + 1 + max_candidates]:
+            ra, rb = obs.common(a, b)
+            if len(ra) < 50:
+                break
+            view = geometry.two_view(obs.xy[ra], obs.xy[rb], K)
+            if view is None:
+                continue
+            best_angle = max(best_angle, view.median_angle_deg)
+            if view.median_angle_deg < min_angle_deg or view.inliers.sum() < 50 or view.homography_ratio > 0.95:
+                continue
+            score = view.inliers.sum() * min(view.median_angle_deg, 2 * min_angle_deg)
+            if best is None or score > best[0]:
+                best = (score, InitPair(a, b, view, ra, rb))
+        if best is not None:
+            return best[1], best_angle
+        if i >= 20:  # 20 starting keyframes without parallax: give up on a 6-DoF solve
+            break
+    return None, best_angle
+
+
+@dataclass
+class Map:
+    cam: CameraModel
+    obs: Observations
+    settings: MapperSettings
+    poses: dict = field(default_factory=dict)  # frame -> (R, t) cam_from_world
+    point_of_track: np.ndarray = None
+    X: np.ndarray = None
+    point_track: np.ndarray = None
+    alive: np.ndarray = None
+    bad_obs: np.ndarray = None
+    xy_und: np.ndarray = None
+    keyframes: set = field(default_factory=set)
+    selection: dict = field(default_factory=dict)  # which intrinsics model the data supports
+
+    def __post_init__(self) -> None:
+        self.point_of_track = np.full(self.obs.n_tracks, -1, np.int64)
+        self.X = np.zeros((0, 3))
+        self.point_track = np.zeros(0, np.int64)
+        self.alive = np.zeros(0, bool)
+        self.bad_obs = np.zeros(len(self.obs.track), bool)
+        self.update_undistorted()
+
+    def update_undistorted(self) -> None:
+        self.xy_und = self.cam.undistort(self.obs.xy)
+
+    # -- points ------------------------------------------------------------------------------------
+    def add_points(self, tracks: np.ndarray, X: np.ndarray) -> None:
+        base = len(self.X)
+        self.X = np.vstack([self.X, X])
+        self.point_track = np.concatenate([self.point_track, tracks])
+        self.alive = np.concatenate([self.alive, np.ones(len(tracks), bool)])
+        self.point_of_track[tracks] = np.arange(base, base + len(tracks))
+
+    def rows_with_points(self, frames) -> np.ndarray:
+        """Good observation rows of the given frames whose track has a live point."""
+        rows = np.concatenate([self.obs.rows(f) for f in frames]) if len(frames) else np.zeros(0, np.int64)
+        pts = self.point_of_track[self.obs.track[rows]]
+        return rows[(pts >= 0) & ~self.bad_obs[rows]]
+
+    def triangulate_new(self, frame: int, candidates) -> int:
+        """Triangulate tracks seen in `frame` and in another registered frame of `candidates`."""
+        s = self.settings
+        rows = self.obs.rows(frame)
+        rows = rows[(self.point_of_track[self.obs.track[rows]] < 0) & ~self.bad_obs[rows]]
+        if not len(rows):
+            return 0
+        K = self.cam.K
+        others = [f for f in candidates if f != frame and f in self.poses]
+        if not others:
+            return 0
+        # for each track the registered frame farthest in time from `frame` (widest baseline)
+        other_rows = np.concatenate([self.obs.rows(f) for f in others])
+        other_rows = other_rows[np.isin(self.obs.track[other_rows], self.obs.track[rows]) & ~self.bad_obs[other_rows]]
+        if not len(other_rows):
+            return 0
+        dist = np.abs(self.obs.frame[other_rows] - frame)
+        order = np.lexsort((-dist, self.obs.track[other_rows]))
+        other_rows = other_rows[order]
+        first = np.ones(len(other_rows), bool)
+        first[1:] = self.obs.track[other_rows][1:] != self.obs.track[other_rows][:-1]
+        other_rows = other_rows[first]
+        lookup = dict(zip(self.obs.track[other_rows].tolist(), other_rows.tolist()))
+        rows = np.array([r for r in rows if int(self.obs.track[r]) in lookup], np.int64)
+        if not len(rows):
+            return 0
+        orows = np.array([lookup[int(self.obs.track[r])] for r in rows], np.int64)
+        R0, t0 = self.poses[frame]
+        R1 = np.stack([self.poses[int(f)][0] for f in self.obs.frame[orows]])
+        t1 = np.stack([self.poses[int(f)][1] for f in self.obs.frame[orows]])
+        n = len(rows)
+        X = geometry.triangulate_pairs(K, np.broadcast_to(R0, (n, 3, 3)), np.broadcast_to(t0, (n, 3)),
+                                       R1, t1, self.xy_und[rows], self.xy_und[orows])
+        c0 = -R0.T @ t0
+        c1 = -np.einsum("nji,nj->ni", R1, t1)
+        angle = geometry.triangulation_angle_deg(c0, c1, X)
+        ok = np.isfinite(X).all(axis=1) & (angle >= s.min_triangulation_angle_deg)
+        for Rv, tv, rr in ((np.broadcast_to(R0, (n, 3, 3)), np.broadcast_to(t0, (n, 3)), rows), (R1, t1, orows)):
+            cam_pts = np.einsum("nij,nj->ni", Rv, np.nan_to_num(X)) + tv
+            with np.errstate(divide="ignore", invalid="ignore"):
+                uv = cam_pts[:, :2] / cam_pts[:, 2:3] * self.cam.f + [self.cam.cx, self.cam.cy]
+            ok &= (cam_pts[:, 2] > 0) & (np.linalg.norm(uv - self.xy_und[rr], axis=1) < s.max_reprojection_px)
+        self.add_points(self.obs.track[rows[ok]], X[ok])
+        return int(ok.sum())
+
+    # -- registration ------------------------------------------------------------------------------
+    def register(self, frame: int, min_inliers: int = 12) -> bool:
+        rows = self.rows_with_points([frame])
+        if len(rows) < min_inliers:
+            return False
+        X = self.X[self.point_of_track[self.obs.track[rows]]]
+        res = geometry.pnp(X, self.xy_und[rows], self.cam.K, self.settings.max_reprojection_px, min_inliers)
+        if res is None:
+            return False
+        R, t, inliers = res
+        if inliers.mean() < 0.5:
+            return False
+        self.poses[frame] = (R, t)
+        self.bad_obs[rows[~inliers]] = True
+        return True
+
+    # -- bundle adjustment -------------------------------------------------------------------------
+    def adjust(self, variable_frames, constant_frames=(), refine_intrinsics: bool = False,
+               max_iterations: int = 30, fix_gauge: bool = True, point_ids: np.ndarray | None = None) -> None:
+        """Bundle-adjust the points seen in variable_frames (or the given points); constant_frames only constrain."""
+        s = self.settings
+        if point_ids is None:
+            var_rows = self.rows_with_points(variable_frames)
+            point_ids = np.unique(self.point_of_track[self.obs.track[var_rows]])
+        point_ids = point_ids[self.alive[point_ids]]
+        frames = list(variable_frames) + [f for f in constant_frames if f not in set(variable_frames)]
+        rows = self.rows_with_points(frames)
+        rows = rows[np.isin(self.point_of_track[self.obs.track[rows]], point_ids)]
+        if not len(rows):
+            return
+        frame_index = {f: i for i, f in enumerate(frames)}
+        point_index = np.full(len(self.X), -1, np.int64)
+        point_index[point_ids] = np.arange(len(point_ids))
+        obs_cam = np.array([frame_index[int(f)] for f in self.obs.frame[rows]], np.int64)
+        obs_pt = point_index[self.point_of_track[self.obs.track[rows]]]
+        R = np.stack([self.poses[f][0] for f in frames])
+        t = np.stack([self.poses[f][1] for f in frames])
+        constant = np.zeros(len(frames), bool)
+        constant[len(variable_frames):] = True
+        refine = refine_intrinsics and (s.refine_focal or s.refine_k1)
+        cam, R, t, X = bundle_adjust(
+            self.cam, R, t, self.X[point_ids], obs_cam, obs_pt, self.obs.xy[rows],
+            constant_cams=constant, refine_focal=refine and s.refine_focal, refine_k1=refine and s.refine_k1,
+            max_iterations=max_iterations, fix_gauge=fix_gauge)
+        for f, i in frame_index.items():
+            self.poses[f] = (R[i], t[i])
+        self.X[point_ids] = X
+        if refine:
+            self.cam = cam
+            self.update_undistorted()
+        self.filter(rows, obs_cam, obs_pt, point_ids, R, t)
+
+    def filter(self, rows, obs_cam, obs_pt, point_ids, R, t) -> None:
+        """Drop observations beyond the reprojection threshold and points left with < 2 views."""
+        err = reprojection_errors(self.cam, R, t, self.X[point_ids], obs_cam, obs_pt, self.obs.xy[rows])
+        self.bad_obs[rows[err > self.settings.max_reprojection_px]] = True
+        good = ~self.bad_obs[rows]
+        counts = np.bincount(obs_pt[good], minlength=len(point_ids))
+        dead = point_ids[counts < 2]
+        self.alive[dead] = False
+        self.point_of_track[self.point_track[dead]] = -1
+
+    def registered(self) -> list[int]:
+        return sorted(self.poses)
+
+    def copy(self) -> "Map":
+        c = copy.copy(self)
+        c.poses = dict(self.poses)
+        c.keyframes = set(self.keyframes)
+        for name in ("point_of_track", "X", "point_track", "alive", "bad_obs", "xy_und"):
+            setattr(c, name, getattr(self, name).copy())
+        return c
+
+    def truncated_cost(self, rows: np.ndarray, cap_px: float) -> float:
+        """Mean squared reprojection error over rows, each capped at cap_px (outliers count alike)."""
+        pts = self.point_of_track[self.obs.track[rows]]
+        err = np.full(len(rows), cap_px)
+        ok = (pts >= 0) & self.alive[np.maximum(pts, 0)]
+        r = rows[ok]
+        R = np.stack([self.poses[int(f)][0] for f in self.obs.frame[r]])
+        t = np.stack([self.poses[int(f)][1] for f in self.obs.frame[r]])
+        uv = self.cam.project(R, t, self.X[pts[ok]])
+        err[ok] = np.nan_to_num(np.linalg.norm(uv - self.obs.xy[r], axis=1), nan=cap_px)
+        return float(np.mean(np.minimum(err, cap_px) ** 2))
+
+
+def select_intrinsics(m: Map, prior: CameraModel, frames: list[int], focal_gain: float = 0.02,
+                      k1_gain: float = 0.1):
+    """Keep the focal prior unless refining focal lowers the cost by focal_gain, and k1 by k1_gain more.
+
+    Focal is weakly observable on short or gentle paths, where a free focal wanders (with k1
+    compensating) for no real gain in fit; this model selection keeps the prior in that case.
+    Returns the chosen map and a summary dict.
+    """
+    s = m.settings
+    rows = m.rows_with_points(frames)
+    cap = 3.0 * s.max_reprojection_px
+    candidates = [("prior", False, False, 0.0)]
+    if s.refine_focal:
+        candidates.append(("focal", True, False, focal_gain))
+        if s.refine_k1:
+            candidates.append(("focal+k1", True, True, k1_gain))
+    best, best_cost, best_name, costs = None, np.inf, "", {}
+    for name, focal, k1, gain in candidates:
+        c = m.copy()
+        c.settings = replace(s, refine_focal=focal, refine_k1=k1)
+        if not focal:
+            c.cam = prior
+            c.update_undistorted()
+        c.adjust(frames, refine_intrinsics=focal, max_iterations=50)
+        cost = c.truncated_cost(rows, cap)
+        costs[name] = cost
+        if best is None or cost < (1.0 - gain) * best_cost:
+            best, best_cost, best_name = c, cost, name
+    return best, {"intrinsics_model": best_name, "intrinsics_costs_px2": {k: round(v, 4) for k, v in costs.items()}}
+
+
+def solve_full(obs: Observations, cam: CameraModel, keyframes: list[int], init: InitPair,
+               settings: MapperSettings, progress, should_cancel, warnings: list) -> Map:
+    """Keyframe SfM from the init pair, then every other frame; returns the solved map."""
+    m = Map(cam, obs, settings)
+    a, b = init.frame_a, init.frame_b
+    m.poses[a] = (np.eye(3), np.zeros(3))
+    m.poses[b] = (init.view.R, init.view.t)
+    m.keyframes.update((a, b))
+    m.triangulate_new(b, [a])
+    m.adjust([a, b], fix_gauge=True)
+
+    later = [k for k in keyframes if k > a and k != b]
+    earlier = [k for k in reversed(keyframes) if k < a]
+    order = later + earlier
+    last_global = 2
+    failed = []
+    for n, k in enumerate(order):
+        check_cancel(should_cancel)
+        progress(0.6 * n / max(len(order), 1), f"solving keyframe {k}")
+        if not m.register(k):
+            failed.append(k)
+            continue
+        m.keyframes.add(k)
+        solved = sorted(m.keyframes)
+        m.triangulate_new(k, solved)
+        if len(m.keyframes) >= 1.5 * last_global:
+            m.adjust(solved, refine_intrinsics=len(solved) >= 5, max_iterations=30)
+            last_global = len(m.keyframes)
+        else:
+            window = sorted(solved, key=lambda f: abs(f - k))[: settings.local_window]
+            rows = m.rows_with_points(window)
+            seen = np.unique(m.obs.track[rows])
+            constant = [f for f in solved if f not in window
+                        and np.isin(m.obs.tracks_in(f), seen).any()]
+            if not constant:
+                m.adjust(window, max_iterations=15)
+            else:
+                m.adjust(window, constant, max_iterations=15)
+    if failed:
+        warnings.append(f"{len(failed)} keyframe(s) could not be registered: {failed[:10]}")
+    solved = sorted(m.keyframes)
+    m, m.selection = select_intrinsics(m, cam, solved)
+
+    # every other frame: PnP against the keyframe map, then motion-only refinement
+    others = [f for f in obs.frames.tolist() if f not in m.poses]
+    for n, f in enumerate(others):
+        if n % 20 == 0:
+            check_cancel(should_cancel)
+            progress(0.6 + 0.25 * n / max(len(others), 1), f"registering frame {f}")
+        m.register(f)
+    frames = m.registered()
+    n_points = len(m.X)
+    for f in frames:  # tracks that never spanned two keyframes, refined with the cameras held
+        if f not in m.keyframes:
+            m.triangulate_new(f, frames[:: max(1, len(frames) // 60)])
+    progress(0.85, "final bundle adjustment")
+    check_cancel(should_cancel)
+    if settings.bundle_all_frames:
+        m.adjust(frames, refine_intrinsics=True, max_iterations=40)
+    elif len(m.X) > n_points:
+        m.adjust([], frames, point_ids=np.arange(n_points, len(m.X)), max_iterations=10)
+    return m

@@ -1,0 +1,114 @@
+"""Tracking-benchmark metrics on exact synthetic trajectories."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from bench.metrics import (align_rotations, apply_similarity, ar_sliding, ate, evaluate, relative_rotation_error_deg,
+                           umeyama)
+from core.camera import Intrinsics
+
+
+def _orbit(n=30, radius=2.0, height=1.4):
+    """OpenCV world_from_cam poses on an arc, looking at the origin."""
+    poses = []
+    for a in np.linspace(0.0, 1.2, n):
+        eye = np.array([radius * np.cos(a), radius * np.sin(a), height])
+        z = -eye / np.linalg.norm(eye)
+        x = np.cross(z, [0.0, 0.0, 1.0])
+        x /= np.linalg.norm(x)
+        y = np.cross(z, x)
+        m = np.eye(4)
+        m[:3, :3] = np.column_stack([x, y, z])
+        m[:3, 3] = eye
+        poses.append(m)
+    return np.array(poses)
+
+
+def _similarity(scale=2.5, seed=0):
+    m = np.eye(4)
+    m[:3, :3] = scale * Rotation.random(random_state=seed).as_matrix()
+    m[:3, 3] = [0.3, -1.2, 4.0]
+    return m
+
+
+INTR = Intrinsics.phone_default(960, 540)
+POINTS = np.array([[0.1, 0.2, 0.0], [-0.3, 0.1, 0.0], [0.0, -0.2, 0.0]])
+
+
+def test_umeyama_recovers_a_known_similarity():
+    src = np.random.default_rng(0).normal(size=(50, 3))
+    m = _similarity()
+    dst = src @ m[:3, :3].T + m[:3, 3]
+    np.testing.assert_allclose(umeyama(src, dst), m, atol=1e-10)
+
+
+def test_identity_alignment_gives_zero_error():
+    true = _orbit()
+    res = evaluate(np.arange(1, 31), true, INTR, np.arange(1, 31), true, INTR, POINTS, tripod=False)
+    assert res["ate_pct"] == pytest.approx(0.0, abs=1e-9)
+    assert res["drift_px"] == pytest.approx(0.0, abs=1e-9) and res["jitter_px"] == pytest.approx(0.0, abs=1e-9)
+    assert res["frames_registered_pct"] == 100.0 and res["focal_error_pct"] == 0.0
+
+
+def test_similarity_of_the_estimate_is_undone():
+    true = _orbit()
+    est = apply_similarity(_similarity(), true)  # the same track in arbitrary units and axes
+    a = ate(est, true)
+    assert a["rmse_m"] == pytest.approx(0.0, abs=1e-9)
+    res = evaluate(np.arange(1, 31), est, INTR, np.arange(1, 31), true, INTR, POINTS, tripod=False)
+    assert res["drift_px"] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_ate_is_a_fraction_of_path_length():
+    true = _orbit()
+    est = true.copy()
+    est[::2, 0, 3] += 0.01  # ±5 mm zig-zag cannot be aligned away
+    a = ate(est, true)
+    assert 0.003 < a["rmse_m"] < 0.006
+    assert a["ate_pct"] == pytest.approx(100 * a["rmse_m"] / a["path_m"])
+    assert a["path_m"] == pytest.approx(2.0 * 1.2, rel=1e-3)
+
+
+def test_constant_offset_gives_zero_drift_but_a_wobble_does_not():
+    true = _orbit()
+    # A constant pixel offset: shift the principal point of the estimate.
+    shifted = Intrinsics(INTR.fx, INTR.fy, INTR.cx + 7.0, INTR.cy - 3.0, INTR.width, INTR.height)
+    s = ar_sliding(POINTS, shifted, true, INTR, true)
+    assert s["drift_px"] == pytest.approx(0.0, abs=1e-9) and s["jitter_px"] == pytest.approx(0.0, abs=1e-9)
+    wobble = true.copy()
+    for i in range(len(wobble)):
+        wobble[i, :3, :3] = wobble[i, :3, :3] @ Rotation.from_rotvec([0.0, 0.002 * (-1) ** i, 0.0]).as_matrix()
+    s = ar_sliding(POINTS, INTR, wobble, INTR, true)
+    expected_px = INTR.fx * 0.002  # a 2 mrad yaw moves the image by about fx · angle
+    assert s["drift_px"] == pytest.approx(expected_px, rel=0.1)
+    assert s["jitter_px"] == pytest.approx(2 * expected_px, rel=0.1)
+
+
+def test_tripod_rotation_error_and_alignment():
+    rots = Rotation.from_euler("zyx", np.column_stack([np.linspace(0, 0.5, 20), np.zeros(20), np.zeros(20)]))
+    true = np.repeat(np.eye(4)[None], 20, axis=0)
+    true[:, :3, :3] = rots.as_matrix()
+    true[:, :3, 3] = [1.0, 2.0, 1.4]
+    frame_rot = Rotation.random(random_state=3).as_matrix()
+    est = true.copy()
+    est[:, :3, :3] = frame_rot @ true[:, :3, :3]  # another world frame: no error relative to frame 1
+    est[:, :3, 3] = 0.0
+    np.testing.assert_allclose(align_rotations(est, true), frame_rot.T, atol=1e-9)
+    assert relative_rotation_error_deg(est, true)["max_deg"] == pytest.approx(0.0, abs=1e-6)
+    est[10:, :3, :3] = est[10:, :3, :3] @ Rotation.from_rotvec([0.0, np.radians(1.0), 0.0]).as_matrix()
+    err = relative_rotation_error_deg(est, true)
+    assert err["max_deg"] == pytest.approx(1.0, abs=1e-6)
+    pts = np.array([[1.2, 2.1, 3.4], [0.8, 2.2, 3.0]])  # in view: these cameras look along world +z
+    res = evaluate(np.arange(1, 21), est, INTR, np.arange(1, 21), true, INTR, pts, tripod=True)
+    assert res["ate_pct"] is None and res["rotation_max_deg"] == pytest.approx(1.0, abs=1e-6)
+    assert res["drift_px"] > 1.0
+
+
+def test_missing_frames_lower_the_registered_fraction():
+    true = _orbit()
+    keep = np.arange(0, 30, 3)
+    res = evaluate(keep + 1, true[keep], INTR, np.arange(1, 31), true, INTR, POINTS, tripod=False)
+    assert res["frames_registered_pct"] == pytest.approx(100 * 10 / 30)
+    assert res["ate_pct"] == pytest.approx(0.0, abs=1e-9)

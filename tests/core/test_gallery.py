@@ -1,0 +1,228 @@
+"""Scan gallery authoring: formats, units, files and hashes, bad input, crash safety."""
+from __future__ import annotations
+
+import json
+import shutil
+import time
+
+import numpy as np
+import pytest
+import trimesh
+from PIL import Image
+
+from core import gallery as gallery_mod
+from core.errors import GalleryError
+from core.gallery import Gallery, sha256_file
+from core.gallery_symmetry import parse_symmetry, rotation_error_deg, symmetry_rotations
+
+
+@pytest.fixture(scope="session")
+def small_gallery(ycb_dir, tmp_path_factory) -> Gallery:
+    """Two YCB scans, built once per session."""
+    root = tmp_path_factory.mktemp("gallery") / "g"
+    g = Gallery.create(root)
+    g.add(ycb_dir / "YcbTomatoSoupCan" / "model.obj", name="Tomato soup can", symmetry="rotational:Z")
+    g.add(ycb_dir / "YcbPowerDrill" / "model.obj", name="Power drill")
+    return g
+
+
+def _copy(g: Gallery, tmp_path) -> Gallery:
+    shutil.copytree(g.root, tmp_path / "copy")
+    return Gallery.open(tmp_path / "copy")
+
+
+def _box_mm(path, extents_mm=(60.0, 40.0, 20.0)):
+    trimesh.creation.box(extents_mm).export(path)
+    return path
+
+
+def test_add_scan_writes_every_file_with_hashes(small_gallery, ycb_dir):
+    g = Gallery.open(small_gallery.root)
+    e = g.get("tomato-soup-can")
+    assert e.symmetry == "rotational:Z" and e.unit == "m" and e.up_axis == "Z"
+    for role in ("mesh", "occluder", "proxy", "points", "thumbnail"):
+        for rel in e.paths(role):
+            assert sha256_file(g.root / rel) == next(f.sha256 for f in e.files if f.path == rel)
+    source = trimesh.load(ycb_dir / "YcbTomatoSoupCan" / "model.obj", force="mesh")
+    mesh = trimesh.load(g.root / e.path("mesh"), force="mesh")
+    # Metres, source coordinates kept: world_from_object maps source-mesh coordinates.
+    np.testing.assert_allclose(mesh.bounds, source.bounds, atol=1e-6)
+    assert np.allclose(e.mesh_from_source, np.eye(4))
+    assert e.size_m == pytest.approx(source.extents.max(), rel=1e-6)
+    occ = trimesh.load(g.root / e.path("occluder"), force="mesh")
+    assert occ.is_watertight and len(occ.faces) < len(source.faces)
+    assert occ.volume == pytest.approx(source.convex_hull.volume, rel=0.15)  # a can is nearly convex
+    assert Image.open(g.root / e.path("thumbnail")).size == (256, 256)
+    assert e.id in e.summary() and "rotational:Z" in e.summary()
+    assert g.check() == []
+
+
+def test_stable_poses_rest_on_the_plane(small_gallery):
+    model = small_gallery.load_model("tomato-soup-can")
+    assert model is small_gallery.load_model("tomato-soup-can")  # cached
+    assert 2 <= len(model.stable_probs) <= 4 and model.stable_probs.sum() <= 1.0 + 1e-9
+    for tf in model.stable_transforms:
+        rest = model.points @ tf[:3, :3].T + tf[:3, 3]
+        assert rest[:, 2].min() == pytest.approx(0.0, abs=2e-3)
+    # A soup can stands on either end or lies on its side; with rotational:Z every side pose is merged into one.
+    ups = np.array([tf[:3, :3].T @ [0, 0, 1] for tf in model.stable_transforms])
+    assert np.sum(np.abs(ups[:, 2]) > 0.95) == 2 and np.sum(np.abs(ups[:, 2]) < 0.2) == 1
+    drill = small_gallery.load_model("power-drill")
+    assert drill.entry.proxy_method == "vhacd" and len(drill.entry.paths("proxy")) >= 2
+
+
+def test_formats_units_and_up_axis(tmp_path):
+    g = Gallery.create(tmp_path / "g")
+    for suffix in (".obj", ".ply", ".stl"):
+        e = g.add(_box_mm(tmp_path / f"box{suffix}"), name=f"box {suffix[1:]}", unit="mm", proxy="hull")
+        np.testing.assert_allclose(sorted(e.extents_m), [0.02, 0.04, 0.06], atol=1e-9)
+        assert e.unit == "mm" and e.metres_per_unit == 0.001
+    glb = g.add(_box_mm(tmp_path / "box.glb"), unit="mm", proxy="hull")
+    assert glb.up_axis == "Y"  # glTF is Y-up: source y becomes mesh z
+    np.testing.assert_allclose(glb.extents_m, [0.06, 0.02, 0.04], atol=1e-9)
+    sized = g.add(_box_mm(tmp_path / "big.stl"), name="sized", size_m=0.3, up="Z", proxy="hull")
+    assert sized.size_m == pytest.approx(0.3) and sized.unit == "scaled"
+    np.testing.assert_allclose(np.asarray(sized.mesh_from_source)[:3, :3], np.eye(3) * 0.005)
+    box = trimesh.creation.box((0.1, 0.05, 0.02))
+    e = g.add_mesh(box.vertices, box.faces, "Blender cube", source_label="Cube (Blender)", proxy="hull")
+    assert e.id == "blender-cube" and e.source_file == "Cube (Blender)"
+    assert e.detected_symmetry == "n-fold:X:2,n-fold:Y:2,n-fold:Z:2"
+    assert [x.id for x in Gallery.open(g.root).entries] == [x.id for x in g.entries]
+    assert g.check() == []
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda p: p / "missing.obj", "not found"),
+    (lambda p: (p / "empty.obj").write_text("") or p / "empty.obj", "no triangles"),
+    (lambda p: (p / "junk.ply").write_bytes(b"ply\nformat nonsense\n\x00\x01") or p / "junk.ply", "cannot read"),
+    (lambda p: (p / "cloud.ply").write_text("ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\n"
+                                             "property float y\nproperty float z\nend_header\n0 0 0\n1 1 1\n")
+     or p / "cloud.ply", "no triangles"),
+    (lambda p: (p / "flat.obj").write_text("v 0 0 0\nv 0 0 0\nv 0 0 0\nf 1 2 3\n") or p / "flat.obj", "zero size"),
+    (lambda p: _box_mm(p / "mm.obj", (60.0, 40.0, 20.0)), "--unit mm"),
+    (lambda p: _box_mm(p / "tiny.obj", (0.001, 0.002, 0.001)), "not a plausible object size"),
+    (lambda p: (p / "f.txt").write_text("hello") or p / "f.txt", "unsupported mesh format"),
+])
+def test_bad_sources_raise_specific_errors(tmp_path, make, message):
+    g = Gallery.create(tmp_path / "g")
+    with pytest.raises(GalleryError, match=message):
+        g.add(make(tmp_path), proxy="hull")
+    assert Gallery.open(g.root).entries == [] and g.check() == []
+
+
+def test_bad_arguments_and_duplicates(tmp_path):
+    g = Gallery.create(tmp_path / "g")
+    src = _box_mm(tmp_path / "box.obj")
+    g.add(src, unit="mm", proxy="hull")
+    with pytest.raises(GalleryError, match="already has an entry 'box'.*--replace"):
+        g.add(src, unit="mm", proxy="hull")
+    with pytest.raises(GalleryError, match="either a unit or a real size"):
+        g.add(src, unit="mm", size_m=0.2, entry_id="b2", proxy="hull")
+    with pytest.raises(GalleryError, match="bad symmetry"):
+        g.add(src, unit="mm", symmetry="spherical", entry_id="b3", proxy="hull")
+    with pytest.raises(GalleryError, match="bad entry id"):
+        g.add(src, unit="mm", entry_id="Bad Id!", proxy="hull")
+    with pytest.raises(GalleryError, match="bad up axis"):
+        g.add(src, unit="mm", up="W", entry_id="b4", proxy="hull")
+    first = g.get("box")
+    time.sleep(1.1)
+    again = g.add(src, unit="mm", replace=True, proxy="hull")
+    assert again.created == first.created and again.updated > first.updated
+    assert [e.id for e in Gallery.open(g.root).entries] == ["box"] and g.check() == []
+    g.remove("box")
+    assert Gallery.open(g.root).entries == [] and not (g.root / "entries" / "box").exists()
+    with pytest.raises(GalleryError, match="no entry 'box'"):
+        g.remove("box")
+
+
+def test_open_rejects_missing_corrupt_and_newer_galleries(tmp_path):
+    with pytest.raises(GalleryError, match="no gallery"):
+        Gallery.open(tmp_path / "nothing")
+    g = Gallery.create(tmp_path / "g")
+    with pytest.raises(GalleryError, match="already a gallery"):
+        Gallery.create(g.root)
+    index = g.root / "gallery.json"
+    data = json.loads(index.read_text())
+    index.write_text(json.dumps({**data, "schema_version": 2}))
+    with pytest.raises(GalleryError, match="newer"):
+        Gallery.open(g.root)
+    index.write_text('{"schema_version": 1, "entries": [')
+    with pytest.raises(GalleryError, match="not a valid gallery index"):
+        Gallery.open(g.root)
+
+
+def test_crash_mid_add_leaves_the_index_intact(tmp_path, monkeypatch):
+    g = Gallery.create(tmp_path / "g")
+    src = _box_mm(tmp_path / "box.obj")
+    g.add(src, unit="mm", proxy="hull")
+    before = (g.root / "gallery.json").read_bytes()
+
+    # Crash while the entry's files are being written: the temp folder is cleaned up, nothing else changes.
+    def broken_save(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(gallery_mod.np, "savez_compressed", broken_save)
+    with pytest.raises(KeyboardInterrupt):
+        g.add(src, unit="mm", entry_id="second", proxy="hull")
+    monkeypatch.undo()
+    assert (g.root / "gallery.json").read_bytes() == before
+    assert Gallery.open(g.root).check() == [] and [e.id for e in g.entries] == ["box"]
+
+    # Crash after the entry folder is in place but before the index is written: the index is unchanged and
+    # check reports the orphan; adding again repairs it.
+    def dying_write(path, data):
+        raise SystemExit("power cut")
+
+    monkeypatch.setattr(gallery_mod.atomic, "write_json", dying_write)
+    with pytest.raises(SystemExit):
+        g.add(src, unit="mm", entry_id="second", proxy="hull")
+    monkeypatch.undo()
+    assert (g.root / "gallery.json").read_bytes() == before
+    reopened = Gallery.open(g.root)
+    assert [e.id for e in reopened.entries] == ["box"]
+    problems = reopened.check()
+    assert len(problems) == 1 and "orphan" in str(problems[0]) and "entries/second" in str(problems[0])
+    reopened.add(src, unit="mm", entry_id="second", proxy="hull")
+    assert reopened.check() == []
+    # A hard kill mid-write leaves a temp folder behind: check names it too.
+    (g.root / "entries" / ".tmp-third-1234").mkdir()
+    assert "interrupted add" in str(Gallery.open(g.root).check()[0])
+
+
+def test_check_reports_changed_and_missing_files(small_gallery, tmp_path):
+    g = _copy(small_gallery, tmp_path)
+    e = g.get("power-drill")
+    with open(g.root / e.path("occluder"), "ab") as f:
+        f.write(b"\0")
+    (g.root / e.path("thumbnail")).unlink()
+    problems = [str(p) for p in g.check()]
+    assert len(problems) == 2
+    assert any("occluder.ply" in p and "sha256" in p and "--replace" in p for p in problems)
+    assert any("thumbnail.png" in p and "missing" in p for p in problems)
+    (g.root / e.path("points")).write_bytes(b"not an npz")
+    with pytest.raises(GalleryError, match="cannot read .*points.npz.*--replace"):
+        g.load_model("power-drill")
+
+
+def test_open_of_twenty_entries_is_lazy_and_fast(small_gallery, tmp_path):
+    g = _copy(small_gallery, tmp_path)
+    data = json.loads((g.root / "gallery.json").read_text())
+    template = data["entries"][0]
+    data["entries"] = [{**template, "id": f"copy-{i}"} for i in range(20)]
+    (g.root / "gallery.json").write_text(json.dumps(data))
+    t0 = time.perf_counter()
+    opened = Gallery.open(g.root)
+    assert time.perf_counter() - t0 < 0.5
+    assert len(opened.entries) == 20 and opened._models == {}
+
+
+def test_symmetry_encoding():
+    assert parse_symmetry("none") == []
+    assert len(symmetry_rotations("n-fold:Z:4")) == 4
+    assert len(symmetry_rotations("n-fold:Z:2,n-fold:X:2")) == 4
+    rz = trimesh.transformations.rotation_matrix(np.radians(93.0), [0, 0, 1])[:3, :3]
+    assert rotation_error_deg(rz, np.eye(3), "none") == pytest.approx(93.0, abs=1e-6)
+    assert rotation_error_deg(rz, np.eye(3), "n-fold:Z:4") == pytest.approx(3.0, abs=1e-6)
+    assert rotation_error_deg(rz, np.eye(3), "rotational:Z") < 0.6
+    with pytest.raises(GalleryError):
+        parse_symmetry("n-fold:Z:1")

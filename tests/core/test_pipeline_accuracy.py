@@ -1,0 +1,45 @@
+"""End to end on a generated clip with exact ground truth: track, then orient, in core alone."""
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bench.metrics import ate
+from core.camera import opencv_from_blender_cam
+from core.pipeline import ProcessOptions, run_core
+
+CLIP = Path(__file__).resolve().parents[1] / "data" / "clips" / "orbit_320"
+
+
+@pytest.fixture(scope="module")
+def truth():
+    gt = json.loads((CLIP / "ground_truth.json").read_text())
+    poses = opencv_from_blender_cam(np.array([f["world_from_cam"] for f in gt["frames"]]))
+    return gt, poses
+
+
+@pytest.fixture(scope="module")
+def tracked():
+    return run_core(CLIP / "clip.mp4", ProcessOptions(track_only=True))
+
+
+def test_every_frame_registered_with_subpixel_error(tracked, truth):
+    gt, _ = truth
+    rec = tracked.reconstruction
+    assert list(rec.frames) == list(range(1, gt["frame_count"] + 1))
+    assert rec.mode == "full"
+    assert rec.quality["mean_reprojection_error_px"] < 0.5
+
+
+def test_trajectory_matches_ground_truth(tracked, truth):
+    _, true_poses = truth
+    rec = tracked.reconstruction
+    result = ate(rec.world_from_cv_cam, true_poses[rec.frames - 1])
+    assert result["ate_pct"] < 1.0  # a 320×180 render: the issue's 0.3 % target is benchmarked at 960×540
+
+
+def test_focal_length_is_self_calibrated(tracked, truth):
+    gt, _ = truth
+    fx_true = gt["intrinsics"]["fx"]
+    assert tracked.reconstruction.intrinsics.fx == pytest.approx(fx_true, rel=0.08)

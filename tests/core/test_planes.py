@@ -1,0 +1,169 @@
+"""Plane detection on synthetic clouds with known planes."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from core.errors import Cancelled
+from core.planes import PlaneOptions, detect_planes, plane_outline, planes_to_json
+from core.pointio import write_ply
+
+UP = np.array([0.0, 0.0, 1.0])
+
+
+def rectangle(rng, n, origin, u, v, noise):
+    """n points uniformly on the parallelogram origin + a·u + b·v, with Gaussian noise along its normal."""
+    origin, u, v = (np.asarray(x, dtype=np.float64) for x in (origin, u, v))
+    normal = np.cross(u, v) / np.linalg.norm(np.cross(u, v))
+    ab = rng.random((n, 2))
+    return origin + ab[:, :1] * u + ab[:, 1:] * v + rng.normal(0.0, noise, (n, 1)) * normal
+
+
+def spheres(rng, n, centres, radii, noise):
+    which = rng.integers(0, len(centres), n)
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return np.asarray(centres)[which] + d * np.asarray(radii)[which, None] + rng.normal(0, noise, (n, 3))
+
+
+def room(rng, noise=0.0, outliers=0, clutter=0, scale=1.0):
+    """Floor 4x4 m (z = 0), wall x = 0 (4 x 2.5 m), table top 1.2 x 0.8 m at z = 0.72.
+
+    Returns points and the true planes as (normal, label, centre of the surface) in the same units.
+    """
+    parts = [
+        rectangle(rng, 8000, [0, 0, 0], [4, 0, 0], [0, 4, 0], noise),
+        rectangle(rng, 5000, [0, 0, 0], [0, 4, 0], [0, 0, 2.5], noise),
+        rectangle(rng, 1200, [1.5, 1.5, 0.72], [1.2, 0, 0], [0, 0.8, 0], noise),
+    ]
+    if clutter:
+        parts.append(spheres(rng, clutter, [[1, 3, 0.12], [3, 3.4, 0.15], [2.0, 1.9, 0.8]], [0.12, 0.15, 0.08], noise))
+    if outliers:
+        parts.append(rng.random((outliers, 3)) * [4, 4, 2.5])
+    truth = [(np.array([0, 0, 1.0]), "floor", [2, 2, 0]),
+             (np.array([1.0, 0, 0]), "wall", [0, 2, 1.25]),
+             (np.array([0, 0, 1.0]), "table", [2.1, 1.9, 0.72])]
+    truth = [(n, label, np.asarray(c) * scale) for n, label, c in truth]
+    return np.concatenate(parts) * scale, truth
+
+
+def match(planes, normal, centre):
+    """The detected plane closest to a true one: (plane, normal error deg, distance of the true
+    surface's centre from the detected plane)."""
+    best = None
+    for p in planes:
+        angle = np.degrees(np.arccos(min(1.0, abs(p.normal @ normal))))
+        err = abs(p.normal @ centre + p.offset)
+        if angle < 5 and (best is None or err < best[2]):
+            best = (p, angle, err)
+    return best
+
+
+def test_exact_planes_found_exactly_and_labelled():
+    rng = np.random.default_rng(0)
+    pts, truth = room(rng)
+    result = detect_planes(pts, up=UP)
+    assert len(result) == 3, [p.to_report()["inliers"] for p in result]
+    for normal, label, centre in truth:
+        plane, angle, err = match(result, normal, centre)
+        assert angle < 1e-4 and err < 1e-6
+        assert plane.label == label
+    floor = next(p for p in result if p.label == "floor")
+    assert floor.normal @ UP > 0.999  # horizontal normals point up
+    assert abs(floor.area_m2 - 16.0) < 0.4
+    assert len(floor.inlier_indices) >= 7900
+
+
+def test_noisy_planes_with_outliers_and_clutter_in_arbitrary_units():
+    rng = np.random.default_rng(1)
+    scale = 0.037  # cloud units are not metres: thresholds must follow the cloud
+    pts, truth = room(rng, noise=0.003, outliers=1000, clutter=3000, scale=scale)
+    rotation = Rotation.random(random_state=5).as_matrix()
+    shift = np.array([3.0, -1.0, 0.2])
+    pts = pts @ rotation.T + shift
+    result = detect_planes(pts, up=rotation @ UP)
+    assert len(result) == 3, [(p.label, len(p.inlier_indices)) for p in result]
+    for normal, label, centre in truth:
+        plane, angle, err = match(result, rotation @ normal, rotation @ centre + shift)
+        assert angle < 1.0
+        assert err / scale < 0.01  # offset within 1 cm in metres
+        assert plane.label == label
+    assert result.distance_threshold / scale < 0.02
+
+
+def test_near_parallel_planes_stay_apart():
+    rng = np.random.default_rng(2)
+    floor = rectangle(rng, 6000, [0, 0, 0], [3, 0, 0], [0, 3, 0], 0.001)
+    under_board = (floor[:, 0] > 1) & (floor[:, 0] < 1.6) & (floor[:, 1] > 1) & (floor[:, 1] < 1.6)
+    board = rectangle(rng, 400, [1, 1, 0.01], [0.6, 0, 0], [0, 0.6, 0], 0.001)  # a mat 1 cm high
+    shelf = rectangle(rng, 400, [2, 2, 0.3], [0.6, 0, 0], [0, 0.6, 0], 0.001)
+    result = detect_planes(np.concatenate([floor[~under_board], board, shelf]), up=UP)
+    heights = sorted(-p.offset for p in result)
+    assert len(result) == 3
+    np.testing.assert_allclose(heights, [0.0, 0.01, 0.3], atol=0.002)
+    assert sorted(p.label for p in result) == ["floor", "table", "table"]
+
+
+def test_curved_clutter_and_scattered_points_give_no_plane():
+    rng = np.random.default_rng(3)
+    blob = spheres(rng, 4000, [[0, 0, 0], [1, 0, 0]], [0.3, 0.2], 0.002)
+    scattered = rng.random((1000, 3))
+    result = detect_planes(np.concatenate([blob, scattered]))
+    assert list(result) == []
+    assert result.warnings and "no plane" in result.warnings[0]
+
+
+def test_one_wall_only_and_too_few_points():
+    rng = np.random.default_rng(4)
+    wall = rectangle(rng, 2000, [0, 0, 0], [0, 3, 0], [0, 0, 2], 0.002)
+    result = detect_planes(wall, up=UP)
+    assert [p.label for p in result] == ["wall"]
+    assert abs(abs(result[0].normal[0]) - 1) < 1e-4
+
+    few = detect_planes(wall[:12])
+    assert list(few) == [] and "only 12 points" in few.warnings[0]
+    assert list(detect_planes(np.zeros((0, 3)))) == []
+    # 40 points on a plane are enough with the default minimum support of 30, but not with 50
+    assert len(detect_planes(rectangle(rng, 40, [0, 0, 0], [1, 0, 0], [0, 1, 0], 0.0))) == 1
+    assert len(detect_planes(rectangle(rng, 40, [0, 0, 0], [1, 0, 0], [0, 1, 0], 0.0),
+                             PlaneOptions(min_support=50))) == 0
+
+
+def test_metric_threshold_option_and_cancel():
+    rng = np.random.default_rng(5)
+    pts, _ = room(rng, noise=0.002)
+    result = detect_planes(pts, PlaneOptions(m_per_unit=0.5, distance_threshold_m=0.004))
+    assert result.distance_threshold == pytest.approx(0.008)
+    assert len(result) == 3
+    with pytest.raises(Cancelled):
+        detect_planes(pts, should_cancel=lambda: True)
+
+
+def test_outline_is_tight_and_area_matches():
+    rng = np.random.default_rng(6)
+    # an L-shaped floor: the concave corner must not be filled in as a convex hull would
+    a = rectangle(rng, 4000, [0, 0, 0], [2, 0, 0], [0, 1, 0], 0.0)
+    b = rectangle(rng, 2000, [0, 1, 0], [1, 0, 0], [0, 1, 0], 0.0)
+    pts = np.concatenate([a, b])
+    polygon, area = plane_outline(pts, UP, 0.0)
+    assert abs(area - 3.0) / 3.0 < 0.03
+    assert np.all(np.abs(polygon[:, 2]) < 1e-9)
+    assert polygon[:, 0].min() > -0.05 and polygon[:, 0].max() < 2.05
+    assert polygon[:, 1].min() > -0.05 and polygon[:, 1].max() < 2.05
+
+
+def test_planes_to_json_guesses_up_and_is_json_ready(tmp_path):
+    rng = np.random.default_rng(7)
+    pts, _ = room(rng, noise=0.002)
+    rotation = Rotation.random(random_state=8).as_matrix()
+    write_ply(tmp_path / "room.ply", pts @ rotation.T)
+    report = planes_to_json(tmp_path / "room.ply")
+    json.dumps(report)
+    labels = sorted(p["label"] for p in report["planes"])
+    assert labels == ["floor", "table", "wall"]
+    assert np.degrees(np.arccos(np.dot(report["up"], rotation @ UP))) < 0.5
+    floor = next(p for p in report["planes"] if p["label"] == "floor")
+    assert floor["inliers"] > 7000 and len(floor["polygon"]) >= 4

@@ -1,0 +1,173 @@
+"""End-to-end tracker tests on synthetic footage ray-cast from a textured room (no Blender needed).
+
+The room is a set of textured rectangles (walls, floor, a table-like box); each pixel takes the
+nearest rectangle hit, so occlusion and parallax are exact and the ground-truth cameras known.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from core.errors import TrackingError
+from core.footage import open_footage
+from core.tracking import TrackOptions, track
+
+W, H = 384, 216
+F_PX = 300.0  # 26 mm equivalent would be 277 px: the tracker must self-calibrate the 8% difference
+
+
+def _texture(rng: np.random.Generator, size: int = 512) -> np.ndarray:
+    img = np.zeros((size, size, 3), np.float32)
+    for cells, weight in ((4, 0.5), (16, 1.0), (64, 1.0), (256, 0.8)):
+        noise = rng.random((cells, cells, 3)).astype(np.float32)
+        img += weight * cv2.resize(noise, (size, size), interpolation=cv2.INTER_CUBIC)
+    img -= img.min()
+    return (255 * img / img.max()).astype(np.uint8)
+
+
+def room(seed: int = 0) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """Rectangles (origin, u edge, v edge, visible-side normal, texture): a 6 x 5 x 3 m room and two boxes."""
+    rng = np.random.default_rng(seed)
+    quads = []
+
+    def box(lo, hi, inside=False):
+        lo, hi = np.asarray(lo, np.float32), np.asarray(hi, np.float32)
+        dx, dy, dz = np.diag(hi - lo)
+        sign = -1.0 if inside else 1.0
+        for o, u, v, n in ((lo, dx, dy, -dz), (lo + dz, dx, dy, dz), (lo, dx, dz, -dy), (lo + dy, dx, dz, dy),
+                           (lo, dy, dz, -dx), (lo + dx, dy, dz, dx)):
+            quads.append((o, u, v, sign * n / np.linalg.norm(n), _texture(rng)))
+
+    box([-3, -2.5, 0], [3, 2.5, 3], inside=True)  # the room, seen from inside
+    box([-0.6, -0.4, 0], [0.6, 0.4, 0.8])  # a table-sized box
+    box([1.2, 0.8, 0], [1.6, 1.3, 0.4])
+    return quads
+
+
+def look_at(eye, target) -> np.ndarray:
+    """cam_from_world of an OpenCV camera at eye looking at target, world Z up."""
+    eye, target = np.asarray(eye, float), np.asarray(target, float)
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0, 0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    m = np.eye(4)
+    m[:3, :3], m[:3, 3] = R, -R @ eye
+    return m
+
+
+def render(quads, cam_from_world: np.ndarray, f_px: float = F_PX, w: int = W, h: int = H, ss: int = 2) -> np.ndarray:
+    """BGR image of the scene (ss x supersampled, area-downsampled)."""
+    ws, hs = w * ss, h * ss
+    u, v = np.meshgrid((np.arange(ws, dtype=np.float32) + 0.5) / ss - 0.5,
+                       (np.arange(hs, dtype=np.float32) + 0.5) / ss - 0.5)
+    d_cam = np.stack([(u - (w - 1) / 2) / f_px, (v - (h - 1) / 2) / f_px, np.ones_like(u)], axis=-1)
+    R, t = cam_from_world[:3, :3], cam_from_world[:3, 3]
+    d = d_cam @ R.astype(np.float32)  # world ray directions
+    c = (-R.T @ t).astype(np.float32)
+    best_t = np.full((hs, ws), np.inf, np.float32)
+    out = np.zeros((hs, ws, 3), np.uint8)
+    for o, eu, ev, n, tex in quads:
+        if (c - o) @ n <= 0:  # the camera is behind this face: it cannot be seen
+            continue
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tt = ((o - c) @ n) / (d @ n)
+        p = c + tt[..., None] * d - o
+        a, b = p @ (eu / (eu @ eu)), p @ (ev / (ev @ ev))
+        hit = (tt > 1e-3) & (a >= 0) & (a <= 1) & (b >= 0) & (b <= 1) & (tt < best_t)
+        th, tw = tex.shape[:2]
+        sample = cv2.remap(tex, a * (tw - 1), b * (th - 1), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        out[hit] = sample[hit]
+        best_t[hit] = tt[hit]
+    return cv2.resize(out, (w, h), interpolation=cv2.INTER_AREA)
+
+
+def orbit_poses(n: int, arc_deg: float = 40.0, radius: float = 2.2) -> list[np.ndarray]:
+    poses = []
+    for i in range(n):
+        a = np.radians(-arc_deg / 2 + arc_deg * i / max(n - 1, 1)) - np.pi / 2
+        eye = [radius * np.cos(a), radius * np.sin(a), 1.5 + 0.1 * np.sin(3 * a)]
+        poses.append(look_at(eye, [0, 0, 0.5]))
+    return poses
+
+
+def pan_poses(n: int, pan_deg: float = 30.0) -> list[np.ndarray]:
+    poses = []
+    for i in range(n):
+        a = np.radians(-pan_deg / 2 + pan_deg * i / max(n - 1, 1)) + np.pi / 2
+        eye = np.array([0.0, -1.8, 1.4])
+        poses.append(look_at(eye, eye + [np.cos(a), np.sin(a), -0.2]))
+    return poses
+
+
+def write_sequence(folder: Path, images) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    for i, img in enumerate(images):
+        cv2.imwrite(str(folder / f"frame_{i + 1:04d}.png"), img)
+    return folder
+
+
+def umeyama_ate(est_centres: np.ndarray, gt_centres: np.ndarray) -> float:
+    """RMS camera-centre error after the best similarity alignment (Umeyama)."""
+    mu_e, mu_g = est_centres.mean(0), gt_centres.mean(0)
+    e, g = est_centres - mu_e, gt_centres - mu_g
+    U, S, Vt = np.linalg.svd(g.T @ e / len(e))
+    D = np.eye(3)
+    D[2, 2] = np.sign(np.linalg.det(U @ Vt))
+    R = U @ D @ Vt
+    s = np.trace(np.diag(S) @ D) / (e**2).sum(axis=1).mean()
+    aligned = s * e @ R.T + mu_g
+    return float(np.sqrt(((aligned - gt_centres) ** 2).sum(axis=1).mean()))
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return room()
+
+
+def test_orbit_is_solved_with_self_calibrated_focal(scene, tmp_path):
+    poses = orbit_poses(30)
+    info = open_footage(write_sequence(tmp_path / "orbit", [render(scene, p) for p in poses]))
+    rec = track(info, TrackOptions(proxy_max_side=W))
+    assert rec.mode == "full"
+    assert len(rec.frames) == 30
+    assert rec.quality["mean_reprojection_error_px"] < 0.5
+    assert abs(rec.intrinsics.fx / F_PX - 1) < 0.02
+    gt_c = np.array([-p[:3, :3].T @ p[:3, 3] for p in poses])
+    est_c = rec.world_from_cv_cam[:, :3, 3]
+    path = np.linalg.norm(np.diff(gt_c, axis=0), axis=1).sum()
+    assert umeyama_ate(est_c, gt_c) < 0.01 * path
+    # observations are full-resolution pixels of real points and reproject onto them
+    assert rec.observations[:, 2].max() < W and rec.observations[:, 3].max() < H
+    assert len(rec.points_xyz) > 200
+
+
+def test_pure_pan_is_reported_as_tripod(scene, tmp_path):
+    poses = pan_poses(20)
+    info = open_footage(write_sequence(tmp_path / "pan", [render(scene, p) for p in poses]))
+    rec = track(info, TrackOptions(proxy_max_side=W))
+    assert rec.mode == "tripod"
+    assert len(rec.frames) == 20
+    R_rel_gt = poses[-1][:3, :3] @ poses[0][:3, :3].T
+    est = np.linalg.inv(rec.world_from_cv_cam[-1]) @ rec.world_from_cv_cam[0]
+    cos = (np.trace(est[:3, :3].T @ R_rel_gt) - 1) / 2
+    assert np.degrees(np.arccos(np.clip(cos, -1, 1))) < 0.3
+    assert np.allclose(np.linalg.norm(rec.points_xyz, axis=1), 1.0)
+
+
+def test_static_camera_is_an_error(scene, tmp_path):
+    img = render(scene, orbit_poses(1)[0])
+    info = open_footage(write_sequence(tmp_path / "static", [img] * 12))
+    with pytest.raises(TrackingError, match="does not move"):
+        track(info, TrackOptions(proxy_max_side=W))
+
+
+def test_black_frames_are_named(tmp_path):
+    info = open_footage(write_sequence(tmp_path / "black", [np.zeros((H, W, 3), np.uint8)] * 8))
+    with pytest.raises(TrackingError, match=r"frames 1-8 are black or textureless"):
+        track(info, TrackOptions(proxy_max_side=W))
