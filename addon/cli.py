@@ -138,7 +138,7 @@ def cmd_demo(args) -> int:
         raise ARSceneError(f"the bundled sample clip is missing: {jobs.SAMPLE_FOOTAGE}")
     gallery = str(jobs.SAMPLE_GALLERY) if (jobs.SAMPLE_GALLERY / "gallery.json").is_file() else None
     options = pipeline.ProcessOptions(gallery_dir=gallery, preview=not args.no_preview, simulate=True)
-    report = jobs.process(str(jobs.SAMPLE_FOOTAGE), args.out, options, progress=_print_progress)
+    report = jobs.process(str(jobs.SAMPLE_FOOTAGE), args.out, options, progress=_print_progress, demo_samples=True)
     print(_summary(report, args.out))
     return 0
 

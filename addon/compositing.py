@@ -56,15 +56,17 @@ def setup_compositor(scene: bpy.types.Scene, clip: bpy.types.MovieClip, distorte
     if distorted:  # the render is of an ideal pinhole camera; the footage is distorted
         distort = nodes.new("CompositorNodeMovieDistortion")
         distort.clip = clip
-        distort.distortion_type = "DISTORT"
+        if "Type" in distort.inputs:  # Blender ≥ 5.0: a menu socket
+            distort.inputs["Type"].default_value = "Distort"
+        else:
+            distort.distortion_type = "DISTORT"
         distort.location = (-250, -100)
         links.new(virtual, distort.inputs["Image"])
         virtual = distort.outputs["Image"]
     over = nodes.new("CompositorNodeAlphaOver")
     over.location = (0, 0)
-    background, foreground = [s for s in over.inputs if s.type == "RGBA"][:2]
-    links.new(footage.outputs["Image"], background)
-    links.new(virtual, foreground)
+    links.new(footage.outputs["Image"], over.inputs[1 if "Factor" in over.inputs[0].name else 0])
+    links.new(virtual, over.inputs[2 if "Factor" in over.inputs[0].name else 1])
     out.location = (250, 0)
     links.new(over.outputs["Image"], out.inputs[out_socket])
     return tree

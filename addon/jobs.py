@@ -7,17 +7,19 @@
 from __future__ import annotations
 
 import tomllib
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import bpy
+import numpy as np
 
 from ..core import pipeline
 from ..core.atomic import atomic_path, write_json
 from ..core.pointio import write_ply
-from ..core.progress import CancelFn, ProgressFn, never_cancel, no_progress
-from ..core.report import ReportInputs, build_report
-from . import scene_writer
+from ..core.progress import CancelFn, ProgressFn, never_cancel, no_progress, sub_progress
+from ..core.report import ReportInputs, StageStatus, build_report
+from . import compositing, preview, rigid_bodies, scene_writer, virtual
 
 EXTENSION_ROOT = Path(__file__).resolve().parents[1]
 SAMPLE_FOOTAGE = EXTENSION_ROOT / "blend_assets" / "sample" / "demo_clip.mp4"
@@ -34,6 +36,7 @@ class AppliedScene:
     clip: bpy.types.MovieClip
     camera: bpy.types.Object
     track_count: int = 0
+    passive_bodies: list = field(default_factory=list)
 
 
 def compute(footage_path: str, options: pipeline.ProcessOptions,
@@ -59,15 +62,45 @@ def apply_to_scene(scene: bpy.types.Scene, result: pipeline.CoreResult) -> Appli
     scene_writer.write_planes(scene, result.planes)
     if result.gallery is not None:
         scene_writer.write_fitted_objects(scene, result.objects, result.gallery)
+    scene_writer.write_occluders(scene, result.occluders)
+    if result.stages.get("orient") and result.stages["orient"].status != "skipped":
+        scene_writer.ensure_lighting(scene)
+        applied.passive_bodies = rigid_bodies.build_passive_proxies(scene, result.planes, result.objects,
+                                                                    result.gallery)
+        compositing.setup_render(scene)
+        compositing.setup_compositor(scene, clip, distorted=_is_distorted(applied, result))
     return applied
 
 
-def save_outputs(result: pipeline.CoreResult, out_dir: str | Path, save_blend: bool = True) -> dict:
+def _is_distorted(applied: AppliedScene, result: pipeline.CoreResult) -> bool:
+    rec = result.reconstruction
+    return rec is not None and any(abs(k) > 1e-6 for k in rec.intrinsics.distortion_params)
+
+
+def demo_sample_points(result: pipeline.CoreResult) -> tuple[np.ndarray, np.ndarray]:
+    """Where the demo's virtual samples go: just behind the first real object as seen from the first
+    frame (so it is partly hidden), and above the table top's centre (so the ball falls onto it)."""
+    rec = result.reconstruction
+    supports = [p for p in result.planes if p.label == "table"] or [p for p in result.planes if p.label == "floor"]
+    drop = supports[0].polygon.mean(axis=0) if supports else np.zeros(3)
+    real = [o for o in result.objects if o.gallery_id is not None] or list(result.objects)
+    if not real:
+        return drop + np.array([0.1, 0.0, 0.0]), drop
+    target = np.asarray(real[0].world_from_object)[:3, 3].copy()
+    view = target - rec.world_from_cv_cam[0][:3, 3]
+    view[2] = 0.0
+    behind = target + 0.12 * view / max(np.linalg.norm(view), 1e-9)
+    behind[2] = drop[2] if supports else 0.0
+    return behind, drop
+
+
+def save_outputs(result: pipeline.CoreResult, out_dir: str | Path, save_blend: bool = True,
+                 preview_file: str | None = None) -> dict:
     """Write points.ply, scene.blend and report.json into `out_dir` (each atomically)."""
     out = Path(out_dir).resolve()
     out.mkdir(parents=True, exist_ok=True)
     rec = result.reconstruction
-    outputs: dict[str, str | None] = {"blend": None, "points": None, "preview": None}
+    outputs: dict[str, str | None] = {"blend": None, "points": None, "preview": preview_file}
     if rec is not None:
         write_ply(out / "points.ply", rec.points_xyz, rec.points_rgb, {"error_px": rec.points_error_px})
         outputs["points"] = "points.ply"
@@ -81,15 +114,44 @@ def save_outputs(result: pipeline.CoreResult, out_dir: str | Path, save_blend: b
         intrinsics_source="solved" if rec is not None else result.intrinsics_source,
         version=extension_version(), frame_range=result.frame_range, reconstruction=rec,
         points_file=outputs["points"], orientation=result.orientation, planes=result.planes_report(),
-        objects=result.objects_report(), stages=result.stages, outputs=outputs))
+        objects=result.objects_report(), occluders=[o.to_report() for o in result.occluders],
+        stages=result.stages, outputs=outputs))
     write_json(out / "report.json", report)
     return report
 
 
 def process(footage_path: str, out_dir: str, options: pipeline.ProcessOptions | None = None,
-            progress: ProgressFn = no_progress, should_cancel: CancelFn = never_cancel) -> dict:
+            progress: ProgressFn = no_progress, should_cancel: CancelFn = never_cancel,
+            demo_samples: bool = False) -> dict:
     """The whole batch job on the current file's scene: compute, apply, save. Returns the report."""
     options = options or pipeline.ProcessOptions()
-    result = compute(footage_path, options, progress, should_cancel)
-    apply_to_scene(bpy.context.scene, result)
-    return save_outputs(result, out_dir)
+    result = compute(footage_path, options, sub_progress(progress, 0.0, 0.6), should_cancel)
+    scene = bpy.context.scene
+    applied = apply_to_scene(scene, result)
+    oriented = result.stages["orient"].status != "skipped"
+    if demo_samples and oriented:
+        virtual.add_demo_samples(scene, *demo_sample_points(result))
+    if options.simulate and oriented:
+        t0 = time.perf_counter()
+        engine = rigid_bodies.simulate(scene, applied.passive_bodies, sub_progress(progress, 0.6, 0.7))
+        n = len(virtual.virtual_objects(scene))
+        result.stages["physics"] = StageStatus("done" if n else "degraded",
+                                               f"{engine}: {n} virtual object(s)" if n else
+                                               "no objects in the Virtual collection to simulate",
+                                               time.perf_counter() - t0)
+    elif options.simulate:
+        result.stages["physics"] = StageStatus("skipped", "the scene was not oriented (track only)")
+    else:
+        result.stages["physics"] = StageStatus("skipped", "not asked for (--simulate)")
+    preview_file = None
+    if options.preview and oriented:
+        out = Path(out_dir).resolve()
+        seconds = preview.render_preview(scene, applied.clip, out / "preview.mp4", _is_distorted(applied, result),
+                                         progress=sub_progress(progress, 0.7, 0.98))
+        result.stages["preview"] = StageStatus("done", seconds=seconds)
+        preview_file = "preview.mp4"
+    elif options.preview:
+        result.stages["preview"] = StageStatus("skipped", "the scene was not oriented (track only)")
+    else:
+        result.stages["preview"] = StageStatus("skipped", "not asked for (--preview)")
+    return save_outputs(result, out_dir, preview_file=preview_file)

@@ -52,7 +52,7 @@ def clear_generated(collection: bpy.types.Collection) -> None:
 
 
 def _data_collection(data) -> str:
-    return {bpy.types.Mesh: "meshes", bpy.types.Camera: "cameras", bpy.types.PointCloud: "pointclouds"}.get(
+    return {bpy.types.Mesh: "meshes", bpy.types.Camera: "cameras", bpy.types.SunLight: "lights"}.get(
         type(data), "meshes")
 
 
@@ -335,3 +335,40 @@ def write_fitted_objects(scene: bpy.types.Scene, objects: list, gallery) -> list
         obj.hide_render = True
         written.append(obj)
     return written
+
+
+# --- occluders --------------------------------------------------------------------------------
+
+def write_occluders(scene: bpy.types.Scene, occluders: list) -> list[bpy.types.Object]:
+    """Closed holdout meshes: they hide virtual content behind real things and never render themselves."""
+    coll = generated_collection(scene, "occluders")
+    clear_generated(coll)
+    written = []
+    for occ in occluders:
+        obj = _new_object(f"AR Occluder {occ.name}", mesh_from_arrays(f"AR Occluder {occ.name}", occ.vertices,
+                                                                      occ.faces), coll)
+        obj.is_holdout = True
+        obj.display_type = "WIRE"
+        obj["ar_kind"] = occ.kind
+        obj["ar_dilation_mm"] = float(occ.dilation_m * 1000.0)
+        written.append(obj)
+    return written
+
+
+def ensure_lighting(scene: bpy.types.Scene) -> None:
+    """A soft key light and a grey world, so virtual objects are lit and cast shadows on the catchers."""
+    coll = generated_collection(scene, "tracking")
+    if not any(o.get(GENERATED_TAG) == "light" for o in coll.objects):
+        sun = bpy.data.lights.new("AR Sun", "SUN")
+        sun.energy = 3.0
+        sun.angle = np.radians(8.0)
+        obj = _new_object("AR Sun", sun, coll)
+        obj[GENERATED_TAG] = "light"
+        obj.rotation_euler = (np.radians(35.0), 0.0, np.radians(30.0))
+    world = scene.world or bpy.data.worlds.new("AR World")
+    scene.world = world
+    world.use_nodes = True
+    background = next((n for n in world.node_tree.nodes if n.type == "BACKGROUND"), None)
+    if background is not None:
+        background.inputs["Color"].default_value = (0.5, 0.5, 0.5, 1.0)
+        background.inputs["Strength"].default_value = 0.6

@@ -53,7 +53,8 @@ class TruthObject:
     mesh_points: np.ndarray  # surface samples in the object frame (metres)
     center: np.ndarray
     symmetry: str  # declared ∪ detected: rotation error is measured up to it
-    surface_points: int  # simulated points on its visible surface
+    surface_points: int
+    label: str = ""  # simulated points on its visible surface
 
 
 @dataclass
@@ -78,6 +79,7 @@ def make_distractor(rng: np.random.Generator) -> trimesh.Trimesh:
     else:
         mesh = trimesh.creation.cone(rng.uniform(0.03, 0.08), rng.uniform(0.05, 0.2), sections=48)
     mesh.apply_translation([0.0, 0.0, -mesh.bounds[0, 2]])
+    mesh.metadata["distractor"] = f"{kind} {' × '.join(f'{e * 100:.1f}' for e in mesh.extents)} cm"
     return mesh
 
 
@@ -109,12 +111,14 @@ def simulate_scene(gallery: Gallery, rng: np.random.Generator, n_objects: int, n
     for _ in range(n_distractors):
         mesh = make_distractor(rng)
         pts, _ = trimesh.sample.sample_surface(mesh, 20000, seed=int(rng.integers(1 << 30)))
-        items.append((None, make_occluder(mesh)[1], pts, np.eye(4), (mesh.bounds[0] + mesh.bounds[1]) / 2.0, "none"))
+        items.append((None, make_occluder(mesh)[1], pts, np.eye(4), (mesh.bounds[0] + mesh.bounds[1]) / 2.0,
+                      mesh.metadata["distractor"]))
 
     placed: list[tuple[np.ndarray, float]] = []
     truth, clouds = [], []
     cam_angles = np.linspace(0.0, 2.0 * np.pi, 8, endpoint=False)
-    for entry_id, solid, mesh_pts, rest, center, symmetry in items:
+    for entry_id, solid, mesh_pts, rest, center, symmetry_or_label in items:
+        symmetry = symmetry_or_label if entry_id else "none"
         yaw = rng.uniform(0.0, 2.0 * np.pi)
         rz = np.eye(4)
         rz[:3, :3] = trimesh.transformations.rotation_matrix(yaw, [0, 0, 1])[:3, :3]
@@ -144,7 +148,8 @@ def simulate_scene(gallery: Gallery, rng: np.random.Generator, n_objects: int, n
         lo[2] = 0.0
         noise = rng.uniform(lo, hi, (n_noise, 3))
         clouds.append(np.concatenate([surf, noise]))
-        truth.append(TruthObject(entry_id, world_from_object, mesh_pts, center, symmetry, n_surface))
+        truth.append(TruthObject(entry_id, world_from_object, mesh_pts, center, symmetry, n_surface,
+                                 "" if entry_id else symmetry_or_label))
     floor = np.column_stack([rng.uniform(-0.7, 0.7, (plane_points, 2)), rng.normal(0.0, noise_sigma_m * 0.5, plane_points)])
     points = np.concatenate([floor] + clouds) * units_per_m
     scale = np.diag([units_per_m] * 3 + [1.0])
@@ -192,7 +197,8 @@ def evaluate(scene: Scene, fits: list) -> list[dict]:
             d = float(np.linalg.norm((c - c_true)[:2]))
             if d < best_d:
                 best, best_d = i, d
-        row = {"truth": t.gallery_id, "points": t.surface_points, "fit": None, "errors": None}
+        row = {"truth": t.gallery_id or t.label, "points": t.surface_points, "fit": None, "errors": None,
+               "distractor": t.gallery_id is None}
         if best is not None:
             used.add(best)
             f = fits[best]
@@ -219,8 +225,8 @@ def run(gallery: Gallery, n_scenes: int, scale_known: bool, points_per_object, s
             if s is not None:
                 scale_errs.append(abs(s * units - 1.0))
         rows += evaluate(scene, fits)
-    gal = [r for r in rows if r["truth"] is not None]
-    dis = [r for r in rows if r["truth"] is None]
+    gal = [r for r in rows if not r["distractor"]]
+    dis = [r for r in rows if r["distractor"]]
     correct = [r for r in gal if r["fit"] == r["truth"]]
     errs = [r["errors"] for r in correct]
     rot = np.array([e["rot_deg"] for e in errs]) if errs else np.array([np.nan])
@@ -238,7 +244,7 @@ def run(gallery: Gallery, n_scenes: int, scale_known: bool, points_per_object, s
         "sec_per_cluster": float(np.sum(times) / max(n_clusters, 1)),
         "scene_scale_err_median": float(np.median(scale_errs)) if scale_errs else None,
         "failures": [(r["truth"], r["fit"], r["points"]) for r in gal if r["fit"] != r["truth"]]
-                    + [(None, r["fit"], r["points"]) for r in dis if r["fit"] is not None],
+                    + [(r["truth"], r["fit"], r["points"]) for r in dis if r["fit"] is not None],
         "outliers": [(r["truth"], {k: round(v, 4) for k, v in r["errors"].items()}) for r in correct
                      if not (r["errors"]["rot_deg"] <= 5 and r["errors"]["trans_m"] <= 0.01 and r["errors"]["adds_m"] <= 0.01)],
     }

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -294,7 +295,8 @@ def render(rows: list[tuple[str, dict]], quick: bool) -> str:
                and r["up_deg"] <= t["up_deg"] and r["scale_err"] <= t["scale"]]
     lines += ["", f"All accuracy targets met: **{'yes' if ok else 'no'}** ({len(ok_rows)}/{len(rows)} cases). "
               "Time: wall clock (best of 3 for 20k points, one run for 300k) on a machine shared with other jobs; "
-              "CPU is this process's CPU time (the k-NN queries use both cores). Slowest 20k-point case: "
+              f"CPU is this process's CPU time (the k-NN queries use both cores); 1-minute load average at the end: "
+              f"{os.getloadavg()[0]:.1f} on 2 cores. Slowest 20k-point case: "
               f"{max(t20, default=float('nan')):.2f} s; slowest 300k-point case: {max(t300, default=float('nan')):.2f} s.",
               "", "The 1.4 m default scale is a fallback (its error is how far the true camera height is from 1.4 m);"
               " the report names its source so a user knows to give a distance."]

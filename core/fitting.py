@@ -42,7 +42,7 @@ class FitOptions:
     min_blocked: int = 3
     yaw_step_deg: float = 15.0
     n_refine: int = 4
-    max_cluster_points: int = 800  # larger clusters are subsampled for speed
+    max_cluster_points: int = 500  # larger clusters are subsampled for speed
     entries: list[str] | None = None  # restrict to these gallery ids
     seed: int = 0
 

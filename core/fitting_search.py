@@ -132,9 +132,10 @@ def fit_on_plane(model: GalleryModel, data_plane: np.ndarray, scale: float | Non
         q = sub @ rest[:3, :3].T + rest[:3, 3]
         height = float(q[:, 2].max())
         if scale is None:
-            scales = [top / height * f for f in (0.92, 1.0, 1.08)]
+            # Stray points above an object lift the cluster's top more often than a hidden top lowers it.
+            scales = [top / height * f for f in (0.65, 0.75, 0.85, 0.95, 1.05)]
         else:
-            if not (0.7 < top / (scale * height) < 1.3):
+            if abs(top - scale * height) > 0.35 * scale * height + scale * 0.015:
                 continue  # the cluster is not as tall as the object lying this way
             scales = [scale]
         up_in_mesh = rest[:3, :3].T @ np.array([0.0, 0.0, 1.0])

@@ -15,7 +15,7 @@ import trimesh
 from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
-from scipy.spatial import QhullError, cKDTree
+from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 KINDS = ("gallery", "plane", "unknown")
 
@@ -168,6 +168,22 @@ def plane_occluder(polygon: np.ndarray, normal: np.ndarray, thickness_m: float =
     return OccluderMesh(name, "plane", vertices, faces, {"points": int(len(polygon)), "thickness_m": float(thickness_m)})
 
 
+def convex_hull_mesh(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices, faces) of the points' convex hull, wound outward; raises QhullError when they are flat.
+
+    Built from scipy's hull directly: trimesh's own winding repair needs networkx, which is not shipped.
+    """
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    hull = ConvexHull(points)
+    faces = hull.simplices.copy()
+    tri = points[faces]
+    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    flip = np.einsum("ij,ij->i", normals, hull.equations[:, :3]) < 0
+    faces[flip] = faces[flip][:, ::-1]
+    used, inverse = np.unique(faces, return_inverse=True)
+    return points[used], inverse.reshape(-1, 3)
+
+
 # ------------------------------------------------------------------ dilation
 
 def offset_vertices(vertices: np.ndarray, faces: np.ndarray, face_offsets: np.ndarray) -> np.ndarray:
@@ -220,9 +236,7 @@ def gallery_occluder(occluder_vertices: np.ndarray, occluder_faces: np.ndarray, 
     source = {"gallery_id": gallery_id} if gallery_id is not None else {}
     mesh = OccluderMesh(name, "gallery", vertices, faces, source)
     if not mesh.is_closed():  # a damaged entry: its hull still hides what is behind it
-        hull = trimesh.Trimesh(vertices, faces, process=True).convex_hull
-        mesh = OccluderMesh(name, "gallery", np.asarray(hull.vertices), np.asarray(hull.faces),
-                            {**source, "fallback": "convex_hull"})
+        mesh = OccluderMesh(name, "gallery", *convex_hull_mesh(vertices), {**source, "fallback": "convex_hull"})
     return dilate(mesh, dilation_m)
 
 
@@ -365,11 +379,10 @@ def unknown_object_occluder(points_xyz: np.ndarray, support_plane, up: np.ndarra
     plane = _support(support_plane, up)
     if plane is None:
         try:
-            hull = trimesh.convex.convex_hull(kept)
+            hull_vertices, hull_faces = convex_hull_mesh(kept)
         except QhullError:
             return fail("the points are flat or collinear, so they enclose no volume")
-        occ = OccluderMesh(name, "unknown", np.asarray(hull.vertices), np.asarray(hull.faces),
-                           {**source, "method": "convex_hull"})
+        occ = OccluderMesh(name, "unknown", hull_vertices, hull_faces, {**source, "method": "convex_hull"})
         return dilate(occ, dilation_m)
 
     normal, offset = plane

@@ -7,11 +7,12 @@ job layer then writes Blender data from it on the main thread. Cancelling raises
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from . import cache
 from .camera import Intrinsics
 from .errors import FootageError
 from .footage import FootageInfo, open_footage
@@ -20,16 +21,11 @@ from .reconstruction import Reconstruction
 from .report import STAGE_NAMES, StageStatus
 from .fitting import fit_gallery, scene_scale_m_per_unit
 from .gallery import Gallery
+from .occluders import gallery_occluder, plane_occluder, unknown_object_occluder
 from .orient import orient_scene, relabel_planes, transform_plane
 from .planes import detect_planes
 from .tracking import TrackOptions, track
 
-#: Stages whose code has not landed yet: reported as skipped, never faked.
-NOT_BUILT = {
-    "occluders": "occluders are not built in this version (issue #6)",
-    "physics": "physics is not built in this version (issue #6)",
-    "preview": "the composite preview is not built in this version (issue #6)",
-}
 
 
 @dataclass
@@ -37,6 +33,8 @@ class ProcessOptions:
     frames: tuple[int, int] | None = None  # inclusive, 1-based; None = the whole clip
     focal_mm: float | None = None  # 35 mm-equivalent prior; None = phone default
     gallery_dir: str | None = None
+    dilation_mm: float = 0.0  # grow occluders at the silhouette (conservative occlusion)
+    cache_dir: str | None = None  # reuse reconstructions keyed by footage and settings
     preview: bool = False
     simulate: bool = False
     track_only: bool = False
@@ -55,6 +53,7 @@ class CoreResult:
     stages: dict[str, StageStatus] = field(default_factory=dict)
     world_from_recon: np.ndarray | None = None  # similarity from the tracker's frame to the oriented world
     gallery: Gallery | None = None
+    occluders: list = field(default_factory=list)
 
     def planes_report(self) -> list[dict]:
         return [p.to_report() for p in self.planes]
@@ -101,12 +100,20 @@ def resolve_frame_range(info: FootageInfo, frames: tuple[int, int] | None) -> tu
     return a, b
 
 
-def _track(result: CoreResult, options: ProcessOptions, progress: ProgressFn, should_cancel: CancelFn) -> None:
-    """Solve the camera; a TrackingError propagates (nothing is written), tripod mode is 'degraded'."""
+def run_tracking(result: CoreResult, options: ProcessOptions, progress: ProgressFn = no_progress,
+                 should_cancel: CancelFn = never_cancel) -> None:
+    """Solve the camera (or reuse a cached solve); a TrackingError propagates, tripod mode is 'degraded'."""
     t0 = time.perf_counter()
     a, b = result.frame_range
-    rec = track(result.footage, TrackOptions(frame_start=a, frame_end=b, focal_mm=options.focal_mm),
-                progress, should_cancel)
+    track_options = TrackOptions(frame_start=a, frame_end=b, focal_mm=options.focal_mm)
+    key = cache.tracking_key(result.footage.path, asdict(track_options)) if options.cache_dir else None
+    rec = cache.load_reconstruction(options.cache_dir, key) if key else None
+    if rec is None:
+        rec = track(result.footage, track_options, progress, should_cancel)
+        if key:
+            cache.save_reconstruction(options.cache_dir, key, rec)
+    else:
+        progress(1.0, "Reused the cached camera solve")
     result.reconstruction = rec
     if rec.mode == "tripod":
         reason = rec.quality.get("mode_reason") or "too little parallax: solved as a tripod (rotation-only) shot"
@@ -115,8 +122,8 @@ def _track(result: CoreResult, options: ProcessOptions, progress: ProgressFn, sh
         result.stages["tracking"] = StageStatus("done", seconds=time.perf_counter() - t0)
 
 
-def _orient_and_fit(result: CoreResult, options: ProcessOptions, progress: ProgressFn,
-                    should_cancel: CancelFn) -> None:
+def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: ProgressFn = no_progress,
+                       should_cancel: CancelFn = never_cancel) -> None:
     """Planes → Z-up metric world → gallery fits; a fitted known-size object sets the final scale.
 
     The first orientation uses the best scale known without the gallery (default camera
@@ -170,27 +177,62 @@ def _orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Progr
     progress(1.0, "Oriented")
 
 
-def run_core(footage_path: str | Path, options: ProcessOptions | None = None,
-             progress: ProgressFn = no_progress, should_cancel: CancelFn = never_cancel) -> CoreResult:
-    options = options or ProcessOptions()
+def run_occluders(result: CoreResult, options: ProcessOptions) -> None:
+    """Closed holdout meshes: fitted objects (their gallery occluder), walls and other non-support
+    planes (slabs), and unknown objects (a height field over their support plane, or a hull)."""
     t0 = time.perf_counter()
-    progress(0.0, "Reading footage")
+    dilation_m = options.dilation_mm / 1000.0
+    occluders, reasons = [], []
+    for i, plane in enumerate(result.planes):
+        if plane.label not in ("floor", "table"):
+            occluders.append(plane_occluder(plane.polygon, plane.normal, name=f"Plane {i} ({plane.label})"))
+    supports = {p.label: p for p in result.planes if p.label in ("floor", "table")}
+    points = result.reconstruction.points_xyz
+    for i, obj in enumerate(result.objects):
+        if obj.gallery_id is not None:
+            entry = result.gallery.get(obj.gallery_id)
+            mesh = result.gallery.load_model(obj.gallery_id).occluder
+            occluders.append(gallery_occluder(mesh.vertices, mesh.faces, obj.world_from_object, dilation_m,
+                                              name=entry.name, gallery_id=entry.id))
+        else:
+            occ = unknown_object_occluder(points[obj.point_indices], supports.get(obj.support_plane), (0.0, 0.0, 1.0),
+                                          dilation_m, name=f"Unknown {i}", reasons=reasons)
+            if occ is not None:
+                occluders.append(occ)
+    result.occluders = occluders
+    status = "done" if occluders else "degraded"
+    reason = "; ".join(reasons) if reasons else ("" if occluders else "nothing to occlude: no walls or objects found")
+    result.stages["occluders"] = StageStatus(status, reason, time.perf_counter() - t0)
+
+
+def prepare(footage_path: str | Path, options: ProcessOptions) -> CoreResult:
+    """Probe the footage and start a result with the prior intrinsics (the footage stage)."""
+    t0 = time.perf_counter()
     info = open_footage(footage_path)
     frame_range = resolve_frame_range(info, options.frames)
     intrinsics = Intrinsics.phone_default(info.width, info.height, options.focal_mm)
     source = "user_focal_mm" if options.focal_mm else "phone_default"
     result = CoreResult(info, intrinsics, source, frame_range)
     result.stages["footage"] = StageStatus("done", seconds=time.perf_counter() - t0)
+    return result
+
+
+def run_core(footage_path: str | Path, options: ProcessOptions | None = None,
+             progress: ProgressFn = no_progress, should_cancel: CancelFn = never_cancel) -> CoreResult:
+    """Every core stage in order: footage, tracking, orient + gallery fit, occluders."""
+    options = options or ProcessOptions()
+    progress(0.0, "Reading footage")
+    result = prepare(footage_path, options)
     check_cancel(should_cancel)
-    _track(result, options, sub_progress(progress, 0.02, 0.7), should_cancel)
+    run_tracking(result, options, sub_progress(progress, 0.02, 0.7), should_cancel)
     if options.track_only:
         for name in STAGE_NAMES[2:]:
             result.stages[name] = StageStatus("skipped", "track only")
     else:
         check_cancel(should_cancel)
-        _orient_and_fit(result, options, sub_progress(progress, 0.7, 0.98), should_cancel)
-    for name, reason in NOT_BUILT.items():
-        result.stages.setdefault(name, StageStatus("skipped", reason))
+        run_orient_and_fit(result, options, sub_progress(progress, 0.7, 0.95), should_cancel)
+        check_cancel(should_cancel)
+        run_occluders(result, options)
     progress(1.0, "Done")
     return result
 

@@ -323,8 +323,11 @@ def _grow_plane(sub, normals, owner, members, threshold, src, dst, rng, opts: Pl
             grown = _connected_to(free & (resid < band) & facing, inliers, src, dst)
             if len(grown) < 3:
                 break
+            converged = len(grown) == len(inliers) and np.array_equal(grown, inliers)
             inliers = grown
             normal, offset = fit_plane(sub[inliers])
+            if converged:
+                break
         if len(inliers) < min_points:
             return None
         resid = np.abs(sub @ normal + offset)
@@ -342,12 +345,15 @@ def _components(n: int, src: np.ndarray, dst: np.ndarray) -> tuple[int, np.ndarr
 
 def _connected_to(band: np.ndarray, core: np.ndarray, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     """Points of `band` linked through k-NN edges inside the band to any point of `core`."""
-    keep = band[src] & band[dst]
-    _, comp = _components(len(band), src[keep], dst[keep])
     core = core[band[core]]
     if not len(core):
         return core
-    return np.flatnonzero(band & np.isin(comp, np.unique(comp[core])))
+    nodes = np.flatnonzero(band)
+    local = np.full(len(band), -1)
+    local[nodes] = np.arange(len(nodes))
+    keep = band[src] & band[dst]
+    _, comp = _components(len(nodes), local[src[keep]], local[dst[keep]])
+    return nodes[np.isin(comp, np.unique(comp[local[core]]))]
 
 
 def _is_planar(points: np.ndarray, normal: np.ndarray, offset: float, threshold: float) -> bool:

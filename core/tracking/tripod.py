@@ -138,6 +138,7 @@ def _fit_with_focal(cam: CameraModel, frames, R0, obs, rows, refine_k1: bool):
 def solve_tripod(obs: Observations, cam: CameraModel, keyframes: list[int], refine_focal: bool,
                  refine_k1: bool, progress, should_cancel, max_error_px: float = 1.0) -> TripodSolution | None:
     """Rotation-only solve of every frame; None when a rotation model does not fit the tracks."""
+    cv2.setRNGSeed(0)  # MAGSAC homographies seed the focal search: keep runs reproducible
     R0 = {keyframes[0]: np.eye(3)}
     for a, b in zip(keyframes[:-1], keyframes[1:]):
         check_cancel(should_cancel)
@@ -150,32 +151,44 @@ def solve_tripod(obs: Observations, cam: CameraModel, keyframes: list[int], refi
     rows = np.concatenate([obs.rows(k) for k in keyframes])
     rows = rows[_tracks_seen_twice(obs.track[rows])]
     if refine_focal:
-        cam, R_key, _, _, err, _ = _fit_with_focal(cam, keyframes, R0, obs, rows, refine_k1)
-    else:
-        cam, R_key, _, _, err, _ = _fit(cam, keyframes, R0, obs, rows, False, refine_k1)
+        cam, R0, _, _, _, _ = _fit_with_focal(cam, keyframes, R0, obs, rows, refine_k1)
+    cam, R_key, _, _, err, _ = _fit(cam, keyframes, R0, obs, rows, False, False)
     inl = err < 3 * max_error_px
     if inl.mean() < 0.7 or err[inl].mean() > max_error_px:
         return None
     check_cancel(should_cancel)
-    # every frame from its nearest keyframe, then one joint fit with the outliers left out
-    key_arr = np.array(keyframes)
-    R_all = dict(R_key)
+    progress(0.6, "solving every frame")
+    # every other frame: rotation aligning its rays with the keyframe rays (Kabsch), no refit
+    cam, R_all, tracks, dirs, err, _ = _fit(cam, keyframes, R_key, obs, rows[inl], False, False, max_nfev=10)
+    dir_of_track = np.full((obs.n_tracks, 3), np.nan)
+    dir_of_track[tracks] = dirs
     for f in obs.frames.tolist():
         if f in R_all:
             continue
-        k = int(key_arr[np.argmin(np.abs(key_arr - f))])
-        ra, rb = obs.common(k, f)
-        rel = rotation_between(cam, obs.xy[ra], obs.xy[rb])
-        if rel is not None:
-            R_all[f] = rel[0] @ R_key[k]
-    progress(0.6, "refining every frame")
-    frames = [keyframes[0]] + sorted(f for f in R_all if f != keyframes[0])
-    rows = np.concatenate([obs.rows(f) for f in frames])
-    rows = rows[_tracks_seen_twice(obs.track[rows])]
-    cam, R_all, tracks, dirs, err, _ = _fit(cam, frames, R_all, obs, rows, False, False)
-    keep = err < 3 * max_error_px
-    cam, R_all, tracks, dirs, err, _ = _fit(cam, frames, R_all, obs, rows[keep], False, False, max_nfev=15)
-    return TripodSolution(cam, R_all, tracks, dirs, float(err.mean()))
+        r = obs.rows(f)
+        d = dir_of_track[obs.track[r]]
+        ok = np.isfinite(d[:, 0])
+        if ok.sum() < 12:
+            continue
+        R_all[f] = _kabsch(d[ok], _rays(cam, obs.xy[r[ok]]))
+    # rays of the tracks no keyframe saw, averaged over the frames that did
+    rows = np.concatenate([obs.rows(f) for f in R_all])
+    rows = rows[~np.isfinite(dir_of_track[obs.track[rows], 0])]
+    if len(rows):
+        world = np.einsum("nji,nj->ni", np.stack([R_all[int(f)] for f in obs.frame[rows]]), _rays(cam, obs.xy[rows]))
+        acc = np.zeros((obs.n_tracks, 3))
+        np.add.at(acc, obs.track[rows], world)
+        new = np.unique(obs.track[rows])
+        dir_of_track[new] = acc[new] / np.linalg.norm(acc[new], axis=1, keepdims=True)
+    tracks = np.flatnonzero(np.isfinite(dir_of_track[:, 0]))
+    return TripodSolution(cam, R_all, tracks, dir_of_track[tracks], float(err.mean()))
+
+
+def _kabsch(world: np.ndarray, cam_rays: np.ndarray) -> np.ndarray:
+    """cam_from_world rotation best mapping world rays onto camera rays (least squares)."""
+    U, _, Vt = np.linalg.svd(cam_rays.T @ world)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
 
 
 def _tracks_seen_twice(track: np.ndarray) -> np.ndarray:

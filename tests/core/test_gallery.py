@@ -91,17 +91,24 @@ def test_formats_units_and_up_axis(tmp_path):
     assert g.check() == []
 
 
+def _write(path, content):
+    (path.write_bytes if isinstance(content, bytes) else path.write_text)(content)
+    return path
+
+
+_CLOUD_PLY = ("ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\n"
+              "end_header\n0 0 0\n1 1 1\n")
+
+
 @pytest.mark.parametrize("make, message", [
     (lambda p: p / "missing.obj", "not found"),
-    (lambda p: (p / "empty.obj").write_text("") or p / "empty.obj", "no triangles"),
-    (lambda p: (p / "junk.ply").write_bytes(b"ply\nformat nonsense\n\x00\x01") or p / "junk.ply", "cannot read"),
-    (lambda p: (p / "cloud.ply").write_text("ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\n"
-                                             "property float y\nproperty float z\nend_header\n0 0 0\n1 1 1\n")
-     or p / "cloud.ply", "no triangles"),
-    (lambda p: (p / "flat.obj").write_text("v 0 0 0\nv 0 0 0\nv 0 0 0\nf 1 2 3\n") or p / "flat.obj", "zero size"),
+    (lambda p: _write(p / "empty.obj", ""), "no triangles"),
+    (lambda p: _write(p / "junk.ply", b"ply\nformat nonsense\n\x00\x01"), "cannot read"),
+    (lambda p: _write(p / "cloud.ply", _CLOUD_PLY), "no triangles"),
+    (lambda p: _write(p / "flat.obj", "v 0 0 0\nv 0 0 0\nv 0 0 0\nf 1 2 3\n"), "zero size"),
     (lambda p: _box_mm(p / "mm.obj", (60.0, 40.0, 20.0)), "--unit mm"),
     (lambda p: _box_mm(p / "tiny.obj", (0.001, 0.002, 0.001)), "not a plausible object size"),
-    (lambda p: (p / "f.txt").write_text("hello") or p / "f.txt", "unsupported mesh format"),
+    (lambda p: _write(p / "f.txt", "hello"), "unsupported mesh format"),
 ])
 def test_bad_sources_raise_specific_errors(tmp_path, make, message):
     g = Gallery.create(tmp_path / "g")

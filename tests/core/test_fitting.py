@@ -1,0 +1,166 @@
+"""Gallery fitting on synthetic sparse clouds with known poses: identity, pose, scale, symmetry, rejection."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+import trimesh
+
+from core.camera import Intrinsics
+from core.errors import Cancelled
+from core.fitting import FitOptions, fit_gallery, scene_scale_m_per_unit
+from core.gallery import Gallery
+from core.gallery_symmetry import rotation_error_deg
+
+
+@dataclass
+class _Plane:  # the fields fitting reads from core.planes.Plane
+    normal: np.ndarray
+    offset: float
+    inlier_indices: np.ndarray
+    polygon: np.ndarray
+    label: str = "floor"
+
+
+@pytest.fixture(scope="module")
+def gallery(ycb_dir, tmp_path_factory) -> Gallery:
+    g = Gallery.create(tmp_path_factory.mktemp("fit") / "g")
+    for name, sym in (("YcbTomatoSoupCan", "rotational:Z"), ("YcbPowerDrill", "none"), ("YcbGelatinBox", "none"),
+                      ("YcbBanana", "none")):
+        g.add(ycb_dir / name / "model.obj", name=name, symmetry=sym, proxy="hull")
+    return g
+
+
+def _pose(model, stable: int, yaw_deg: float, xy) -> np.ndarray:
+    rz = trimesh.transformations.rotation_matrix(np.radians(yaw_deg), [0, 0, 1])
+    rz[:2, 3] = xy
+    return rz @ model.stable_transforms[stable]
+
+
+def _object_points(rng, surface_pts, world_from_object, n, sigma, outlier_fraction):
+    pts = trimesh.transform_points(surface_pts, world_from_object)
+    pts = pts[pts[:, 2] > 0.004]  # the underside is not seen
+    surf = pts[rng.choice(len(pts), n, replace=False)] + rng.normal(0, sigma, (n, 3))
+    lo, hi = pts.min(axis=0) - 0.01, pts.max(axis=0) + 0.01
+    lo[2] = 0.0
+    n_out = int(n * outlier_fraction / (1 - outlier_fraction))
+    return np.concatenate([surf, rng.uniform(lo, hi, (n_out, 3))])
+
+
+def _scene(objects, rng, units_per_m=1.0, floor_points=800):
+    """objects: list of (surface points in object frame, world_from_object, n surface points)."""
+    floor = np.column_stack([rng.uniform(-0.6, 0.6, (floor_points, 2)), rng.normal(0, 0.001, floor_points)])
+    clouds = [_object_points(rng, p, tf, n, 0.002, 0.35) for p, tf, n in objects]
+    points = np.concatenate([floor] + clouds) * units_per_m
+    plane = _Plane(np.array([0.0, 0.0, 1.0]), 0.0, np.arange(floor_points), np.zeros((0, 3)))
+    return points, [plane]
+
+
+def _errors(model, est, truth, units_per_m=1.0, symmetry="none"):
+    s = np.cbrt(np.linalg.det(est[:3, :3]))
+    rot = rotation_error_deg(est[:3, :3] / s, truth[:3, :3], symmetry)
+    c_est = trimesh.transform_points(model.center[None], est)[0] / units_per_m
+    c_true = trimesh.transform_points(model.center[None], truth)[0]
+    return rot, float(np.linalg.norm(c_est - c_true))
+
+
+def test_known_scale_fits_exact_poses_with_noise_and_outliers(gallery):
+    rng = np.random.default_rng(1)
+    drill, box = gallery.load_model("ycbpowerdrill"), gallery.load_model("ycbgelatinbox")
+    t_drill, t_box = _pose(drill, 0, 37.0, (0.25, 0.1)), _pose(box, 0, -64.0, (-0.2, -0.15))
+    points, planes = _scene([(drill.points, t_drill, 200), (box.points, t_box, 120)], rng)
+    fits = fit_gallery(points, planes, gallery, scale_known=True)
+    by_id = {f.gallery_id: f for f in fits}
+    assert set(by_id) == {"ycbpowerdrill", "ycbgelatinbox"}
+    for model, truth in ((drill, t_drill), (box, t_box)):
+        f = by_id[model.entry.id]
+        rot, trans = _errors(model, f.world_from_object, truth, symmetry=model.entry.detected_symmetry)
+        assert rot < 3.0 and trans < 0.005
+        assert f.inlier_ratio > 0.5 and f.residual_m < 0.004 and f.scale_m_per_unit is None
+        assert f.support_plane == "floor" and not f.moving
+        # The points reported are on the fitted object, not on the floor or the other object.
+        on = trimesh.transform_points(points[f.point_indices], np.linalg.inv(f.world_from_object))
+        assert np.median(model.tree.query(on)[0]) < 0.004
+    report = by_id["ycbpowerdrill"].to_report()
+    assert set(report) >= {"gallery_id", "world_from_object", "score", "inlier_ratio", "residual_m", "points", "bbox"}
+    assert np.array(report["world_from_object"]).shape == (4, 4) and report["bbox"] is None
+
+
+def test_unknown_scale_recovers_the_scene_scale(gallery):
+    rng = np.random.default_rng(2)
+    drill, banana = gallery.load_model("ycbpowerdrill"), gallery.load_model("ycbbanana")
+    t_drill, t_banana = _pose(drill, 1, 120.0, (0.2, -0.2)), _pose(banana, 0, 10.0, (-0.25, 0.1))
+    units = 3.7  # the SfM cloud is 3.7 units per metre
+    points, planes = _scene([(drill.points, t_drill, 200), (banana.points, t_banana, 150)], rng, units)
+    fits = fit_gallery(points, planes, gallery, scale_known=False)
+    by_id = {f.gallery_id: f for f in fits}
+    assert set(by_id) == {"ycbpowerdrill", "ycbbanana"}
+    for model, truth in ((drill, t_drill), (banana, t_banana)):
+        f = by_id[model.entry.id]
+        assert f.scale_m_per_unit == pytest.approx(1 / units, rel=0.02)
+        rot, trans = _errors(model, f.world_from_object, truth, units, model.entry.detected_symmetry)
+        assert rot < 3.0 and trans < 0.006
+    assert scene_scale_m_per_unit(fits) == pytest.approx(1 / units, rel=0.02)
+
+
+def test_symmetric_can_reports_undetermined_yaw(gallery):
+    rng = np.random.default_rng(3)
+    can = gallery.load_model("ycbtomatosoupcan")
+    upright = int(np.argmax([abs((tf[:3, :3].T @ [0, 0, 1])[2]) for tf in can.stable_transforms]))
+    truth = _pose(can, upright, 71.0, (0.1, 0.1))
+    points, planes = _scene([(can.points, truth, 120)], rng)
+    (fit,) = fit_gallery(points, planes, gallery, scale_known=True)
+    assert fit.gallery_id == "ycbtomatosoupcan"
+    rot, trans = _errors(can, fit.world_from_object, truth, symmetry="rotational:Z,n-fold:X:2")
+    assert rot < 3.0 and trans < 0.004
+    assert any("yaw not determined" in w for w in fit.warnings)
+
+
+def test_distractor_is_kept_as_unknown_object(gallery):
+    rng = np.random.default_rng(4)
+    cone = trimesh.creation.cone(0.06, 0.12, sections=48)
+    pts, _ = trimesh.sample.sample_surface(cone, 20000, seed=1)
+    tf = np.eye(4)
+    tf[:2, 3] = (-0.1, 0.2)
+    points, planes = _scene([(pts, tf, 200)], rng)
+    (obj,) = fit_gallery(points, planes, gallery, scale_known=True)
+    assert obj.gallery_id is None and obj.warnings
+    lo, hi = obj.bbox_world
+    np.testing.assert_allclose(lo[:2], [-0.16, 0.14], atol=0.015)
+    np.testing.assert_allclose(hi, [-0.04, 0.26, 0.12], atol=0.015)
+    assert obj.to_report()["bbox"]["max"] == pytest.approx(list(hi))
+
+
+def test_free_space_violation_rejects_a_fit(gallery):
+    """A box-shaped cluster that the cameras saw straight through (e.g. a reflection) is not a gallery box."""
+    rng = np.random.default_rng(5)
+    box = gallery.load_model("ycbgelatinbox")
+    truth = _pose(box, 0, 20.0, (0.0, 0.0))
+    points, planes = _scene([(box.points, truth, 150)], rng)
+    # A wall of points behind the box at y = 0.3 that a camera at y = -0.5 saw through the box.
+    wall = np.column_stack([rng.uniform(-0.03, 0.03, 60), np.full(60, 0.3), rng.uniform(0.01, 0.06, 60)])
+    points = np.concatenate([points, wall])
+    first_wall = len(points) - len(wall)
+    world_from_cam = np.eye(4)
+    world_from_cam[:3, :3] = [[1, 0, 0], [0, 0, 1], [0, -1, 0]]  # OpenCV camera looking along +y
+    world_from_cam[:3, 3] = (0.0, -0.5, 0.04)
+    cameras = [(world_from_cam, Intrinsics.phone_default(1920, 1080))]
+    observations = np.array([[first_wall + i, 1, 0.0, 0.0] for i in range(len(wall))], dtype=float)
+    accepted = fit_gallery(points, planes, gallery, scale_known=True)
+    assert [f.gallery_id for f in accepted if f.gallery_id] == ["ycbgelatinbox"]
+    checked = fit_gallery(points, planes, gallery, cameras=cameras, observations=observations, scale_known=True)
+    box_obj = min(checked, key=lambda f: np.linalg.norm(f.world_from_object[:2, 3]))
+    assert box_obj.gallery_id is None and "free-space" in box_obj.warnings[0]
+
+
+def test_cancel_and_restricted_entries(gallery):
+    rng = np.random.default_rng(6)
+    drill = gallery.load_model("ycbpowerdrill")
+    points, planes = _scene([(drill.points, _pose(drill, 0, 0.0, (0.0, 0.0)), 150)], rng)
+    with pytest.raises(Cancelled):
+        fit_gallery(points, planes, gallery, should_cancel=lambda: True)
+    (only,) = fit_gallery(points, planes, gallery, options=FitOptions(entries=["ycbgelatinbox", "ycbbanana"]))
+    assert only.gallery_id is None  # the drill is not among the allowed entries
+    (floating,) = fit_gallery(points + [0, 0, 0.3], planes, gallery)
+    assert floating.gallery_id is None and "no detected plane" in floating.warnings[0]
