@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import tomllib
+import copy
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,7 +18,7 @@ import numpy as np
 from ..core import pipeline
 from ..core.atomic import atomic_path, write_json
 from ..core.pointio import write_ply
-from ..core.progress import CancelFn, ProgressFn, never_cancel, no_progress, sub_progress
+from ..core.progress import CancelFn, ProgressFn, check_cancel, never_cancel, no_progress, sub_progress
 from ..core.report import ReportInputs, StageStatus, build_report
 from . import compositing, preview, rigid_bodies, scene_writer, virtual
 
@@ -45,6 +46,29 @@ def compute(footage_path: str, options: pipeline.ProcessOptions,
     return pipeline.run_core(footage_path, options, progress, should_cancel)
 
 
+#: The UI's steps, in pipeline order; running one runs whatever it needs before it.
+STEPS = ("track", "orient", "fit_gallery", "occluders")
+
+
+def compute_steps(footage_path: str, options: pipeline.ProcessOptions, upto: str,
+                  progress: ProgressFn = no_progress, should_cancel: CancelFn = never_cancel) -> pipeline.CoreResult:
+    """Run every step up to `upto` into a fresh result (tracking comes from the disk cache when the
+    footage and settings are unchanged), so a cancelled or failed step leaves nothing half-updated."""
+    level = STEPS.index(upto)
+    result = pipeline.prepare(footage_path, options)
+    pipeline.run_tracking(result, options, sub_progress(progress, 0.0, 0.7), should_cancel)
+    if level >= 1:
+        check_cancel(should_cancel)
+        fit_options = copy.copy(options)
+        if level == 1:
+            fit_options.gallery_dir = None
+        pipeline.run_orient_and_fit(result, fit_options, sub_progress(progress, 0.7, 0.95), should_cancel)
+    if level >= 3:
+        pipeline.run_occluders(result, options)
+    progress(1.0, "Done")
+    return result
+
+
 def apply_to_scene(scene: bpy.types.Scene, result: pipeline.CoreResult) -> AppliedScene:
     """Write the footage, camera, solve and points into `scene` (main thread only)."""
     clip = scene_writer.load_footage(scene, result.footage)
@@ -52,13 +76,19 @@ def apply_to_scene(scene: bpy.types.Scene, result: pipeline.CoreResult) -> Appli
     rec = result.reconstruction
     scene_writer.apply_intrinsics(cam, clip, rec.intrinsics if rec is not None else result.intrinsics)
     applied = AppliedScene(clip, cam)
+    settings = scene.ar_scene
     if rec is not None:
         scene_writer.animate_camera(cam, rec)
         scene_writer.write_points(scene, rec)
         applied.track_count = scene_writer.write_tracks(clip, rec)
-        settings = scene.ar_scene
         settings.frames_registered = len(rec.frames)
         settings.solve_error_px = float(rec.quality.get("mean_reprojection_error_px", 0.0) or 0.0)
+        settings.solve_mode = rec.mode
+    settings.planes_found = len(result.planes)
+    settings.scale_source = (result.orientation or {}).get("scale", {}).get("source", "") if result.orientation else ""
+    settings.objects_fitted = sum(o.gallery_id is not None for o in result.objects)
+    settings.occluders_built = len(result.occluders)
+    settings.last_error = ""
     scene_writer.write_planes(scene, result.planes)
     if result.gallery is not None:
         scene_writer.write_fitted_objects(scene, result.objects, result.gallery)

@@ -16,6 +16,14 @@ class ARSceneSettings(bpy.types.PropertyGroup):
                                      description="Last footage frame to track; 0 tracks to the end")
     gallery_dir: bpy.props.StringProperty(name="Gallery", subtype="DIR_PATH",
                                           description="Scan gallery folder used by Gallery Fit")
+    dilation_mm: bpy.props.FloatProperty(
+        name="Occluder Dilation", default=0.0, min=0.0, soft_max=20.0, precision=1,
+        description="Grow fitted-object and unknown-object occluders by this many millimetres (conservative edges)")
+    preview_samples: bpy.props.IntProperty(name="Preview Samples", default=16, min=1, soft_max=256,
+                                           description="Cycles samples per pixel for the preview render")
+    scale_distance_m: bpy.props.FloatProperty(
+        name="Distance", default=1.0, min=1e-4, unit="LENGTH",
+        description="Real distance between the two selected points, for Set Scale")
     output_dir: bpy.props.StringProperty(name="Output", subtype="DIR_PATH", default="//ar_scene",
                                          description="Folder for report.json, points.ply and preview.mp4")
     # State written by the jobs (read-only in the UI).
@@ -26,6 +34,15 @@ class ARSceneSettings(bpy.types.PropertyGroup):
                                              description="Frames the camera solve registered")
     solve_error_px: bpy.props.FloatProperty(name="Solve Error", default=0.0, precision=3,
                                             description="Mean reprojection error of the solve, in pixels")
+    solve_mode: bpy.props.StringProperty(name="Solve Mode", default="",
+                                         description="full (6-DoF) or tripod (rotation only)")
+    planes_found: bpy.props.IntProperty(name="Planes", default=0, description="Planes found by Orient")
+    scale_source: bpy.props.StringProperty(name="Scale Source", default="",
+                                           description="Where the scene's metric scale came from")
+    objects_fitted: bpy.props.IntProperty(name="Objects Fitted", default=0,
+                                          description="Gallery objects fitted to the footage")
+    occluders_built: bpy.props.IntProperty(name="Occluders", default=0, description="Holdout meshes built")
+    last_error: bpy.props.StringProperty(name="Last Error", default="", description="The last step's error, if any")
 
 
 CLASSES = (ARSceneSettings,)

@@ -3,11 +3,13 @@ from __future__ import annotations
 
 import bpy
 
-from . import preferences, properties
-from ..operators import footage as op_footage, pipeline as op_pipeline
+from . import gallery_browser, preferences, properties
+from ..operators import edit as op_edit, footage as op_footage, gallery as op_gallery, output as op_output
+from ..operators import steps as op_steps
 from ..panels import main as panel_main
 
-_MODULES = (preferences, properties, op_footage, op_pipeline, panel_main)
+_MODULES = (preferences, properties, gallery_browser, op_footage, op_steps, op_edit, op_output, op_gallery,
+            panel_main)
 _cli_handle = None
 
 

@@ -310,6 +310,8 @@ def gallery_mesh(gallery, entry) -> bpy.types.Mesh:
     tm = trimesh.load(str(Path(gallery.root) / entry.path("mesh")), force="mesh", process=False)
     mesh = mesh_from_arrays(name, np.asarray(tm.vertices), np.asarray(tm.faces))
     mesh["ar_gallery_updated"] = entry.updated
+    mesh.asset_mark()  # the gallery's scans show up in the Asset Browser (Current File)
+    mesh.asset_data.description = f"AR Scene gallery entry {entry.id} ({entry.name})"
     return mesh
 
 

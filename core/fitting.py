@@ -22,7 +22,7 @@ import numpy as np
 from .camera import invert_rigid
 from .errors import GalleryError
 from .fitting_cluster import Cluster, find_clusters
-from .fitting_search import PlaneFit, _icp, _to_mesh, fit_on_plane, plane_from_object, truncated_score
+from .fitting_search import PlaneFit, evaluate_fit, fit_on_plane, icp_on_plane
 from .fitting_verify import free_space_violations
 from .gallery import Gallery, GalleryModel
 from .gallery_symmetry import continuous_axes
@@ -37,6 +37,7 @@ class FitOptions:
     min_score: float = 0.3  # truncated-quadratic score of the whole cluster
     min_inlier_ratio: float = 0.35
     min_coverage: float = 0.75  # of the model's exposed surface, the fraction with inliers nearby
+    min_concentration: float = 3.0  # points must pile up on the surface (see fitting_search.surface_concentration)
     ambiguity_margin: float = 0.04  # the best entry must beat the runner-up by this score
     max_blocked_ratio: float = 0.1  # of the sight lines passing the object, at most this many may go through it
     min_blocked: int = 3
@@ -171,6 +172,9 @@ class _ClusterFitter:
         elif f.coverage < o.min_coverage:
             why = (f"best match {best.entry_id} leaves {1 - f.coverage:.0%} of its surface without points "
                    f"(coverage {f.coverage:.2f} < {o.min_coverage:.2f})")
+        elif f.concentration < o.min_concentration:
+            why = (f"best match {best.entry_id} does not follow the points' surface (concentration "
+                   f"{f.concentration:.1f} < {o.min_concentration:.1f})")
         elif len(found) > 1 and best.rank - found[1].rank < o.ambiguity_margin:
             why = (f"ambiguous: {best.entry_id} (rank {best.rank:.2f}) and {found[1].entry_id} "
                    f"({found[1].rank:.2f}) fit equally well")
@@ -255,16 +259,16 @@ def _refine_scale(fitter: _ClusterFitter, cluster: Cluster, idx: np.ndarray, can
     """Free the scale of a fit made at the scene's consensus scale, to report the scale this object implies."""
     model = fitter.models[cand.entry_id]
     f = cand.fit
-    pts = fitter.points[idx]
-    world_from_plane = cluster.support.world_from_plane(np.median(pts, axis=0))
+    world_from_plane = cluster.support.world_from_plane(np.median(fitter.points[idx], axis=0))
     plane_from_world = invert_rigid(world_from_plane)
-    data = pts @ plane_from_world[:3, :3].T + plane_from_world[:3, 3]
+    data = fitter.points[idx] @ plane_from_world[:3, :3].T + plane_from_world[:3, 3]
     rest = model.stable_transforms[f.stable_index]
-    yaw, t_xy, s = _icp(model, data, rest, f.yaw, f.t_xy, f.scale, True, fitter.opts.inlier_m, 10)
-    p_from_o = plane_from_object(rest, yaw, t_xy, s)
-    dist, _ = model.tree.query(_to_mesh(data, p_from_o))
-    if truncated_score(dist, fitter.opts.inlier_m) < f.score - 0.02:
-        s, p_from_o = f.scale, f.plane_from_object  # freeing the scale made it worse: keep the consensus fit
-    obj.world_from_object = world_from_plane @ p_from_o
-    obj.scale_m_per_unit = 1.0 / s
+    yaw, t_xy, s = icp_on_plane(model, data, rest, f.yaw, f.t_xy, f.scale, True, fitter.opts.inlier_m, 10)
+    free = evaluate_fit(model, data, f.stable_index, yaw, t_xy, s, fitter.opts.inlier_m)
+    if free.score >= f.score - 0.02:  # keep the consensus fit if freeing the scale made it clearly worse
+        f = free
+    obj.world_from_object = world_from_plane @ f.plane_from_object
+    obj.score, obj.inlier_ratio, obj.residual_m = f.score, f.inlier_ratio, f.residual_m
+    obj.point_indices = idx[f.dist_m < 2.0 * fitter.opts.inlier_m]
+    obj.scale_m_per_unit = 1.0 / f.scale
     return obj

@@ -29,6 +29,7 @@ class PlaneFit:
     inlier_ratio: float
     residual_m: float
     coverage: float  # of the exposed model surface, the fraction with inliers nearby
+    concentration: float  # point density within τ/2 of the surface over the density τ/2–2τ from it
     dist_m: np.ndarray  # per cluster point, distance to the model surface (metres)
     plane_from_object: np.ndarray  # 4×4 (with scale)
 
@@ -71,20 +72,20 @@ def surface_coverage(model: GalleryModel, rest_from_mesh: np.ndarray, inliers_me
     return float(np.mean(np.isfinite(d)))
 
 
-def _to_mesh(points_plane: np.ndarray, p_from_o: np.ndarray) -> np.ndarray:
+def to_mesh_frame(points_plane: np.ndarray, p_from_o: np.ndarray) -> np.ndarray:
     """Inverse of a similarity (s·R, t) without a general matrix inverse: (p − t)·R / s."""
     lin = p_from_o[:3, :3]
     return (points_plane - p_from_o[:3, 3]) @ lin / float(lin[:, 0] @ lin[:, 0])
 
 
-def _icp(model: GalleryModel, data: np.ndarray, rest: np.ndarray, yaw: float, t_xy: np.ndarray, scale: float,
-         free_scale: bool, tau_m: float, iterations: int) -> tuple[float, np.ndarray, float]:
+def icp_on_plane(model: GalleryModel, data: np.ndarray, rest: np.ndarray, yaw: float, t_xy: np.ndarray, scale: float,
+                 free_scale: bool, tau_m: float, iterations: int) -> tuple[float, np.ndarray, float]:
     """Robust point-to-plane Gauss–Newton over (yaw, tx, ty[, log scale]) with shrinking Tukey weights."""
     r_rest, t_rest = rest[:3, :3], rest[:3, 3]
     t_xy = np.array(t_xy, dtype=np.float64)
     for it in range(iterations):
         p_from_o = plane_from_object(rest, yaw, t_xy, scale)
-        dist, idx = model.coarse_tree.query(_to_mesh(data, p_from_o), distance_upper_bound=8.0 * tau_m)
+        dist, idx = model.coarse_tree.query(to_mesh_frame(data, p_from_o), distance_upper_bound=8.0 * tau_m)
         ok = np.isfinite(dist)
         cutoff = tau_m * (5.0 - 3.0 * it / max(iterations - 1, 1))  # 5τ → 2τ
         w = np.where(ok & (dist < cutoff), (1.0 - (np.minimum(dist, cutoff) / cutoff) ** 2) ** 2, 0.0)
@@ -149,7 +150,7 @@ def fit_on_plane(model: GalleryModel, data_plane: np.ndarray, scale: float | Non
                 starts.append((k, float(yaw), centre_xy - s * mid, s))
     if not starts:
         return None
-    mesh_pts = np.concatenate([_to_mesh(coarse, plane_from_object(model.stable_transforms[k], y, t, s))
+    mesh_pts = np.concatenate([to_mesh_frame(coarse, plane_from_object(model.stable_transforms[k], y, t, s))
                                for k, y, t, s in starts])
     d, _ = model.coarse_tree.query(mesh_pts, distance_upper_bound=2.0 * tau_m)
     d = np.minimum(d, 2.0 * tau_m).reshape(len(starts), len(coarse))
@@ -157,9 +158,8 @@ def fit_on_plane(model: GalleryModel, data_plane: np.ndarray, scale: float | Non
     best: PlaneFit | None = None
     for i in np.argsort(-coarse_scores)[:n_refine]:
         k, yaw, t_xy, s = starts[i]
-        rest = model.stable_transforms[k]
-        yaw, t_xy, s = _icp(model, data_plane, rest, yaw, t_xy, s, scale is None, tau_m, icp_iterations)
-        p_from_o = plane_from_object(rest, yaw, t_xy, s)
+        yaw, t_xy, s = icp_on_plane(model, data_plane, model.stable_transforms[k], yaw, t_xy, s, scale is None,
+                                    tau_m, icp_iterations)
         fit = evaluate_fit(model, data_plane, k, yaw, t_xy, s, tau_m)
         if best is None or fit.score > best.score:
             best = fit
@@ -170,9 +170,20 @@ def evaluate_fit(model: GalleryModel, data_plane: np.ndarray, k: int, yaw: float
                  tau_m: float) -> PlaneFit:
     rest = model.stable_transforms[k]
     p_from_o = plane_from_object(rest, yaw, t_xy, scale)
-    data_mesh = _to_mesh(data_plane, p_from_o)
+    data_mesh = to_mesh_frame(data_plane, p_from_o)
     dist, _ = model.tree.query(data_mesh)
     inl = dist < tau_m
     return PlaneFit(k, yaw, np.asarray(t_xy), scale, truncated_score(dist, tau_m), float(inl.mean()),
                     float(np.sqrt(np.mean(dist[inl] ** 2))) if inl.any() else float("nan"),
-                    surface_coverage(model, rest, data_mesh[inl]), dist, p_from_o)
+                    surface_coverage(model, rest, data_mesh[inl]), surface_concentration(dist, tau_m), dist, p_from_o)
+
+
+def surface_concentration(dist_m: np.ndarray, tau_m: float) -> float:
+    """How sharply the points gather on the surface: density in the shell |d| < τ/2 over the shell τ/2…2τ.
+
+    Points of the right object pile up on its surface (ratio ≫ 1); a wrong model only cuts through the real
+    surface, and stray points fill both shells evenly (ratio ≈ 1). Independent of how many stray points there are.
+    """
+    inner = np.sum(dist_m < 0.5 * tau_m)
+    outer = np.sum((dist_m >= 0.5 * tau_m) & (dist_m < 2.0 * tau_m))
+    return float((inner + 1.0) / (outer / 3.0 + 1.0))

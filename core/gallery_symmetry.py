@@ -103,15 +103,18 @@ def rotation_error_deg(r_est: np.ndarray, r_true: np.ndarray, symmetry: str = "n
 def detect_symmetry(points: np.ndarray, tree, center: np.ndarray, tolerance_m: float) -> str:
     """Near-symmetries of a mesh about its X/Y/Z axes through `center`, in the same encoding.
 
-    A turn counts when the turned surface samples lie on average within `tolerance_m` of the surface: below the
+    A turn counts when the turned surface samples (re-centred) lie on average within `tolerance_m` of the surface: below the
     noise of a sparse cloud, so a fit cannot tell those poses apart (BOP-style symmetry detection).
     """
     sample = np.asarray(points)[:: max(1, len(points) // 2000)] - center
     terms = []
     for name, axis in AXES.items():
         def same(n: int) -> bool:
-            d, _ = tree.query(sample @ axis_rotation(axis, 2.0 * np.pi / n).T + center)
-            return float(np.mean(d)) <= tolerance_m
+            turned = sample @ axis_rotation(axis, 2.0 * np.pi / n).T + center
+            for _ in range(4):  # let the axis shift: scans are rarely centred exactly on their bounding box
+                d, i = tree.query(turned)
+                turned += np.mean(tree.data[i] - turned, axis=0)
+            return float(np.mean(tree.query(turned)[0])) <= tolerance_m
         if same(8) and same(3):
             terms.append(f"rotational:{name}")
         elif same(4):

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import trimesh
-from scipy import ndimage
+from scipy import ndimage, stats
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, QhullError, cKDTree
@@ -268,6 +268,18 @@ def remove_outliers(points: np.ndarray, k: int = 8, n_sigma: float = 3.0) -> np.
     return kept[sizes[labels] >= max(3, 0.05 * sizes.max())]
 
 
+def surface_noise(points: np.ndarray, k: int = 20) -> float:
+    """Typical distance of points from their local surface: median RMS off the k-neighbour plane (metres).
+
+    It underestimates noise that approaches the point spacing, which only makes the compensation milder.
+    """
+    k = min(k, len(points))
+    _, idx = cKDTree(points).query(points, k=k)
+    nb = points[idx] - points[idx].mean(axis=1, keepdims=True)
+    smallest = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", nb, nb) / k)[:, 0]
+    return float(np.sqrt(max(float(np.median(smallest)), 0.0)))
+
+
 def _clear_diagonal_contacts(mask: np.ndarray) -> np.ndarray:
     """Fill cells where two footprint cells touch only at a corner (the closed surface would be non-manifold)."""
     mask = mask.copy()
@@ -286,7 +298,7 @@ def _height_field_mesh(cells: np.ndarray, corner_height: np.ndarray, origin_xy: 
                        basis: np.ndarray, normal: np.ndarray, plane_point: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Closed surface over the footprint `cells` (ny, nx): top at `corner_height` (ny+1, nx+1), bottom on the plane.
 
-    Returns (vertices, faces, bottom_face_mask). Cell (i, j) spans origin + cell·([j, j+1] u, [i, i+1] v).
+    Returns (vertices, faces, side_face_mask); the first half of the vertices is the top. Cell (i, j) spans origin + cell·([j, j+1] u, [i, i+1] v).
     """
     ny, nx = cells.shape
     corners_used = np.zeros((ny + 1, nx + 1), bool)
@@ -328,9 +340,9 @@ def _height_field_mesh(cells: np.ndarray, corner_height: np.ndarray, origin_xy: 
     s_bot, e_bot = bot_id[s[:, 0], s[:, 1]], bot_id[e[:, 0], e[:, 1]]
     sides = np.concatenate([np.stack([s_bot, e_bot, e_top], 1), np.stack([s_bot, e_top, s_top], 1)])
     faces = np.concatenate([top, bottom, sides])
-    is_bottom = np.zeros(len(faces), bool)
-    is_bottom[len(top):len(top) + len(bottom)] = True
-    return vertices, faces, is_bottom
+    is_side = np.zeros(len(faces), bool)
+    is_side[len(top) + len(bottom):] = True
+    return vertices, faces, is_side
 
 
 def _support(support_plane, up: np.ndarray) -> tuple[np.ndarray, float] | None:
@@ -406,9 +418,18 @@ def unknown_object_occluder(points_xyz: np.ndarray, support_plane, up: np.ndarra
     top = np.full(shape, -np.inf)
     np.maximum.at(top, (ij[:, 0], ij[:, 1]), height)
     occupied = np.isfinite(top)
-    # Footprint: where the points are dense, so the fringe of noisy points around the edges does not widen it.
     count = np.zeros(shape)
     np.add.at(count, (ij[:, 0], ij[:, 1]), 1.0)
+    # Each cell's top is the highest point within about a point spacing (so cells on a steep side, holding
+    # only low side points, still reach the rim), less the overshoot of a maximum over n noisy samples:
+    # sigma times the expected maximum of n normal draws (Blom's approximation).
+    noise_m = surface_noise(kept)
+    reach = max(1, int(round(spacing / cell_m)))
+    disk = np.hypot(*np.mgrid[-reach:reach + 1, -reach:reach + 1]) <= reach
+    top = ndimage.maximum_filter(top, footprint=disk, mode="constant", cval=-np.inf)
+    near = ndimage.convolve(count, disk.astype(np.float64), mode="constant")
+    top[occupied] -= noise_m * stats.norm.ppf((near[occupied] - 0.375) / (near[occupied] + 0.25))
+    # Footprint: where the points are dense, so the fringe of noisy points around the edges does not widen it.
     window = 2 * max(1, int(round(spacing / cell_m))) + 1
     density = ndimage.uniform_filter(count, size=window, mode="constant")
     dense = occupied & (density >= 0.25 * float(np.median(density[occupied])))
@@ -417,10 +438,11 @@ def unknown_object_occluder(points_xyz: np.ndarray, support_plane, up: np.ndarra
     cells = ndimage.binary_closing(np.pad(dense, gap), structure=disk)[gap:-gap, gap:-gap] | dense
     cells = ndimage.binary_fill_holes(cells)
     cells = _clear_diagonal_contacts(cells)
-    # Heights everywhere from the nearest occupied cell, then a median over about a point spacing.
+    # Heights everywhere from the nearest occupied cell, then a median wide enough to remove the plateau a
+    # single stray point leaves after the maximum filter.
     _, (ni, nj) = ndimage.distance_transform_edt(~occupied, return_indices=True)
     filled = top[ni, nj]
-    size = 2 * max(1, int(round(spacing / cell_m))) + 1
+    size = 4 * reach + 1
     smooth = ndimage.median_filter(filled, size=size, mode="nearest")
     cell_height = np.where(cells, np.maximum(smooth, 1e-3), 0.0)
     # Corner heights: mean over the footprint cells that share the corner.
@@ -429,10 +451,16 @@ def unknown_object_occluder(points_xyz: np.ndarray, support_plane, up: np.ndarra
     count = padded_c[:-1, :-1] + padded_c[1:, :-1] + padded_c[:-1, 1:] + padded_c[1:, 1:]
     corner_height = total / np.maximum(count, 1.0)
     plane_point = -offset * normal
-    vertices, faces, is_bottom = _height_field_mesh(cells, corner_height, origin_xy, cell_m, basis, normal, plane_point)
-    if dilation_m:
-        # Grow sides and top; the bottom stays on the plane the object stands on.
-        vertices = offset_vertices(vertices, faces, np.where(is_bottom, 0.0, float(dilation_m)))
-    source = {**source, "method": "height_field", "cell_m": float(cell_m),
-              "footprint_m2": float(cells.sum() * cell_m ** 2)}
+    vertices, faces, is_side = _height_field_mesh(cells, corner_height, origin_xy, cell_m, basis, normal, plane_point)
+    # The outermost of the many samples along a side lies about two sigma beyond it: pull the sides back by
+    # that much (never more than a quarter of the footprint), then grow everything by the requested dilation.
+    footprint_size = cell_m * float(min(np.any(cells, axis=0).sum(), np.any(cells, axis=1).sum()))
+    compensation = min(2.0 * noise_m, 0.25 * footprint_size)
+    sideways = float(dilation_m) - compensation
+    if sideways:  # the vertical sides alone decide how the footprint's outline moves
+        vertices = offset_vertices(vertices, faces[is_side], np.full(int(is_side.sum()), sideways))
+    if dilation_m:  # the top rises; the bottom stays on the plane the object stands on
+        vertices[: len(vertices) // 2] += float(dilation_m) * normal
+    source = {**source, "method": "height_field", "cell_m": float(cell_m), "noise_m": noise_m,
+              "noise_compensation_m": float(compensation), "footprint_m2": float(cells.sum() * cell_m ** 2)}
     return OccluderMesh(name, "unknown", vertices, faces, source, float(dilation_m))

@@ -46,7 +46,8 @@ class CoreResult:
     intrinsics: Intrinsics
     intrinsics_source: str
     frame_range: tuple[int, int]
-    reconstruction: Reconstruction | None = None
+    reconstruction: Reconstruction | None = None  # in the oriented world once orient has run
+    tracked: Reconstruction | None = None  # the tracker's own frame: orientation always starts from it
     orientation: dict | None = None
     planes: list = field(default_factory=list)
     objects: list = field(default_factory=list)
@@ -114,7 +115,7 @@ def run_tracking(result: CoreResult, options: ProcessOptions, progress: Progress
             cache.save_reconstruction(options.cache_dir, key, rec)
     else:
         progress(1.0, "Reused the cached camera solve")
-    result.reconstruction = rec
+    result.tracked = result.reconstruction = rec
     if rec.mode == "tripod":
         reason = rec.quality.get("mode_reason") or "too little parallax: solved as a tripod (rotation-only) shot"
         result.stages["tracking"] = StageStatus("degraded", reason, time.perf_counter() - t0)
@@ -130,7 +131,7 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
     height); fits are made with unknown scale in that frame, and the scale they imply is then
     applied about the origin (which lies on the floor, so the floor stays at z = 0).
     """
-    rec = result.reconstruction
+    rec = result.tracked
     t0 = time.perf_counter()
     progress(0.0, "Detecting planes")
     detection = detect_planes(rec.points_xyz, progress=sub_progress(progress, 0.0, 0.3), should_cancel=should_cancel)
@@ -203,6 +204,28 @@ def run_occluders(result: CoreResult, options: ProcessOptions) -> None:
     status = "done" if occluders else "degraded"
     reason = "; ".join(reasons) if reasons else ("" if occluders else "nothing to occlude: no walls or objects found")
     result.stages["occluders"] = StageStatus(status, reason, time.perf_counter() - t0)
+
+
+def apply_similarity(result: CoreResult, new_from_old: np.ndarray) -> None:
+    """Move the oriented scene by a similarity (the UI's set floor / set scale): reconstruction,
+    planes, objects and occluders together, so they stay consistent."""
+    m = np.asarray(new_from_old, dtype=np.float64)
+    scale = float(np.cbrt(np.linalg.det(m[:3, :3])))
+    result.reconstruction = result.reconstruction.transformed(m)
+    result.planes = [transform_plane(p, m) for p in result.planes]
+    result.planes = relabel_planes(result.planes)
+    for obj in result.objects:
+        obj.world_from_object = m @ obj.world_from_object
+        if obj.bbox_world is not None:
+            corners = np.array(obj.bbox_world) @ m[:3, :3].T + m[:3, 3]
+            obj.bbox_world = (corners.min(axis=0), corners.max(axis=0))
+    for occ in result.occluders:
+        occ.vertices = occ.vertices @ m[:3, :3].T + m[:3, 3]
+    if result.world_from_recon is not None:
+        result.world_from_recon = m @ result.world_from_recon
+    if result.orientation and result.orientation.get("scale"):
+        result.orientation["scale"] = {"value": result.orientation["scale"]["value"] * scale,
+                                       "source": result.orientation["scale"]["source"]}
 
 
 def prepare(footage_path: str | Path, options: ProcessOptions) -> CoreResult:

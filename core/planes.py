@@ -270,6 +270,8 @@ def detect_planes(points_xyz, options: PlaneOptions | None = None, up=None,
             found.append(plane)
             queue.insert(0, region)
 
+    progress(0.6, "searching the remaining points")
+    found += _msac_planes(sub, owner, knn, found, threshold / 3.0, rng, opts, sub_support, should_cancel)
     progress(0.7, "merging planes")
     found = _merge(sub, found, spacing, opts)
     check_cancel(should_cancel)
@@ -336,6 +338,129 @@ def _grow_plane(sub, normals, owner, members, threshold, src, dst, rng, opts: Pl
             return (normal, offset, inliers, band) if _is_planar(sub[inliers], normal, offset, band) else None
         band *= 2.0
     return None
+
+
+def _msac_planes(sub, owner, knn, found, sigma0, rng, opts: PlaneOptions, min_points: int,
+                 should_cancel: CancelFn) -> list[tuple[np.ndarray, float, np.ndarray, float]]:
+    """Planes the region growing cannot see: sequential MSAC over the points no plane owns.
+
+    Sparse SfM clouds have about as much noise as spacing, so local normals are too
+    noisy to grow regions; a global search still finds their planes. Hypotheses are
+    triples of k-NN neighbours, plus planes parallel and perpendicular to the planes
+    already found (a table top parallel to the floor, walls upright on it). Each plane
+    measures its own noise (`_adapt_scale`) and is kept only if it is a peak in point
+    density (`_accept`); a few rejected searches in a row end the search. `owner` is
+    updated in place.
+    """
+    out: list[tuple[np.ndarray, float, np.ndarray, float]] = []
+    seedable = owner < 0
+    failures = 0
+    while len(found) + len(out) < opts.max_planes and failures < 3:
+        check_cancel(should_cancel)
+        free = np.flatnonzero(owner < 0)
+        seeds = free[seedable[free]]
+        if len(free) < min_points or len(seeds) < 3:
+            break
+        families = [f[0] for f in found + out]
+        normal, offset = _msac_hypotheses(sub, free, seeds, knn, families, 3.0 * sigma0, rng)
+        normal, offset, inliers, sigma = _adapt_scale(sub, free, normal, offset, sigma0)
+        inliers = _accept(sub, free, inliers, normal, offset, sigma, min_points)
+        if inliers is None:
+            failures += 1
+            resid = np.abs(sub[seeds] @ normal + offset)
+            seedable[seeds[resid < 3.0 * sigma]] = False  # do not seed that slab again
+            continue
+        failures = 0
+        owner[inliers] = len(found) + len(out)
+        out.append((normal, offset, inliers, 3.0 * sigma))
+    return out
+
+
+def _msac_hypotheses(sub, free, seeds, knn, families, threshold, rng, count=600, max_score_points=4000):
+    """Best plane over the free points under a truncated-quadratic cost (MSAC)."""
+    k = knn.shape[1] - 1
+    a = rng.choice(seeds, count)
+    pick = np.stack([rng.choice(np.arange(1, k + 1), 2, replace=False) for _ in range(count)])
+    b, c = knn[a, pick[:, 0]], knn[a, pick[:, 1]]
+    normals = [np.cross(sub[b] - sub[a], sub[c] - sub[a])]
+    points = [sub[a]]
+    for fam in families:  # parallel (1 point) and perpendicular (2 points) to a found plane
+        m = max(count // (4 * max(len(families), 1)), 16)
+        p, q = rng.choice(seeds, m), rng.choice(seeds, m)
+        normals += [np.repeat(fam[None], m, axis=0), np.cross(fam, sub[q] - sub[p])]
+        points += [sub[p], sub[p]]
+    normals, points = np.concatenate(normals), np.concatenate(points)
+    norm = np.linalg.norm(normals, axis=1)
+    ok = norm > 1e-12 * max(float(np.abs(sub).max()), 1e-300) ** 2
+    normals, points = normals[ok] / norm[ok, None], points[ok]
+    offsets = -np.sum(normals * points, axis=1)
+    score_on = free if len(free) <= max_score_points else rng.choice(free, max_score_points, replace=False)
+    resid = np.abs(sub[score_on] @ normals.T + offsets)
+    best = int(np.argmin(np.minimum(resid, threshold).__pow__(2).sum(axis=0)))
+    return normals[best], float(offsets[best])
+
+
+def _adapt_scale(sub, free, normal, offset, sigma0, iterations=12):
+    """Refit a plane and its own noise: inliers within 3 sigma, sigma from their median residual.
+
+    The fixed point settles on the surface's noise whether it starts too small (a
+    uniformly filled band has a larger median and widens) or too large; outliers
+    outside the band never enter it. Sigma stays within [sigma0 / 2, 4 sigma0].
+    """
+    sigma = sigma0
+    inliers = free[:0]
+    for _ in range(iterations):
+        resid = sub[free] @ normal + offset
+        inliers = free[np.abs(resid) < 3.0 * sigma]
+        if len(inliers) < 3:
+            break
+        normal, offset = _trimmed_fit(sub[inliers])
+        resid = sub[inliers] @ normal + offset
+        new_sigma = float(np.clip(1.4826 * np.median(np.abs(resid)), 0.5 * sigma0, 4.0 * sigma0))
+        if abs(new_sigma - sigma) < 0.02 * sigma:
+            sigma = new_sigma
+            break
+        sigma = new_sigma
+    resid = sub[free] @ normal + offset
+    return normal, offset, free[np.abs(resid) < 3.0 * sigma], sigma
+
+
+def _accept(sub, free, inliers, normal, offset, sigma, min_points):
+    """The spatially coherent part of an MSAC plane's inliers if it is a real surface, else None.
+
+    Coherent: connected in the plane at a few times the inliers' own spacing (strays of
+    other surfaces that cross the band fall away, and they must not be the bulk), each piece
+    wider than the band. Real: enough points, a density
+    peak (few free points in the shell 3-6 sigma off the plane next to the inliers:
+    a slab cut through clutter or a curved surface has as many), and planar.
+    """
+    if len(inliers) < min_points:
+        return None
+    pts = sub[inliers]
+    uv = pts @ _plane_basis(normal).T
+    tree = cKDTree(uv)
+    nn, _ = tree.query(uv, k=min(5, len(uv)))
+    link = 3.0 * float(np.median(nn[:, -1]))
+    pairs = tree.query_pairs(link, output_type="ndarray")
+    n_comp, comp = _components(len(uv), pairs[:, 0], pairs[:, 1])
+    sizes = np.bincount(comp, minlength=n_comp)
+    # A piece narrower than the band is a line (a table leg, an edge) that happens to lie in the plane.
+    wide = np.array([sizes[c] >= 3 and np.sqrt(np.linalg.eigvalsh(np.cov(uv[comp == c].T))[0]) >= 3.0 * sigma
+                     for c in range(n_comp)])
+    sizes = np.where(wide, sizes, 0)
+    if sizes.max() < min_points:
+        return None
+    keep = sizes[comp] >= max(min_points, 0.2 * sizes.max())
+    if keep.sum() < 0.5 * len(inliers):
+        return None  # mostly strays: a slab through clutter, not a surface
+    inliers, pts = inliers[keep], pts[keep]
+    resid = np.abs(sub[free] @ normal + offset)
+    shell = free[(resid >= 3.0 * sigma) & (resid < 6.0 * sigma)]
+    if len(shell):
+        gap, _ = cKDTree(pts).query(sub[shell], k=1, distance_upper_bound=link)
+        if np.isfinite(gap).sum() > 0.5 * len(inliers):
+            return None
+    return inliers if _is_planar(pts, normal, offset, 3.0 * sigma) else None
 
 
 def _components(n: int, src: np.ndarray, dst: np.ndarray) -> tuple[int, np.ndarray]:

@@ -1,50 +1,114 @@
-"""The "AR Scene" sidebar tab, laid out as the pipeline's steps."""
+"""The "AR Scene" sidebar tab in the 3D Viewport and the Clip Editor, laid out as the pipeline's
+steps. Each step shows its state and key numbers and a button that runs it (and every step
+before it that is needed)."""
 from __future__ import annotations
 
 import bpy
 
-
-class _ARScenePanel:
-    bl_region_type = "UI"
-    bl_category = "AR Scene"
+from ..addon import virtual
 
 
-class AR_SCENE_PT_footage_view3d(_ARScenePanel, bpy.types.Panel):
-    bl_space_type = "VIEW_3D"
-    bl_label = "Footage"
-    bl_idname = "AR_SCENE_PT_footage_view3d"
-
-    def draw(self, context):
-        draw_footage(self.layout, context)
-
-
-class AR_SCENE_PT_footage_clip(_ARScenePanel, bpy.types.Panel):
-    bl_space_type = "CLIP_EDITOR"
-    bl_label = "Footage"
-    bl_idname = "AR_SCENE_PT_footage_clip"
-
-    def draw(self, context):
-        draw_footage(self.layout, context)
+def _numbers(layout, rows) -> None:
+    col = layout.column(align=True)
+    for text, icon in rows:
+        col.label(text=text, icon=icon)
 
 
 def draw_footage(layout, context) -> None:
-    settings = context.scene.ar_scene
+    s = context.scene.ar_scene
     layout.operator("ar_scene.import_footage", icon="FILE_MOVIE")
-    if settings.footage_path:
-        layout.label(text=bpy.path.basename(settings.footage_path), icon="SEQUENCE")
+    if s.footage_path:
         scene = context.scene
-        layout.label(text=f"Frames {scene.frame_start}–{scene.frame_end}, "
-                          f"{scene.render.resolution_x}×{scene.render.resolution_y}")
+        _numbers(layout, [(bpy.path.basename(s.footage_path), "SEQUENCE"),
+                          (f"Frames {scene.frame_start}–{scene.frame_end}, {scene.render.resolution_x}×"
+                           f"{scene.render.resolution_y}", "TIME")])
+    else:
+        layout.label(text="No footage: import a clip or drop one here", icon="INFO")
+
+
+def draw_track(layout, context) -> None:
+    s = context.scene.ar_scene
     col = layout.column(align=True)
-    col.prop(settings, "focal_mm")
+    col.prop(s, "focal_mm")
     row = col.row(align=True)
-    row.prop(settings, "frame_start")
-    row.prop(settings, "frame_end")
+    row.prop(s, "frame_start")
+    row.prop(s, "frame_end")
+    layout.operator("ar_scene.track", icon="TRACKER")
+    if s.frames_registered:
+        _numbers(layout, [(f"{s.frames_registered} frames registered ({s.solve_mode})", "CHECKMARK"),
+                          (f"Solve error {s.solve_error_px:.3f} px", "DRIVER_DISTANCE")])
+    if s.last_error:
+        layout.label(text=s.last_error, icon="ERROR")
+
+
+def draw_orient(layout, context) -> None:
+    s = context.scene.ar_scene
+    layout.operator("ar_scene.orient", icon="ORIENTATION_GLOBAL")
+    if s.planes_found or s.scale_source:
+        _numbers(layout, [(f"{s.planes_found} planes", "MESH_PLANE"), (f"Scale from {s.scale_source}", "EMPTY_ARROWS")])
+    row = layout.row(align=True)
+    row.operator("ar_scene.set_floor", icon="AXIS_TOP")
+    col = layout.column(align=True)
+    col.prop(s, "scale_distance_m")
+    col.operator("ar_scene.set_scale", icon="DRIVER_DISTANCE")
+
+
+def draw_gallery(layout, context) -> None:
+    s = context.scene.ar_scene
+    layout.prop(s, "gallery_dir")
+    row = layout.row()
+    row.template_list("AR_SCENE_UL_gallery", "", context.scene, "ar_scene_gallery", context.scene,
+                      "ar_scene_gallery_index", rows=3)
+    row.operator("ar_scene.gallery_refresh", text="", icon="FILE_REFRESH")
+    layout.operator("ar_scene.gallery_add", icon="ADD")
+    layout.operator("ar_scene.fit_gallery", icon="MOD_SHRINKWRAP")
+    fitted = [o for o in context.scene.objects if "ar_gallery_id" in o]
+    if fitted:
+        col = layout.column(align=True)
+        for obj in fitted:
+            col.label(text=f"{obj['ar_gallery_id']}: score {obj.get('ar_score', 0):.2f}", icon="OBJECT_DATA")
+    elif s.objects_fitted == 0 and s.planes_found:
+        layout.label(text="No objects fitted yet", icon="INFO")
+
+
+def draw_occluders(layout, context) -> None:
+    s = context.scene.ar_scene
+    layout.prop(s, "dilation_mm")
+    layout.operator("ar_scene.build_occluders", icon="MOD_MASK")
+    if s.occluders_built:
+        layout.label(text=f"{s.occluders_built} occluders", icon="CHECKMARK")
+    layout.operator("ar_scene.place_on_plane", icon="SNAP_FACE")
+    layout.operator("ar_scene.simulate", icon="PHYSICS")
+    n = len(virtual.virtual_objects(context.scene))
+    layout.label(text=f"{n} object(s) in 'Virtual'", icon="OUTLINER_COLLECTION")
+
+
+def draw_preview(layout, context) -> None:
+    s = context.scene.ar_scene
+    layout.prop(s, "output_dir")
+    layout.prop(s, "preview_samples")
+    layout.operator("ar_scene.render_preview", icon="RENDER_ANIMATION")
     layout.operator("ar_scene.run_all", icon="PLAY")
-    if settings.frames_registered:
-        layout.label(text=f"{settings.frames_registered} frames, {settings.solve_error_px:.2f} px")
-    if settings.status:
-        layout.label(text=settings.status)
+    if s.status:
+        layout.label(text=s.status)
 
 
-CLASSES = (AR_SCENE_PT_footage_view3d, AR_SCENE_PT_footage_clip)
+STEPS = (("footage", "Footage", draw_footage), ("track", "Track", draw_track),
+         ("orient", "Orient & Scale", draw_orient), ("gallery", "Gallery Fit", draw_gallery),
+         ("occluders", "Occluders & Physics", draw_occluders), ("preview", "Preview", draw_preview))
+SPACES = (("VIEW_3D", "view3d"), ("CLIP_EDITOR", "clip"))
+
+
+def _panel(step: str, label: str, draw_fn, space: str, suffix: str, order: int) -> type:
+    def draw(self, context):
+        draw_fn(self.layout, context)
+
+    return type(f"AR_SCENE_PT_{step}_{suffix}", (bpy.types.Panel,), {
+        "bl_idname": f"AR_SCENE_PT_{step}_{suffix}", "bl_label": label, "bl_space_type": space,
+        "bl_region_type": "UI", "bl_category": "AR Scene", "bl_order": order, "draw": draw,
+        "__doc__": f"AR Scene: {label}",
+    })
+
+
+CLASSES = tuple(_panel(step, label, fn, space, suffix, i)
+                for space, suffix in SPACES for i, (step, label, fn) in enumerate(STEPS))

@@ -1,5 +1,10 @@
 """2D front end: pyramidal KLT with a forward-backward check, grid re-detection and descriptor
-re-finding of lost tracks. Streams frames; keeps only the previous frame and one remembered view.
+re-finding of lost tracks. Streams frames; keeps a short ring of recent frames and one remembered view.
+
+Frame-to-frame KLT accumulates its per-frame error as a random walk (about 0.1 px per frame on
+rendered or sensor-noisy footage, i.e. 0.5 px after 20 frames, enough to bias rotations by a few
+per cent). Each track is therefore re-aligned against its anchor: the frame where it started or was
+last re-anchored, at most `anchor_frames` back, so its error stays that of one KLT step per anchor.
 """
 from __future__ import annotations
 
@@ -13,6 +18,9 @@ from .tracks import TrackTable
 
 _LK = dict(winSize=(21, 21), maxLevel=3,
            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
+# anchored refinement starts at the frame-to-frame result: one pyramid level, tighter convergence
+_LK_ANCHOR = dict(winSize=(21, 21), maxLevel=1, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+                  criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.003))
 
 
 @dataclass
@@ -28,7 +36,8 @@ class FrontEnd:
     """Feeds frames one at a time; `finish()` returns the track table."""
 
     def __init__(self, width: int, height: int, max_tracks: int = 900, cells_long_side: int = 20,
-                 fb_max_px: float = 0.7, relocalize_frames: int = 30) -> None:
+                 fb_max_px: float = 0.7, relocalize_frames: int = 30, anchor_frames: int = 10,
+                 anchor_agree_px: float = 1.0) -> None:
         self.size = (width, height)
         self.cell = max(width, height) / cells_long_side
         self.grid = (int(np.ceil(width / self.cell)), int(np.ceil(height / self.cell)))
@@ -46,6 +55,11 @@ class FrontEnd:
         self.pts = np.zeros((0, 2), np.float32)
         self.ids = np.zeros(0, np.int64)
         self.prev_count = 0
+        self.anchor_frames = anchor_frames
+        self.anchor_agree_px = anchor_agree_px
+        self.ring: dict[int, np.ndarray] = {}  # frame -> gray, the last anchor_frames frames
+        self.anchor = np.zeros(0, np.int64)  # per live track: its anchor frame ...
+        self.anchor_xy = np.zeros((0, 2), np.float32)  # ... and its position there
         self.remembered: relocalize.View | None = None  # last good view while tracking is broken
 
     def add_frame(self, frame: int, bgr: np.ndarray) -> None:
@@ -53,6 +67,7 @@ class FrontEnd:
         self.result.frames.append(frame)
         if self.prev_gray is not None and len(self.pts):
             self._flow(gray)
+            self._refine_from_anchors(frame, gray)
         broken = self.prev_count >= 40 and len(self.pts) < 0.4 * self.prev_count
         cur_view = None
         if broken or self.remembered is not None:
@@ -63,6 +78,9 @@ class FrontEnd:
             self.result.textureless_frames.append(frame)
         self.table.add(frame, self.ids, self.pts)
         self.prev_gray, self.prev_frame, self.prev_count = gray, frame, len(self.pts)
+        self.ring[frame] = gray
+        for old in [f for f in self.ring if f <= frame - self.anchor_frames]:
+            del self.ring[old]
 
     def finish(self) -> FrontEndResult:
         return self.result
@@ -78,6 +96,25 @@ class FrontEnd:
         ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < self.fb_max_px)
         ok &= (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= h - 1)
         self.pts, self.ids = p1[ok].astype(np.float32), self.ids[ok]
+        self.anchor, self.anchor_xy = self.anchor[ok], self.anchor_xy[ok]
+
+    def _refine_from_anchors(self, frame: int, gray: np.ndarray) -> None:
+        """Re-align tracks against their anchor frame; re-anchor old or disagreeing ones here."""
+        for a in np.unique(self.anchor).tolist():
+            if a == self.prev_frame or a not in self.ring:
+                continue
+            sel = np.flatnonzero(self.anchor == a)
+            guess = self.pts[sel].reshape(-1, 1, 2).copy()
+            p, st, _ = cv2.calcOpticalFlowPyrLK(self.ring[a], gray, self.anchor_xy[sel].reshape(-1, 1, 2),
+                                                guess, **_LK_ANCHOR)
+            p = p.reshape(-1, 2)
+            agree = (st.ravel() == 1) & (np.linalg.norm(p - self.pts[sel], axis=1) < self.anchor_agree_px)
+            self.pts[sel[agree]] = p[agree]
+            self.anchor[sel[~agree]] = frame  # appearance changed: continue from here
+            self.anchor_xy[sel[~agree]] = self.pts[sel[~agree]]
+        stale = self.anchor <= frame - self.anchor_frames + 1
+        self.anchor[stale] = frame
+        self.anchor_xy[stale] = self.pts[stale]
 
     def _refind(self, frame: int, gray: np.ndarray, bgr: np.ndarray, cur: relocalize.View, broken: bool) -> None:
         """Continue lost tracks by ORB matching against the previous frame or a remembered view."""
@@ -109,8 +146,7 @@ class FrontEnd:
             self.table.add(view.frame, new_ids, view.xy[ia[fresh]])
         keep = np.array([i not in live for i in old_ids.tolist()], bool)
         if keep.any():
-            self.pts = np.vstack([self.pts, cur.xy[ib[keep]].astype(np.float32)])
-            self.ids = np.concatenate([self.ids, old_ids[keep]])
+            self._append(frame, cur.xy[ib[keep]], old_ids[keep])
 
     def _detect(self, gray: np.ndarray, bgr: np.ndarray) -> None:
         """New corners in grid cells that hold fewer tracks than their share."""
@@ -141,9 +177,15 @@ class FrontEnd:
         room = self.per_cell - counts.ravel()[cell]
         corners = corners[rank < room]
         if len(corners):
-            ids = self.table.new_tracks(_sample_rgb(bgr, corners))
-            self.pts = np.vstack([self.pts, corners.astype(np.float32)])
-            self.ids = np.concatenate([self.ids, ids])
+            self._append(self.result.frames[-1], corners, self.table.new_tracks(_sample_rgb(bgr, corners)))
+
+    def _append(self, frame: int, xy: np.ndarray, ids: np.ndarray) -> None:
+        """Start tracking points of this frame (new or re-found tracks), anchored here."""
+        xy = np.asarray(xy, np.float32).reshape(-1, 2)
+        self.pts = np.vstack([self.pts, xy])
+        self.ids = np.concatenate([self.ids, ids])
+        self.anchor = np.concatenate([self.anchor, np.full(len(ids), frame, np.int64)])
+        self.anchor_xy = np.vstack([self.anchor_xy, xy])
 
 
 def _sample_rgb(bgr: np.ndarray, xy: np.ndarray) -> np.ndarray:

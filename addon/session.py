@@ -1,0 +1,46 @@
+"""The pipeline's in-memory results per scene, so each UI step builds on the previous ones.
+
+A result is rebuilt transparently when missing (a reopened .blend): tracking comes back from
+the on-disk cache, later steps are cheap to redo.
+"""
+from __future__ import annotations
+
+import bpy
+
+from ..core import pipeline
+from . import preferences
+
+_results: dict[str, pipeline.CoreResult] = {}
+
+
+def cache_dir() -> str:
+    prefs = preferences.get()
+    if prefs is not None and prefs.cache_dir:
+        return bpy.path.abspath(prefs.cache_dir)
+    return bpy.utils.extension_path_user(preferences.package_name(), path="cache", create=True)
+
+
+def options_from_scene(scene: bpy.types.Scene, **overrides) -> pipeline.ProcessOptions:
+    s = scene.ar_scene
+    frames = (s.frame_start, s.frame_end) if s.frame_end else ((s.frame_start, 0) if s.frame_start > 1 else None)
+    opts = pipeline.ProcessOptions(frames=frames, focal_mm=s.focal_mm or None,
+                                   gallery_dir=bpy.path.abspath(s.gallery_dir) if s.gallery_dir else None,
+                                   dilation_mm=s.dilation_mm, cache_dir=cache_dir())
+    for key, value in overrides.items():
+        setattr(opts, key, value)
+    return opts
+
+
+def get(scene: bpy.types.Scene) -> pipeline.CoreResult | None:
+    result = _results.get(scene.name)
+    if result is not None and result.footage.path != bpy.path.abspath(scene.ar_scene.footage_path):
+        return None
+    return result
+
+
+def put(scene: bpy.types.Scene, result: pipeline.CoreResult) -> None:
+    _results[scene.name] = result
+
+
+def clear() -> None:
+    _results.clear()

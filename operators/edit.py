@@ -1,0 +1,196 @@
+"""Direct manipulation: set the floor or the scale from selected points, place objects on planes."""
+from __future__ import annotations
+
+import bpy
+import numpy as np
+
+from ..addon import jobs, scene_writer, session
+from ..core import pipeline
+from ..core.errors import ARSceneError
+from ..core.planes import fit_plane
+
+
+def _points_object(scene):
+    coll = scene_writer.generated_collection(scene, "tracking")
+    return next((o for o in coll.objects if o.get(scene_writer.GENERATED_TAG) == "points"), None)
+
+
+def selected_points(context) -> np.ndarray:
+    """World positions of the selected vertices of the "AR Points" object (select them in Edit Mode)."""
+    obj = _points_object(context.scene)
+    if obj is None:
+        return np.zeros((0, 3))
+    if obj.mode == "EDIT":
+        obj.update_from_editmode()
+    mesh = obj.data
+    sel = np.zeros(len(mesh.vertices), dtype=bool)
+    mesh.vertices.foreach_get("select", sel)
+    co = np.zeros(len(mesh.vertices) * 3)
+    mesh.vertices.foreach_get("co", co)
+    m = np.array(obj.matrix_world)
+    return co.reshape(-1, 3)[sel] @ m[:3, :3].T + m[:3, 3]
+
+
+def _oriented_result(context) -> pipeline.CoreResult:
+    """The scene's current result, recomputed (tracking from the cache) if this session has none."""
+    result = session.get(context.scene)
+    if result is None or result.tracked is None:
+        scene = context.scene
+        result = jobs.compute_steps(bpy.path.abspath(scene.ar_scene.footage_path), session.options_from_scene(scene),
+                                    "occluders" if scene.ar_scene.gallery_dir else "orient")
+        session.put(scene, result)
+    return result
+
+
+def _poll_tracked(cls, context) -> bool:
+    if not context.scene.ar_scene.frames_registered:
+        cls.poll_message_set("Track the camera first")
+        return False
+    return True
+
+
+def floor_alignment(normal: np.ndarray, offset: float, camera_centres: np.ndarray) -> np.ndarray:
+    """Similarity (rigid) that puts the plane at z = 0 with the cameras above it."""
+    n = np.asarray(normal, dtype=np.float64) / np.linalg.norm(normal)
+    if len(camera_centres) and np.mean(camera_centres @ n + offset) < 0:
+        n, offset = -n, -offset
+    z = np.array([0.0, 0.0, 1.0])
+    v, c = np.cross(n, z), float(n @ z)
+    if np.linalg.norm(v) < 1e-12:
+        rot = np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    else:
+        k = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+        rot = np.eye(3) + k + k @ k / (1.0 + c)
+    m = np.eye(4)
+    m[:3, :3] = rot
+    m[2, 3] = offset  # a point x on the plane has n·x = −offset, so its new height is n·x + offset = 0
+    return m
+
+
+class AR_SCENE_OT_set_floor(bpy.types.Operator):
+    """Make the plane through the selected points (or the active AR plane) the floor at z = 0"""
+
+    bl_idname = "ar_scene.set_floor"
+    bl_label = "Set Floor"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        return _poll_tracked(cls, context)
+
+    def execute(self, context):
+        active = context.active_object
+        if active is not None and "ar_normal" in active:
+            normal, offset = np.array(active["ar_normal"]), float(active["ar_offset"])
+        else:
+            pts = selected_points(context)
+            if len(pts) < 3:
+                self.report({"ERROR"}, "Select at least 3 points of 'AR Points' in Edit Mode, or an AR plane")
+                return {"CANCELLED"}
+            normal, offset = fit_plane(pts)
+        try:
+            result = _oriented_result(context)
+        except ARSceneError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        centres = result.reconstruction.world_from_cv_cam[:, :3, 3]
+        pipeline.apply_similarity(result, floor_alignment(normal, offset, centres))
+        if result.orientation:
+            result.orientation["up"] = {"vector": [0.0, 0.0, 1.0], "source": "user_floor"}
+        if active is not None and active.mode == "EDIT":
+            bpy.ops.object.mode_set(mode="OBJECT")
+        jobs.apply_to_scene(context.scene, result)
+        self.report({"INFO"}, "Floor set")
+        return {"FINISHED"}
+
+
+class AR_SCENE_OT_set_scale(bpy.types.Operator):
+    """Scale the scene so the two selected points are the given distance apart"""
+
+    bl_idname = "ar_scene.set_scale"
+    bl_label = "Set Scale"
+    bl_options = {"REGISTER", "UNDO"}
+
+    distance_m: bpy.props.FloatProperty(name="Distance", default=0.0, min=0.0, unit="LENGTH",
+                                        description="Real distance between the points; 0 uses the scene setting")
+
+    @classmethod
+    def poll(cls, context):
+        return _poll_tracked(cls, context)
+
+    def execute(self, context):
+        pts = selected_points(context)
+        if len(pts) != 2:
+            self.report({"ERROR"}, f"Select exactly 2 points of 'AR Points' in Edit Mode ({len(pts)} selected)")
+            return {"CANCELLED"}
+        distance = self.distance_m or context.scene.ar_scene.scale_distance_m
+        current = float(np.linalg.norm(pts[1] - pts[0]))
+        if current <= 0:
+            self.report({"ERROR"}, "The two points coincide")
+            return {"CANCELLED"}
+        try:
+            result = _oriented_result(context)
+        except ARSceneError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        factor = distance / current
+        pipeline.apply_similarity(result, np.diag([factor, factor, factor, 1.0]))
+        if result.orientation:
+            result.orientation["scale"]["source"] = "user_distance"
+        if context.active_object is not None and context.active_object.mode == "EDIT":
+            bpy.ops.object.mode_set(mode="OBJECT")
+        jobs.apply_to_scene(context.scene, result)
+        self.report({"INFO"}, f"Scaled by {factor:.4f}")
+        return {"FINISHED"}
+
+
+class AR_SCENE_OT_place_on_plane(bpy.types.Operator):
+    """Move the selected virtual objects so they rest on the nearest AR plane below them"""
+
+    bl_idname = "ar_scene.place_on_plane"
+    bl_label = "Place on Plane"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        movable = [o for o in context.selected_objects if o.type == "MESH" and not o.get(scene_writer.GENERATED_TAG)]
+        if not movable:
+            cls.poll_message_set("Select virtual (non-generated) mesh objects")
+            return False
+        if not any("ar_normal" in o for o in context.scene.objects):
+            cls.poll_message_set("Orient the scene first: there are no AR planes")
+            return False
+        return True
+
+    def execute(self, context):
+        planes = [o for o in context.scene.objects if "ar_normal" in o and o.get("ar_label") in ("floor", "table")]
+        planes = planes or [o for o in context.scene.objects if "ar_normal" in o]
+        depsgraph = context.evaluated_depsgraph_get()
+        moved = 0
+        for obj in context.selected_objects:
+            if obj.type != "MESH" or obj.get(scene_writer.GENERATED_TAG):
+                continue
+            mesh = obj.evaluated_get(depsgraph).to_mesh()
+            co = np.zeros(len(mesh.vertices) * 3)
+            mesh.vertices.foreach_get("co", co)
+            obj.evaluated_get(depsgraph).to_mesh_clear()
+            m = np.array(obj.matrix_world)
+            world = co.reshape(-1, 3) @ m[:3, :3].T + m[:3, 3]
+            centre = world.mean(axis=0)
+            best = None
+            for p in planes:
+                n, d = np.array(p["ar_normal"]), float(p["ar_offset"])
+                height = float(centre @ n + d)  # how far above the plane the object's centre is
+                if height > -0.05 and (best is None or height < best[0]):
+                    best = (height, n, d)
+            if best is None:
+                continue
+            _, n, d = best
+            lift = -float(np.min(world @ n + d))
+            obj.location = tuple(np.array(obj.location) + lift * n)
+            moved += 1
+        self.report({"INFO"}, f"Placed {moved} object(s)")
+        return {"FINISHED"} if moved else {"CANCELLED"}
+
+
+CLASSES = (AR_SCENE_OT_set_floor, AR_SCENE_OT_set_scale, AR_SCENE_OT_place_on_plane)

@@ -1,0 +1,171 @@
+"""The pipeline's steps as operators: Track, Orient, Fit Gallery, Build Occluders, Run All.
+
+`execute` runs synchronously (scripts, `blender -b`); `invoke` runs the same computation on a
+worker thread with progress, a status-bar message and ESC to cancel. Only the main thread
+touches bpy: the worker computes in core, and the result is applied to the scene when done,
+so a cancel leaves the scene exactly as it was.
+"""
+from __future__ import annotations
+
+import threading
+
+import bpy
+
+from ..addon import jobs, session
+from ..core.errors import ARSceneError, Cancelled
+from ..core.progress import never_cancel, no_progress
+
+
+def _needs_footage(cls, context) -> bool:
+    if not context.scene.ar_scene.footage_path:
+        cls.poll_message_set("Import footage first (Footage panel, or drop a video on the viewport)")
+        return False
+    return True
+
+
+class _StepOperator:
+    """Shared machinery: subclasses set `step` (one of jobs.STEPS)."""
+
+    bl_options = {"REGISTER", "UNDO"}
+    step = "track"
+
+    @classmethod
+    def poll(cls, context):
+        return _needs_footage(cls, context)
+
+    def _job(self, context):
+        scene = context.scene
+        path = bpy.path.abspath(scene.ar_scene.footage_path)
+        options = session.options_from_scene(scene)
+        step = self.step
+        return lambda progress, cancel: jobs.compute_steps(path, options, step, progress, cancel)
+
+    def _finish(self, context, result) -> None:
+        session.put(context.scene, result)
+        jobs.apply_to_scene(context.scene, result)
+        s = context.scene.ar_scene
+        rec = result.reconstruction
+        parts = [f"{s.frames_registered} frames, {s.solve_error_px:.2f} px ({rec.mode})"] if rec is not None else []
+        if self.step != "track":
+            parts.append(f"{s.planes_found} planes, scale from {s.scale_source or 'nothing'}")
+        if self.step in ("fit_gallery", "occluders"):
+            parts.append(f"{s.objects_fitted} objects fitted")
+        if self.step == "occluders":
+            parts.append(f"{s.occluders_built} occluders")
+        s.status = "; ".join(parts)
+
+    def _fail(self, context, exc: ARSceneError):
+        context.scene.ar_scene.last_error = str(exc)
+        self.report({"ERROR"}, str(exc))
+        return {"CANCELLED"}
+
+    def execute(self, context):
+        try:
+            result = self._job(context)(no_progress, never_cancel)
+        except ARSceneError as exc:
+            return self._fail(context, exc)
+        self._finish(context, result)
+        self.report({"INFO"}, context.scene.ar_scene.status)
+        return {"FINISHED"}
+
+    def invoke(self, context, event):
+        job = self._job(context)
+        self._cancel = threading.Event()
+        self._state = {"fraction": 0.0, "message": "Starting", "result": None, "error": None}
+
+        def work():
+            try:
+                self._state["result"] = job(self._progress, self._cancel.is_set)
+            except BaseException as exc:  # handed to the main thread, which reports or re-raises it
+                self._state["error"] = exc
+
+        self._thread = threading.Thread(target=work, daemon=True, name=f"ar_scene.{self.step}")
+        self._thread.start()
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.1, window=context.window)
+        wm.progress_begin(0, 100)
+        wm.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def _progress(self, fraction: float, message: str) -> None:
+        self._state["fraction"], self._state["message"] = fraction, message
+
+    def modal(self, context, event):
+        if event.type == "ESC":
+            self._cancel.set()
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        wm = context.window_manager
+        wm.progress_update(int(self._state["fraction"] * 100))
+        if context.workspace is not None:
+            context.workspace.status_text_set(f"AR Scene: {self._state['message']} (Esc to cancel)")
+        if self._thread.is_alive():
+            return {"RUNNING_MODAL"}
+        wm.event_timer_remove(self._timer)
+        wm.progress_end()
+        if context.workspace is not None:
+            context.workspace.status_text_set(None)
+        error = self._state["error"]
+        if isinstance(error, Cancelled):
+            self.report({"WARNING"}, "Cancelled; the scene is unchanged")
+            return {"CANCELLED"}
+        if isinstance(error, ARSceneError):
+            return self._fail(context, error)
+        if error is not None:
+            raise error
+        self._finish(context, self._state["result"])
+        self.report({"INFO"}, context.scene.ar_scene.status)
+        return {"FINISHED"}
+
+
+class AR_SCENE_OT_track(_StepOperator, bpy.types.Operator):
+    """Solve the camera from the footage: animated camera, sparse points, and 2D tracks in the clip"""
+
+    bl_idname = "ar_scene.track"
+    bl_label = "Track Camera"
+    step = "track"
+
+
+class AR_SCENE_OT_orient(_StepOperator, bpy.types.Operator):
+    """Find floor, tables and walls, then orient (Z up, floor at 0) and scale the scene (tracks first if needed)"""
+
+    bl_idname = "ar_scene.orient"
+    bl_label = "Orient & Scale"
+    step = "orient"
+
+
+class AR_SCENE_OT_fit_gallery(_StepOperator, bpy.types.Operator):
+    """Fit scanned gallery objects to the point cloud (runs the steps before it if needed)"""
+
+    bl_idname = "ar_scene.fit_gallery"
+    bl_label = "Fit Gallery"
+    step = "fit_gallery"
+
+    @classmethod
+    def poll(cls, context):
+        if not _needs_footage(cls, context):
+            return False
+        if not context.scene.ar_scene.gallery_dir:
+            cls.poll_message_set("Choose a gallery folder first")
+            return False
+        return True
+
+
+class AR_SCENE_OT_build_occluders(_StepOperator, bpy.types.Operator):
+    """Build holdout occluders, shadow catchers and rigid-body proxies (runs the steps before it if needed)"""
+
+    bl_idname = "ar_scene.build_occluders"
+    bl_label = "Build Occluders"
+    step = "occluders"
+
+
+class AR_SCENE_OT_run_all(_StepOperator, bpy.types.Operator):
+    """Run every step on the imported footage: track, orient, fit the gallery (if set) and build occluders"""
+
+    bl_idname = "ar_scene.run_all"
+    bl_label = "Run All Steps"
+    step = "occluders"
+
+
+CLASSES = (AR_SCENE_OT_track, AR_SCENE_OT_orient, AR_SCENE_OT_fit_gallery, AR_SCENE_OT_build_occluders,
+           AR_SCENE_OT_run_all)

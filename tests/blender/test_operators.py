@@ -1,0 +1,195 @@
+"""Every operator through bpy: execute paths, poll failures, undo-safe re-runs, cancel, panel draws."""
+import shutil
+from importlib import import_module
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+DATA = Path(__file__).resolve().parents[1] / "data"
+ORBIT = DATA / "clips" / "orbit_320" / "clip.mp4"
+PKG = "bl_ext.user_default.ar_scene_author"
+
+
+def _import(bpy, path=ORBIT):
+    assert bpy.ops.ar_scene.import_footage(filepath=str(path)) == {"FINISHED"}
+
+
+def test_steps_poll_explains_missing_footage(bpy):
+    for op in ("track", "orient", "fit_gallery", "build_occluders", "run_all"):
+        assert not getattr(bpy.ops.ar_scene, op).poll()
+        with pytest.raises(RuntimeError, match="Import footage first"):
+            getattr(bpy.ops.ar_scene, op)()
+    with pytest.raises(RuntimeError, match="Track the camera first"):
+        bpy.ops.ar_scene.set_floor()
+    bpy.ops.object.select_all(action="DESELECT")
+    with pytest.raises(RuntimeError, match="mesh objects"):
+        bpy.ops.ar_scene.gallery_add()
+
+
+def test_track_then_orient_builds_on_it(bpy):
+    _import(bpy)
+    assert bpy.ops.ar_scene.track() == {"FINISHED"}
+    s = bpy.context.scene.ar_scene
+    assert s.frames_registered == 40 and 0 < s.solve_error_px < 1.0 and s.solve_mode == "full"
+    cam = bpy.context.scene.camera
+    assert cam.animation_data and cam.animation_data.action
+    assert bpy.ops.ar_scene.orient() == {"FINISHED"}
+    assert s.scale_source  # some scale source was recorded
+    assert "planes" in s.status
+
+
+def test_rerun_is_undo_safe_and_keeps_user_objects(bpy):
+    _import(bpy)
+    bpy.ops.mesh.primitive_cube_add(location=(0.5, 0.25, 2.0))
+    cube = bpy.context.active_object
+    cube.name = "UserCube"
+    for _ in range(2):
+        assert bpy.ops.ar_scene.run_all() == {"FINISHED"}
+    assert bpy.data.objects["UserCube"].location[:] == pytest.approx((0.5, 0.25, 2.0))
+    cams = [o for o in bpy.data.objects if o.get("ar_scene_generated") and o.type == "CAMERA"]
+    points = [o for o in bpy.data.objects if o.get("ar_scene_generated") == "points"]
+    assert len(cams) == 1 and len(points) == 1
+
+
+def test_cancel_leaves_the_file_unchanged(bpy):
+    _import(bpy)
+    jobs = import_module(f"{PKG}.addon.jobs")
+    session = import_module(f"{PKG}.addon.session")
+    errors = import_module(f"{PKG}.core.errors")
+    before = {k: len(getattr(bpy.data, k)) for k in ("objects", "meshes", "collections", "actions")}
+    scene = bpy.context.scene
+    calls = []
+
+    def cancel_after_some_progress():
+        calls.append(1)
+        return len(calls) > 5
+
+    options = session.options_from_scene(scene, cache_dir=None)
+    with pytest.raises(errors.Cancelled):
+        jobs.compute_steps(str(ORBIT), options, "occluders", should_cancel=cancel_after_some_progress)
+    after = {k: len(getattr(bpy.data, k)) for k in before}
+    assert after == before
+    assert scene.ar_scene.frames_registered == 0
+
+
+def test_tracking_error_is_reported_not_raised_silently(bpy):
+    _import(bpy, DATA / "h264.mp4")  # a static camera
+    with pytest.raises(RuntimeError, match="camera does not move"):
+        bpy.ops.ar_scene.track()
+    assert "camera does not move" in bpy.context.scene.ar_scene.last_error
+
+
+def test_set_scale_from_two_points(bpy):
+    _import(bpy)
+    assert bpy.ops.ar_scene.orient() == {"FINISHED"}
+    points = next(o for o in bpy.data.objects if o.get("ar_scene_generated") == "points")
+    co = np.array([v.co[:] for v in points.data.vertices])
+    for v in points.data.vertices:
+        v.select = v.index in (0, 1)
+    current = float(np.linalg.norm(co[1] - co[0]))
+    assert bpy.ops.ar_scene.set_scale(distance_m=2.0 * current) == {"FINISHED"}
+    points = next(o for o in bpy.data.objects if o.get("ar_scene_generated") == "points")
+    co2 = np.array([v.co[:] for v in points.data.vertices])
+    assert np.linalg.norm(co2[1] - co2[0]) == pytest.approx(2.0 * current, rel=1e-4)
+    assert bpy.context.scene.ar_scene.scale_source == "user_distance"
+
+
+def test_set_floor_from_selected_points(bpy):
+    _import(bpy)
+    assert bpy.ops.ar_scene.track() == {"FINISHED"}
+    points = next(o for o in bpy.data.objects if o.get("ar_scene_generated") == "points")
+    co = np.array([v.co[:] for v in points.data.vertices])
+    # pick three points and declare their plane the floor: afterwards they sit at z = 0
+    idx = [0, len(co) // 2, len(co) - 1]
+    for v in points.data.vertices:
+        v.select = v.index in idx
+    assert bpy.ops.ar_scene.set_floor() == {"FINISHED"}
+    points = next(o for o in bpy.data.objects if o.get("ar_scene_generated") == "points")
+    z = np.array([points.data.vertices[i].co.z for i in idx])
+    assert np.abs(z).max() < 1e-4
+    cam_z = np.array(bpy.context.scene.camera.matrix_world.translation)[2]
+    assert cam_z > 0  # the cameras are above the new floor
+
+
+def test_place_on_plane_rests_an_object_on_the_floor(bpy):
+    bpy.ops.mesh.primitive_plane_add(size=4.0)
+    floor = bpy.context.active_object
+    floor["ar_normal"], floor["ar_offset"], floor["ar_label"] = [0.0, 0.0, 1.0], -0.25, "floor"
+    bpy.ops.mesh.primitive_cube_add(size=0.2, location=(0.0, 0.0, 1.0))
+    cube = bpy.context.active_object
+    assert bpy.ops.ar_scene.place_on_plane() == {"FINISHED"}
+    assert cube.location.z == pytest.approx(0.25 + 0.1, abs=1e-5)
+
+
+def test_gallery_add_from_blender_objects(bpy, tmp_path):
+    bpy.ops.object.select_all(action="DESELECT")
+    bpy.ops.mesh.primitive_cube_add(size=1.0)
+    cube = bpy.context.active_object
+    cube.scale = (0.1, 0.05, 0.2)
+    cube.modifiers.new("bevel", "BEVEL").width = 0.05
+    cube.name = "TestBox"
+    gallery_dir = tmp_path / "gallery"
+    assert bpy.ops.ar_scene.gallery_add(gallery_dir=str(gallery_dir)) == {"FINISHED"}
+    gallery = import_module(f"{PKG}.core.gallery").Gallery.open(gallery_dir)
+    (entry,) = gallery.entries
+    assert entry.name == "TestBox"
+    assert sorted(entry.extents_m) == pytest.approx(sorted([0.1, 0.05, 0.2]), abs=1e-3)
+    assert len(bpy.context.scene.ar_scene_gallery) == 1
+    with pytest.raises(RuntimeError, match="already has an entry"):
+        bpy.ops.ar_scene.gallery_add(gallery_dir=str(gallery_dir))
+
+
+class _Layout:
+    """Stands in for UILayout: checks every prop and operator a panel asks for exists."""
+
+    def __init__(self, bpy):
+        self.bpy = bpy
+        self.labels = []
+
+    def _sub(self, *a, **k):
+        return self
+
+    row = column = box = split = _sub
+
+    def prop(self, data, name, **kwargs):
+        assert hasattr(data, name), name
+
+    def operator(self, idname, **kwargs):
+        group, name = idname.split(".")
+        assert hasattr(getattr(self.bpy.ops, group), name), idname
+
+    def label(self, text="", **kwargs):
+        self.labels.append(text)
+
+    def template_list(self, listtype, list_id, data, prop, active_data, active_prop, **kwargs):
+        assert hasattr(self.bpy.types, listtype) and hasattr(data, prop) and hasattr(active_data, active_prop)
+
+
+def _draw_all(bpy):
+    panels = import_module(f"{PKG}.panels.main")
+    layout = _Layout(bpy)
+    for _, _, draw in panels.STEPS:
+        draw(layout, bpy.context)
+    return layout.labels
+
+
+def test_panels_draw_in_every_state(bpy):
+    labels = _draw_all(bpy)  # no footage
+    assert any("No footage" in t for t in labels)
+    _import(bpy, DATA / "h264.mp4")
+    with pytest.raises(RuntimeError):
+        bpy.ops.ar_scene.track()  # failed track
+    assert any("camera does not move" in t for t in _draw_all(bpy))
+    _import(bpy)
+    bpy.ops.ar_scene.track()
+    assert any("40 frames registered" in t for t in _draw_all(bpy))
+    gallery = Path(import_module(f"{PKG}.addon.jobs").SAMPLE_GALLERY)
+    bpy.context.scene.ar_scene.gallery_dir = str(gallery)
+    bpy.ops.ar_scene.gallery_refresh()
+    assert len(bpy.context.scene.ar_scene_gallery) == 3
+    bpy.ops.ar_scene.fit_gallery()
+    _draw_all(bpy)  # fitted (or not: the draw must not fail either way)
+    panel_classes = import_module(f"{PKG}.panels.main").CLASSES
+    assert {c.bl_space_type for c in panel_classes} == {"VIEW_3D", "CLIP_EDITOR"}
+    assert len(panel_classes) == 12
