@@ -1,7 +1,8 @@
 """Reference camera trackers for the tracking benchmark: Blender's libmv (through bpy) and COLMAP (pycolmap).
 
-Each runs in its own subprocess (`python bench/anchors.py --system blender|colmap --video V --out R.npz`) so
-its wall time and peak RSS are its own (os.wait4); the result comes back as a `core.reconstruction.Reconstruction`.
+Each system (the anchors, and ours: `core.tracking.track`) runs in its own subprocess
+(`python bench/anchors.py --system ours|blender|colmap --video V --out R.npz`) so its wall time and peak
+RSS are its own (os.wait4); the result comes back as a `core.reconstruction.Reconstruction`.
 """
 from __future__ import annotations
 
@@ -25,7 +26,9 @@ if str(REPO) not in sys.path:
 from core.camera import Intrinsics, opencv_from_blender_cam  # noqa: E402
 from core.reconstruction import Reconstruction  # noqa: E402
 
-SYSTEMS = ("blender", "colmap")
+SYSTEMS = ("ours", "blender", "colmap")
+#: Exit code of a subprocess whose system cannot be imported.
+NOT_AVAILABLE = 3
 
 
 @dataclass
@@ -39,9 +42,13 @@ class AnchorRun:
     error: str | None = None
 
 
-def run_anchor(system: str, video: Path, focal_guess_mm: float, tripod: bool = False,
+def run_system(system: str, video: Path, focal_guess_mm: float, tripod: bool = False,
                timeout_s: float = 3600.0) -> AnchorRun:
-    """Run one anchor in a subprocess; measure its wall time and peak RSS."""
+    """Run one system in a subprocess; measure its wall time and peak RSS.
+
+    `tripod` tells Blender to use its tripod solver, as a user would for a tripod shot; the other
+    systems decide for themselves.
+    """
     work = Path(tempfile.mkdtemp(prefix=f"anchor_{system}_"))
     out = work / "result.npz"
     cmd = [sys.executable, str(Path(__file__).resolve()), "--system", system, "--video", str(video),
@@ -67,7 +74,8 @@ def run_anchor(system: str, video: Path, focal_guess_mm: float, tripod: bool = F
         rec = Reconstruction.load_npz(out)
     else:
         tail = (work / "log.txt").read_text(errors="replace").strip().splitlines()[-3:]
-        error = f"exit {proc.returncode}: " + " | ".join(tail)
+        error = ("not available: " if proc.returncode == NOT_AVAILABLE else f"exit {proc.returncode}: ") + \
+            " | ".join(tail)
     shutil.rmtree(work, ignore_errors=True)
     return AnchorRun(system, rec, wall, peak_mb, error)
 
@@ -96,12 +104,14 @@ def track_blender(video: Path, focal_guess_mm: float, tripod: bool = False, rede
     scale = max(width, height) / 960.0
     settings.default_pattern_size = max(11, int(round(21 * scale)) | 1)
     settings.default_search_size = max(41, int(round(81 * scale)) | 1)
-    settings.default_motion_model = "Affine"
-    settings.default_pattern_match = "PREV_FRAME"
-    settings.default_correlation_min = 0.75
+    settings.default_motion_model = "Loc"
+    settings.default_pattern_match = "KEYFRAME"
+    settings.use_default_brute = True
+    settings.default_correlation_min = 0.9
+    settings.default_frames_limit = 25
     settings.default_margin = 10
     settings.use_keyframe_selection = True
-    settings.refine_intrinsics_focal_length = False
+    settings.refine_intrinsics_focal_length = True
     settings.use_tripod_solver = tripod
     cam = tracking.camera
     cam.sensor_width = 36.0
@@ -124,8 +134,10 @@ def track_blender(video: Path, focal_guess_mm: float, tripod: bool = False, rede
         bpy.ops.clip.clean_tracks(frames=10, error=0.0, action="DELETE_TRACK")
         bpy.ops.clip.solve_camera()
         recon = tracking.objects[0].reconstruction
-        if recon.is_valid and recon.average_error > 1.0:  # drop the worst tracks and solve again
-            bpy.ops.clip.clean_tracks(frames=10, error=3.0, action="DELETE_TRACK")
+        for max_error in (3.0, 1.0):  # drop the worst tracks and solve again
+            if not recon.is_valid or recon.average_error < 0.5 * max_error:
+                break
+            bpy.ops.clip.clean_tracks(frames=10, error=max_error, action="DELETE_TRACK")
             bpy.ops.clip.solve_camera()
     recon = tracking.objects[0].reconstruction
     if not recon.is_valid or len(recon.cameras) == 0:
@@ -237,7 +249,15 @@ def main(argv=None) -> int:
     ap.add_argument("--tripod", action="store_true", help="Blender: use the tripod solver")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
-    if args.system == "blender":
+    if args.system == "ours":
+        try:
+            from core.footage import open_footage
+            from core.tracking import TrackOptions, track
+        except Exception as exc:  # the tracker is optional for the benchmark
+            print(f"core.tracking could not be imported: {exc}")
+            return NOT_AVAILABLE
+        rec = track(open_footage(args.video), TrackOptions(focal_mm=args.focal_mm))
+    elif args.system == "blender":
         rec = track_blender(args.video, args.focal_mm, args.tripod)
     else:
         with tempfile.TemporaryDirectory(prefix="colmap_") as work:

@@ -7,10 +7,15 @@ Cases (ground-truth planes known exactly):
 - a mat 1 cm above the floor next to a shelf (near-parallel planes, 1 mm noise);
 - every generated clip under bench/work/clips with a depth pass (tools/gen_clip.py --depth): depth maps of a
   few frames back-projected with the true cameras, range-dependent noise added (a depth camera's cloud).
+- every generated clip under bench/work/clips, tracked by the project's camera tracker (`core.tracking.track`):
+  the sparse cloud as it reaches the pipeline (`tracked_case`, second table). Each tracked point gets its true
+  surface by triangulating its 2D track with the TRUE cameras; the detected planes are scored end to end after a
+  Sim(3) alignment of the camera centres (Umeyama), and against planes fitted to the tracker's own points of each
+  true surface (the detector's own error, apart from the tracker's distortion of the cloud).
 For each case: planes found / missed / spurious (every true plane with >= 30 supporting points must be found),
 normal and offset errors in metres, the up direction from `orient_scene` (planes + cameras), the scale error when a
 user distance between two cloud points (about 2 m apart) sets it, and the detection time.
-Run: `python bench/planes.py [--quick]`.
+Run: `python bench/planes.py [--quick]` (--quick: no clips).
 """
 from __future__ import annotations
 
@@ -28,9 +33,12 @@ from scipy.spatial.transform import Rotation
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from core.camera import blender_from_opencv_cam  # noqa: E402
+from bench.metrics import rotation_angle_deg, umeyama  # noqa: E402
+from core.camera import blender_from_opencv_cam, invert_rigid  # noqa: E402
+from core.footage import open_footage  # noqa: E402
 from core.orient import ScaleHint, orient_scene  # noqa: E402
-from core.planes import detect_planes  # noqa: E402
+from core.planes import detect_planes, fit_plane, label_planes  # noqa: E402
+from core.tracking import TrackOptions, track  # noqa: E402
 
 RESULTS = REPO / "bench" / "results" / "planes.md"
 CLIPS = REPO / "bench" / "work" / "clips"
@@ -175,6 +183,198 @@ def clip_case(clip: Path, rng, model="tof", frames_used=8, max_points=300_000) -
                 blender_from_opencv_cam(blender_poses), DEPTH_NOISE[model][1])
 
 
+# --- tracked clips: the camera tracker's sparse cloud -----------------------------------------------
+
+def true_track_points(rec, gt: dict) -> np.ndarray:
+    """(N, 3) metric position of each tracked point: its 2D track triangulated (DLT) with the true cameras."""
+    k = gt["intrinsics"]
+    intr = np.array([[k["fx"], 0.0, k["cx"]], [0.0, k["fy"], k["cy"]], [0.0, 0.0, 1.0]])
+    true_cv = blender_from_opencv_cam(np.array([f["world_from_cam"] for f in gt["frames"]]))
+    proj = np.einsum("ij,fjk->fik", intr, invert_rigid(true_cv)[:, :3, :])
+    obs = rec.observations
+    pid, frame = obs[:, 0].astype(int), obs[:, 1].astype(int)
+    p = proj[frame - 1]
+    rows = np.concatenate([obs[:, 2:3] * p[:, 2] - p[:, 0], obs[:, 3:4] * p[:, 2] - p[:, 1]])
+    a = np.zeros((len(rec.points_xyz), 4, 4))
+    np.add.at(a, np.concatenate([pid, pid]), np.einsum("ni,nj->nij", rows, rows))
+    h = np.linalg.eigh(a)[1][:, :, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return h[:, :3] / h[:, 3:]
+
+
+def surface_labels(points_m: np.ndarray, truth: list[TruePlane], tol=0.05) -> np.ndarray:
+    """Index of the true plane each point lies on (within `tol` and inside its outline), -1 for none."""
+    labels = np.full(len(points_m), -1)
+    best = np.full(len(points_m), np.inf)
+    for i, tp in enumerate(truth):
+        dist = np.abs(points_m @ tp.normal + tp.offset)
+        basis = np.linalg.svd(tp.polygon - tp.centre)[2][:2]
+        uv = (points_m - tp.centre) @ basis.T
+        poly = (tp.polygon - tp.centre) @ basis.T
+        inside = np.all((uv >= poly.min(axis=0) - tol) & (uv <= poly.max(axis=0) + tol), axis=1)
+        take = np.isfinite(dist) & inside & (dist < tol) & (dist < best)
+        labels[take], best[take] = i, dist[take]
+    return labels
+
+
+def _robust_plane(points: np.ndarray) -> tuple[np.ndarray, float]:
+    normal, offset = fit_plane(points)
+    for _ in range(5):
+        resid = np.abs(points @ normal + offset)
+        normal, offset = fit_plane(points[resid <= 3.0 * 1.4826 * np.median(resid)])
+    return normal, offset
+
+
+def true_planes(gt: dict) -> list[TruePlane]:
+    return [TruePlane(p["label"], np.array(p["normal"], float), float(p["offset"]), np.array(p["polygon"], float))
+            for p in gt["planes"]]
+
+
+def track_clip(clip: Path):
+    """(reconstruction, ground truth, tracking seconds) for a generated clip, or None without a video."""
+    gt = json.loads((clip / "ground_truth.json").read_text())
+    video = clip / (gt.get("video") or "clip.mp4")
+    if not video.is_file():
+        return None
+    t0 = time.perf_counter()
+    rec = track(open_footage(video), TrackOptions())
+    return rec, gt, time.perf_counter() - t0
+
+
+def save_fixture(clip: Path) -> None:
+    """Track `clip` and save what tests/core/test_planes_tracked.py needs next to its ground truth:
+    tracked_points.ply (the cloud) and tracked_points.npz (frames, world_from_cv_cam, and each point's
+    true surface: index into ground_truth.json's planes, -1 for none)."""
+    from core.pointio import write_ply
+
+    rec, gt, _ = track_clip(clip)
+    labels = surface_labels(true_track_points(rec, gt), true_planes(gt))
+    write_ply(clip / "tracked_points.ply", rec.points_xyz, rec.points_rgb)
+    np.savez_compressed(clip / "tracked_points.npz", frames=rec.frames, world_from_cv_cam=rec.world_from_cv_cam,
+                        true_surface=labels.astype(np.int8))
+    print(f"wrote {clip / 'tracked_points.ply'} ({len(rec.points_xyz)} points) and tracked_points.npz")
+
+
+def tracked_case(clip: Path) -> dict | None:
+    """Track a clip, detect planes in its cloud and score them (see the module docstring)."""
+    tracked = track_clip(clip)
+    if tracked is None:
+        return None
+    rec, gt, track_s = tracked
+    truth = true_planes(gt)
+    true_cv = blender_from_opencv_cam(np.array([f["world_from_cam"] for f in gt["frames"]]))[rec.frames - 1]
+    metric_from_rec = umeyama(rec.world_from_cv_cam[:, :3, 3], true_cv[:, :3, 3])
+    s = float(np.cbrt(np.linalg.det(metric_from_rec[:3, :3])))
+    rot, shift = metric_from_rec[:3, :3] / s, metric_from_rec[:3, 3]
+    labels = surface_labels(true_track_points(rec, gt), truth)
+    aligned = rec.points_xyz @ metric_from_rec[:3, :3].T + shift
+    normals_l = np.array([truth[i].normal for i in labels[labels >= 0]]).reshape(-1, 3)
+    offsets_l = np.array([truth[i].offset for i in labels[labels >= 0]])
+    wanted = [i for i in range(len(truth)) if np.sum(labels == i) >= MIN_SUPPORT]
+
+    t0, c0 = time.perf_counter(), time.process_time()
+    planes = detect_planes(rec.points_xyz)
+    time_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
+    # a detected plane is the true surface most of its inliers with a known surface lie on
+    owner = {}
+    for j, p in enumerate(planes):
+        votes = np.bincount(labels[p.inlier_indices] + 1, minlength=len(truth) + 1)[1:]
+        i = int(np.argmax(votes))
+        if (votes[i] >= max(0.6 * votes.sum(), 10) and i in wanted
+                and votes[i] > owner.get(i, (None, 0))[1]):
+            owner[i] = (j, votes[i])
+    matched = {j for j, _ in owner.values()}
+    e2e_n, e2e_d, det_n, det_d, ref_n, ref_d, per_plane = [], [], [], [], [], [], []
+    for i, (j, _) in owner.items():
+        tp, p = truth[i], planes[j]
+        seen = rec.points_xyz[labels == i]
+        ref_normal, ref_offset = _robust_plane(seen)
+        centre = seen.mean(axis=0)
+        centre_m = centre @ metric_from_rec[:3, :3].T + shift
+        centre_m -= (tp.normal @ centre_m + tp.offset) * tp.normal  # the seen part's centre, on the true surface
+        for normal, offset, n_err, d_err in ((p.normal, p.offset, e2e_n, e2e_d),
+                                             (ref_normal, ref_offset, ref_n, ref_d)):
+            n_m = rot @ normal
+            d_m = s * offset - n_m @ shift
+            n_err.append(np.degrees(np.arccos(min(1.0, abs(n_m @ tp.normal)))))
+            d_err.append(abs(n_m @ centre_m + d_m))
+        ref_centre = centre - (ref_normal @ centre + ref_offset) * ref_normal
+        det_n.append(np.degrees(np.arccos(min(1.0, abs(p.normal @ ref_normal)))))
+        det_d.append(s * abs(p.normal @ ref_centre + p.offset))
+        per_plane.append(f"{tp.label} {len(p.inlier_indices)}/{len(seen)} pts: e2e {e2e_n[-1]:.2f} deg "
+                         f"{e2e_d[-1] * 1000:.0f} mm, limit {ref_n[-1]:.2f} deg {ref_d[-1] * 1000:.0f} mm, "
+                         f"detector {det_n[-1]:.2f} deg {det_d[-1] * 1000:.1f} mm")
+    o = orient_scene(rec.points_xyz, planes, rec.world_from_cv_cam)
+    up_err = float(np.degrees(np.arccos(min(1.0, (rot @ o.up)[2]))))
+    oriented = label_planes(planes, o.up, planes.distance_threshold)  # the labels the pipeline reports
+    floor = [i for i in owner if truth[i].label == "floor"]
+    up_det = float("nan")
+    if floor:
+        ref_floor = _robust_plane(rec.points_xyz[labels == floor[0]])[0]
+        up_det = float(np.degrees(np.arccos(min(1.0, abs(o.up @ ref_floor)))))
+    return {
+        "name": f"tracked {clip.name} ({gt['width']}x{gt['height']}, {len(rec.frames)} frames, "
+                f"{gt['generator']['motion']})",
+        "points": len(rec.points_xyz), "labelled": int(np.sum(labels >= 0)), "units": s,
+        "true": len(wanted), "found": len(owner),
+        "missed": [f"{truth[i].label}" for i in wanted if i not in owner],
+        "spurious": [(oriented[j].label, len(planes[j].inlier_indices)) for j in range(len(planes)) if j not in matched],
+        "e2e_normal_deg": max(e2e_n, default=float("nan")), "e2e_offset_m": max(e2e_d, default=float("nan")),
+        "ref_normal_deg": max(ref_n, default=float("nan")), "ref_offset_m": max(ref_d, default=float("nan")),
+        "det_normal_deg": max(det_n, default=float("nan")), "det_offset_m": max(det_d, default=float("nan")),
+        "up_deg": up_err, "up_det_deg": up_det, "band_m": planes.distance_threshold * s,
+        "time_s": time_s, "cpu_s": cpu_s, "track_s": track_s,
+        "per_plane": per_plane,
+        "wrong_labels": [oriented[j].label for i, (j, _) in owner.items() if oriented[j].label != truth[i].label],
+        "cloud_err_m": float(np.median(np.abs(np.sum(aligned[labels >= 0] * normals_l, axis=1) + offsets_l))),
+        "cam_rot_deg": float(np.median(rotation_angle_deg(
+            np.einsum("ij,njk,nlk->nil", rot, rec.world_from_cv_cam[:, :3, :3], true_cv[:, :3, :3])))),
+    }
+
+
+def render_tracked(rows: list[dict]) -> list[str]:
+    t = TARGETS
+    lines = [
+        "", "## Tracked clips (the camera tracker's sparse cloud)", "",
+        "`core.tracking.track` on each generated clip, then `detect_planes` on `rec.points_xyz` as the pipeline does "
+        "(no cameras given to the detector) and `orient_scene` for up. True surface of a tracked point: its 2D track "
+        "triangulated with the true cameras, within 5 cm of a true plane (points off every true plane: objects, "
+        "table legs, and tracks too noisy to place). A detected plane is the true surface that >= 60 % (and >= 10) "
+        "of its inliers with a known surface lie on; spurious = matches none or a duplicate. Errors are the worst over the true planes "
+        f"with >= {MIN_SUPPORT} tracked points. *End to end*: after the Sim(3) that best maps the tracked camera "
+        "centres onto the true ones (Umeyama); offset = distance of the centre of the seen part of the true surface "
+        "from the plane. *Tracker limit*: the same errors for a plane fitted (robust least squares) to the tracker's "
+        "own points of that surface, i.e. what a perfect detector would get. *Detector*: detected plane vs that "
+        "fitted plane (metres via the Umeyama scale). Up (detector): angle between the up found and the fitted "
+        "floor plane's normal. *Cloud off its surfaces*: median distance of the tracked points (after the "
+        "Umeyama alignment) from the true plane they were seen on; *camera rotation err*: median angle between the "
+        "aligned and true camera orientations (both are tracker errors, not detector errors).", "",
+        f"Targets (end to end): normal <= {t['normal_deg']} deg, offset <= {t['offset_m'] * 100:.0f} cm, no spurious "
+        f"plane, up <= {t['up_deg']} deg.", "",
+        "| case | points (on a true plane) | true planes | found | spurious | normal err e2e / tracker limit / "
+        "detector (deg) | offset err e2e / tracker limit / detector (mm) | up err e2e / detector (deg) | band (mm) "
+        "| labels | cloud off its surfaces (mm) | camera rotation err (deg) | detect time (s) | track time (s) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        missed = f" (missed: {', '.join(r['missed'])})" if r["missed"] else ""
+        spur = f"{len(r['spurious'])}" + (f" {r['spurious']}" if r["spurious"] else "")
+        lines.append(
+            f"| {r['name']} | {r['points']:,} ({r['labelled']:,}) | {r['true']} | {r['found']}{missed} | {spur} "
+            f"| {r['e2e_normal_deg']:.2f} / {r['ref_normal_deg']:.2f} / {r['det_normal_deg']:.2f} "
+            f"| {r['e2e_offset_m'] * 1000:.0f} / {r['ref_offset_m'] * 1000:.0f} / {r['det_offset_m'] * 1000:.1f} "
+            f"| {r['up_deg']:.2f} / {r['up_det_deg']:.2f} | {r['band_m'] * 1000:.0f} "
+            f"| {'ok' if not r['wrong_labels'] else 'wrong: ' + ', '.join(r['wrong_labels'])} "
+            f"| {r['cloud_err_m'] * 1000:.0f} | {r['cam_rot_deg']:.2f} | {r['time_s']:.2f} | {r['track_s']:.1f} |")
+    ok = [r for r in rows if r["found"] == r["true"] and not r["spurious"] and r["e2e_normal_deg"] <= t["normal_deg"]
+          and r["e2e_offset_m"] <= t["offset_m"] and r["up_deg"] <= t["up_deg"]]
+    found_all = [r for r in rows if r["found"] == r["true"] and not r["spurious"]]
+    lines += ["", f"End-to-end targets met: {len(ok)}/{len(rows)} clips; all true planes found with no spurious "
+              f"plane: {len(found_all)}/{len(rows)}. The end-to-end errors are bounded below by the tracker limit "
+              "column: the tracked cloud is not a similarity of the true scene."]
+    return lines
+
+
 # --- evaluation --------------------------------------------------------------------------------------
 
 def support(points_m, plane: TruePlane, tol=0.01) -> int:
@@ -258,7 +458,7 @@ def evaluate(case: Case, rng, repeats: int) -> dict:
     }
 
 
-def render(rows: list[tuple[str, dict]], quick: bool) -> str:
+def render(rows: list[tuple[str, dict]], quick: bool, tracked: list[dict] = ()) -> str:
     t = TARGETS
     lines = [
         "# Planes benchmark", "",
@@ -300,13 +500,20 @@ def render(rows: list[tuple[str, dict]], quick: bool) -> str:
               f"{max(t20, default=float('nan')):.2f} s; slowest 300k-point case: {max(t300, default=float('nan')):.2f} s.",
               "", "The 1.4 m default scale is a fallback (its error is how far the true camera height is from 1.4 m);"
               " the report names its source so a user knows to give a distance."]
+    if tracked:
+        lines += render_tracked(list(tracked))
     return "\n".join(lines) + "\n"
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="one synthetic room of each density, no clips")
+    ap.add_argument("--save-fixture", metavar="CLIP_DIR", type=Path,
+                    help="only track CLIP_DIR/clip.mp4 and save its cloud for the tests (see save_fixture)")
     args = ap.parse_args(argv)
+    if args.save_fixture:
+        save_fixture(args.save_fixture)
+        return 0
     rng = np.random.default_rng(0)
     cases = []
     for seed in range(1 if args.quick else 3):
@@ -332,8 +539,21 @@ def main(argv=None) -> int:
         print(f"{case.name}: found {r['found']}/{r['true']} spurious {r['spurious']} normal {r['normal_deg']:.3f} deg "
               f"offset {r['offset_m'] * 1000:.2f} mm up {r['up_deg']:.3f} deg scale {r['scale_err'] * 100:.2f} % "
               f"time {r['time_s']:.2f} s", flush=True)
+    tracked = []
+    if not args.quick and CLIPS.is_dir():
+        for clip in sorted(p for p in CLIPS.iterdir() if (p / "ground_truth.json").is_file()):
+            r = tracked_case(clip)
+            if r is not None:
+                tracked.append(r)
+                print(f"{r['name']}: found {r['found']}/{r['true']} spurious {len(r['spurious'])} normal e2e "
+                      f"{r['e2e_normal_deg']:.2f} (tracker limit {r['ref_normal_deg']:.2f}, detector "
+                      f"{r['det_normal_deg']:.2f}) deg offset e2e {r['e2e_offset_m'] * 1000:.0f} (limit "
+                      f"{r['ref_offset_m'] * 1000:.0f}, detector {r['det_offset_m'] * 1000:.1f}) mm up "
+                      f"{r['up_deg']:.2f} (detector {r['up_det_deg']:.2f}) deg", flush=True)
+                for line in r["per_plane"]:
+                    print("   ", line)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(render(rows, args.quick))
+    RESULTS.write_text(render(rows, args.quick, tracked))
     print(f"wrote {RESULTS}")
     return 0
 

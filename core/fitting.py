@@ -22,7 +22,7 @@ import numpy as np
 from .camera import invert_rigid
 from .errors import GalleryError
 from .fitting_cluster import Cluster, find_clusters
-from .fitting_search import PlaneFit, evaluate_fit, fit_on_plane, icp_on_plane
+from .fitting_search import PlaneFit, evaluate_fit, fit_on_plane, icp_on_plane, turned_alternatives
 from .fitting_verify import free_space_violations
 from .gallery import Gallery, GalleryModel
 from .gallery_symmetry import continuous_axes
@@ -39,6 +39,7 @@ class FitOptions:
     min_coverage: float = 0.75  # of the model's exposed surface, the fraction with inliers nearby
     min_concentration: float = 3.0  # points must pile up on the surface (see fitting_search.surface_concentration)
     ambiguity_margin: float = 0.04  # the best entry must beat the runner-up by this score
+    turn_margin: float = 0.02  # a turned pose scoring within this of the best makes the yaw ambiguous
     max_blocked_ratio: float = 0.1  # of the sight lines passing the object, at most this many may go through it
     min_blocked: int = 3
     yaw_step_deg: float = 15.0
@@ -96,10 +97,18 @@ def _weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
 
 
 @dataclass
+class _View:
+    """A cluster as the search sees it: (subsampled) point indices, their plane-frame coordinates, the frame."""
+
+    idx: np.ndarray
+    data: np.ndarray
+    world_from_plane: np.ndarray
+
+
+@dataclass
 class _Candidate:
     entry_id: str
     fit: PlaneFit
-    world_from_object: np.ndarray
 
     @property
     def rank(self) -> float:
@@ -140,35 +149,34 @@ class _ClusterFitter:
         self.observations = observations
         self.rng = np.random.default_rng(options.seed)
 
-    def candidates(self, cluster: Cluster, scale: float | None, should_cancel) -> tuple[np.ndarray, np.ndarray, list[_Candidate]]:
+    def candidates(self, cluster: Cluster, scale: float | None, should_cancel) -> tuple[_View, list[_Candidate]]:
         idx = cluster.indices
         if len(idx) > self.opts.max_cluster_points:
             idx = np.sort(self.rng.choice(idx, self.opts.max_cluster_points, replace=False))
         pts = self.points[idx]
         world_from_plane = cluster.support.world_from_plane(np.median(pts, axis=0))
         plane_from_world = invert_rigid(world_from_plane)
-        data = pts @ plane_from_world[:3, :3].T + plane_from_world[:3, 3]
+        view = _View(idx, pts @ plane_from_world[:3, :3].T + plane_from_world[:3, 3], world_from_plane)
         found = []
         for entry_id, model in self.models.items():
             check_cancel(should_cancel)
-            fit = fit_on_plane(model, data, scale, self.opts.inlier_m, self.opts.yaw_step_deg, self.opts.n_refine,
-                               rng=self.rng)
+            fit = fit_on_plane(model, view.data, scale, self.opts.inlier_m, self.opts.yaw_step_deg,
+                               self.opts.n_refine, rng=self.rng)
             if fit is not None:
-                found.append(_Candidate(entry_id, fit, world_from_plane @ fit.plane_from_object))
+                found.append(_Candidate(entry_id, fit))
         found.sort(key=lambda c: -c.rank)
-        return idx, data, found
+        return view, found
 
-    def decide(self, cluster: Cluster, idx: np.ndarray, found: list[_Candidate]) -> FittedObject:
+    def decide(self, cluster: Cluster, view: _View, found: list[_Candidate], free_scale: bool) -> FittedObject:
         o = self.opts
         if not found:
             return _unknown(self.points, cluster.indices, cluster, ["no gallery entry is the size of this cluster"])
         best = found[0]
         f = best.fit
-        n_inl = int(np.sum(f.dist_m < o.inlier_m))
         why = None
-        if f.score < o.min_score or f.inlier_ratio < o.min_inlier_ratio or n_inl < o.min_inliers:
+        if f.score < o.min_score or f.inlier_ratio < o.min_inlier_ratio or np.sum(f.dist_m < o.inlier_m) < o.min_inliers:
             why = (f"best match {best.entry_id} explains too little (score {f.score:.2f}, "
-                   f"{f.inlier_ratio:.0%} of {len(idx)} points within {o.inlier_m * 1000:.0f} mm)")
+                   f"{f.inlier_ratio:.0%} of {len(view.idx)} points within {o.inlier_m * 1000:.0f} mm)")
         elif f.coverage < o.min_coverage:
             why = (f"best match {best.entry_id} leaves {1 - f.coverage:.0%} of its surface without points "
                    f"(coverage {f.coverage:.2f} < {o.min_coverage:.2f})")
@@ -178,22 +186,31 @@ class _ClusterFitter:
         elif len(found) > 1 and best.rank - found[1].rank < o.ambiguity_margin:
             why = (f"ambiguous: {best.entry_id} (rank {best.rank:.2f}) and {found[1].entry_id} "
                    f"({found[1].rank:.2f}) fit equally well")
-        model = self.models[best.entry_id]
-        on_surface = idx[f.dist_m < 2.0 * o.inlier_m]
-        if why is None and self.cameras is not None and self.observations is not None:
-            passing, blocked = free_space_violations(model, best.world_from_object, self.points, cluster.indices,
-                                                     self.cameras, self.observations, 2.0 * o.inlier_m, rng=self.rng)
-            if blocked >= max(o.min_blocked, o.max_blocked_ratio * passing):
-                why = (f"best match {best.entry_id} would hide {blocked} of {passing} points the cameras saw "
-                       "behind it (free-space violation)")
         if why is not None:
             return _unknown(self.points, cluster.indices, cluster, [why])
+        model = self.models[best.entry_id]
+        # Near-symmetric objects: try the pose turned about the vertical; keep the best, report the ties.
+        poses = [(0.0, f)] + turned_alternatives(model, view.data, f, o.inlier_m, free_scale)
+        turn, f = max(poses, key=lambda p: p[1].score)
+        ties = sorted({round((deg - turn) % 360.0) for deg, alt in poses
+                       if alt is not f and alt.score >= f.score - o.turn_margin})
+        world_from_object = view.world_from_plane @ f.plane_from_object
         warnings = _symmetry_warnings(model, f)
-        if self.cameras is not None and self.observations is None:
+        if ties:
+            warnings.append(f"yaw ambiguous: {model.entry.id} turned by {', '.join(f'{d}°' for d in ties)} about "
+                            "the vertical fits the points almost as well")
+        if self.cameras is not None and self.observations is not None:
+            passing, blocked = free_space_violations(model, world_from_object, self.points, cluster.indices,
+                                                     self.cameras, self.observations, 2.0 * o.inlier_m, rng=self.rng)
+            if blocked >= max(o.min_blocked, o.max_blocked_ratio * passing):
+                return _unknown(self.points, cluster.indices, cluster, [
+                    f"best match {best.entry_id} would hide {blocked} of {passing} points the cameras saw behind it "
+                    "(free-space violation)"])
+        elif self.cameras is not None:
             warnings.append("no observations given: free-space check skipped")
-        return FittedObject(best.entry_id, best.world_from_object, f.score, f.inlier_ratio, f.residual_m, on_surface,
-                            warnings=warnings, support_plane=cluster.support.label, stable_pose=f.stable_index,
-                            scale_m_per_unit=None)
+        return FittedObject(best.entry_id, world_from_object, f.score, f.inlier_ratio, f.residual_m,
+                            view.idx[f.dist_m < 2.0 * o.inlier_m], warnings=warnings,
+                            support_plane=cluster.support.label, stable_pose=f.stable_index)
 
 
 def fit_gallery(points_xyz, planes: list, gallery: Gallery, cameras: list | None = None, observations=None,
@@ -224,13 +241,13 @@ def fit_gallery(points_xyz, planes: list, gallery: Gallery, cameras: list | None
         i: _unknown(points, c.indices, c, ["rests on no detected plane: fitted only as an unknown object"])
         for i, c in enumerate(clusters) if c.support is None}
 
-    def run(scale, prog) -> dict[int, tuple[np.ndarray, list[_Candidate], FittedObject]]:
+    def run(scale, prog) -> dict[int, tuple[_View, list[_Candidate], FittedObject]]:
         out = {}
         todo = [(i, c) for i, c in enumerate(clusters) if c.support is not None]
         for n, (i, c) in enumerate(todo):
             prog(n / max(len(todo), 1), f"fitting cluster {n + 1} of {len(todo)}")
-            idx, _, found = fitter.candidates(c, scale, should_cancel)
-            out[i] = (idx, found, fitter.decide(c, idx, found))
+            view, found = fitter.candidates(c, scale, should_cancel)
+            out[i] = (view, found, fitter.decide(c, view, found, scale is None))
         return out
 
     if scale_known or not supported:
@@ -245,30 +262,30 @@ def fit_gallery(points_xyz, planes: list, gallery: Gallery, cameras: list | None
         else:
             scale = _weighted_median(np.array([a[0] for a in accepted]), np.array([a[1] for a in accepted]))
             second = run(scale, sub_progress(progress, 0.5, 0.95))
-            for i, (idx, found, obj) in second.items():
-                if obj.gallery_id is not None:
-                    obj = _refine_scale(fitter, clusters[i], idx, found[0], obj)
-                results[i] = obj
+            for i, (view, _, obj) in second.items():
+                results[i] = _refine_scale(fitter, view, obj) if obj.gallery_id is not None else obj
     progress(1.0, f"{sum(o.gallery_id is not None for o in results.values())} gallery objects, "
                   f"{sum(o.gallery_id is None for o in results.values())} unknown")
     return [results[i] for i in sorted(results)]
 
 
-def _refine_scale(fitter: _ClusterFitter, cluster: Cluster, idx: np.ndarray, cand: _Candidate,
-                  obj: FittedObject) -> FittedObject:
+def _refine_scale(fitter: _ClusterFitter, view: _View, obj: FittedObject) -> FittedObject:
     """Free the scale of a fit made at the scene's consensus scale, to report the scale this object implies."""
-    model = fitter.models[cand.entry_id]
-    f = cand.fit
-    world_from_plane = cluster.support.world_from_plane(np.median(fitter.points[idx], axis=0))
-    plane_from_world = invert_rigid(world_from_plane)
-    data = fitter.points[idx] @ plane_from_world[:3, :3].T + plane_from_world[:3, 3]
-    rest = model.stable_transforms[f.stable_index]
-    yaw, t_xy, s = icp_on_plane(model, data, rest, f.yaw, f.t_xy, f.scale, True, fitter.opts.inlier_m, 10)
-    free = evaluate_fit(model, data, f.stable_index, yaw, t_xy, s, fitter.opts.inlier_m)
-    if free.score >= f.score - 0.02:  # keep the consensus fit if freeing the scale made it clearly worse
-        f = free
-    obj.world_from_object = world_from_plane @ f.plane_from_object
-    obj.score, obj.inlier_ratio, obj.residual_m = f.score, f.inlier_ratio, f.residual_m
-    obj.point_indices = idx[f.dist_m < 2.0 * fitter.opts.inlier_m]
-    obj.scale_m_per_unit = 1.0 / f.scale
+    model = fitter.models[obj.gallery_id]
+    tau = fitter.opts.inlier_m
+    plane_from_object = invert_rigid(view.world_from_plane) @ obj.world_from_object
+    scale = float(np.cbrt(np.linalg.det(plane_from_object[:3, :3])))
+    rest = model.stable_transforms[obj.stable_pose]
+    # yaw and position of the current fit, read back from its transform (rest frame → plane frame)
+    turn = plane_from_object[:3, :3] @ rest[:3, :3].T / scale
+    yaw0 = float(np.arctan2(turn[1, 0], turn[0, 0]))
+    t0 = plane_from_object[:2, 3] - scale * (turn @ rest[:3, 3])[:2]
+    yaw, t_xy, s = icp_on_plane(model, view.data, rest, yaw0, t0, scale, True, tau, 10)
+    free = evaluate_fit(model, view.data, obj.stable_pose, yaw, t_xy, s, tau)
+    if free.score >= obj.score - 0.02:  # keep the consensus fit if freeing the scale made it clearly worse
+        obj.world_from_object = view.world_from_plane @ free.plane_from_object
+        obj.score, obj.inlier_ratio, obj.residual_m = free.score, free.inlier_ratio, free.residual_m
+        obj.point_indices = view.idx[free.dist_m < 2.0 * tau]
+        scale = free.scale
+    obj.scale_m_per_unit = 1.0 / scale
     return obj

@@ -187,3 +187,28 @@ def surface_concentration(dist_m: np.ndarray, tau_m: float) -> float:
     inner = np.sum(dist_m < 0.5 * tau_m)
     outer = np.sum((dist_m >= 0.5 * tau_m) & (dist_m < 2.0 * tau_m))
     return float((inner + 1.0) / (outer / 3.0 + 1.0))
+
+
+def turned_alternatives(model: GalleryModel, data_plane: np.ndarray, fit: PlaneFit, tau_m: float, free_scale: bool,
+                        icp_iterations: int = 12) -> list[tuple[float, PlaneFit]]:
+    """Refits after turning the object by 90°, 180° and 270° about the plane normal (through its centre).
+
+    Turns the declared symmetry already makes equivalent are skipped. Near-symmetric objects (boxes, bottles)
+    often fit a turned pose about as well: the caller reports that instead of a spurious precise yaw.
+    """
+    rest = model.stable_transforms[fit.stable_index]
+    fold = fold_about(model.entry.symmetry, rest[:3, :3].T @ np.array([0.0, 0.0, 1.0]))
+    if fold == 0:
+        return []
+    centre_rest = rest[:3, :3] @ model.center + rest[:3, 3]
+    centre_xy = fit.scale * (_rz(fit.yaw) @ centre_rest)[:2] + fit.t_xy
+    out = []
+    for quarter in (1, 2, 3):
+        turn = quarter * np.pi / 2.0
+        if (quarter * fold) % 4 == 0:  # a multiple of 360°/fold: the same pose by symmetry
+            continue
+        yaw = fit.yaw + turn
+        t_xy = centre_xy - fit.scale * (_rz(yaw) @ centre_rest)[:2]
+        yaw, t_xy, s = icp_on_plane(model, data_plane, rest, yaw, t_xy, fit.scale, free_scale, tau_m, icp_iterations)
+        out.append((float(np.degrees(turn)), evaluate_fit(model, data_plane, fit.stable_index, yaw, t_xy, s, tau_m)))
+    return out

@@ -17,8 +17,6 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
-KINDS = ("gallery", "plane", "unknown")
-
 
 @dataclass
 class OccluderMesh:
@@ -29,12 +27,12 @@ class OccluderMesh:
     source: dict = field(default_factory=dict)
     dilation_m: float = 0.0
 
-    def trimesh(self) -> trimesh.Trimesh:
+    def to_trimesh(self) -> trimesh.Trimesh:
         return trimesh.Trimesh(self.vertices, self.faces, process=False)
 
     def is_closed(self) -> bool:
         """Watertight, consistently wound and enclosing a positive volume (normals point out)."""
-        mesh = self.trimesh()
+        mesh = self.to_trimesh()
         return bool(len(self.faces) >= 4 and mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0)
 
     def to_report(self) -> dict:
@@ -165,7 +163,8 @@ def plane_occluder(polygon: np.ndarray, normal: np.ndarray, thickness_m: float =
         xy = xy[::-1]
     front = xy @ basis + height * normal
     vertices, faces = _prism(xy, front, front - thickness_m * normal)
-    return OccluderMesh(name, "plane", vertices, faces, {"points": int(len(polygon)), "thickness_m": float(thickness_m)})
+    source = {"points": int(len(polygon)), "thickness_m": float(thickness_m)}
+    return OccluderMesh(name, "plane", vertices, faces, source)
 
 
 def convex_hull_mesh(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -295,10 +294,12 @@ def _clear_diagonal_contacts(mask: np.ndarray) -> np.ndarray:
 
 
 def _height_field_mesh(cells: np.ndarray, corner_height: np.ndarray, origin_xy: np.ndarray, cell_m: float,
-                       basis: np.ndarray, normal: np.ndarray, plane_point: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                       basis: np.ndarray, normal: np.ndarray,
+                       plane_point: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Closed surface over the footprint `cells` (ny, nx): top at `corner_height` (ny+1, nx+1), bottom on the plane.
 
-    Returns (vertices, faces, side_face_mask); the first half of the vertices is the top. Cell (i, j) spans origin + cell·([j, j+1] u, [i, i+1] v).
+    Returns (vertices, faces, side_face_mask); the first half of the vertices is the top.
+    Cell (i, j) spans origin + cell·([j, j+1] u, [i, i+1] v).
     """
     ny, nx = cells.shape
     corners_used = np.zeros((ny + 1, nx + 1), bool)
@@ -316,8 +317,10 @@ def _height_field_mesh(cells: np.ndarray, corner_height: np.ndarray, origin_xy: 
 
     i, j = np.nonzero(cells)
     a, b, c, d = (i, j), (i, j + 1), (i + 1, j + 1), (i + 1, j)  # counter-clockwise in (u, v)
-    top = np.concatenate([np.stack([top_id[a], top_id[b], top_id[c]], 1), np.stack([top_id[a], top_id[c], top_id[d]], 1)])
-    bottom = np.concatenate([np.stack([bot_id[a], bot_id[c], bot_id[b]], 1), np.stack([bot_id[a], bot_id[d], bot_id[c]], 1)])
+    top = np.concatenate([np.stack([top_id[a], top_id[b], top_id[c]], 1),
+                          np.stack([top_id[a], top_id[c], top_id[d]], 1)])
+    bottom = np.concatenate([np.stack([bot_id[a], bot_id[c], bot_id[b]], 1),
+                             np.stack([bot_id[a], bot_id[d], bot_id[c]], 1)])
 
     padded = np.pad(cells, 1)
     starts, ends = [], []
@@ -366,9 +369,11 @@ def unknown_object_occluder(points_xyz: np.ndarray, support_plane, up: np.ndarra
     """Closed occluder for an object known only from its points, or None (the reason appended to `reasons`).
 
     `support_plane` is `(normal, offset)` (or anything with `.normal`/`.offset`) of the plane the object rests
-    on, or None. With a support plane: points are binned over the plane at `cell_m` (default: from their
-    spacing), the footprint is the occupied cells with gaps closed, the top is the cells' maximum height
-    (median-smoothed against strays) and the sides go straight down to the plane. Without one: the convex hull.
+    on, or None. With a support plane: points are binned over the plane at `cell_m` (default: their spacing),
+    the footprint is the densely occupied cells with gaps closed, eroded by twice the measured surface noise;
+    the top is the maximum height near each cell less the expected overshoot of a noisy maximum, median-smoothed
+    against strays; the sides go straight down to the plane. Without one: the convex hull. `dilation_m` then
+    grows sides and top (the bottom stays on the plane).
     """
     points = np.asarray(points_xyz, dtype=np.float64).reshape(-1, 3)
     points = points[np.all(np.isfinite(points), axis=1)]
@@ -437,6 +442,11 @@ def unknown_object_occluder(points_xyz: np.ndarray, support_plane, up: np.ndarra
     disk = np.hypot(*np.mgrid[-gap:gap + 1, -gap:gap + 1]) <= gap
     cells = ndimage.binary_closing(np.pad(dense, gap), structure=disk)[gap:-gap, gap:-gap] | dense
     cells = ndimage.binary_fill_holes(cells)
+    # The outermost of the many samples along a side lies about two sigma beyond it: erode the footprint by
+    # that much, to the nearest whole cell and never by more than a quarter of its width.
+    depth = ndimage.distance_transform_edt(np.pad(cells, 1))[1:-1, 1:-1] * cell_m  # to the outside cells' centres
+    compensation = min(2.0 * noise_m, 0.5 * float(depth.max()))
+    cells = cells & (depth >= compensation + 0.5 * cell_m)
     cells = _clear_diagonal_contacts(cells)
     # Heights everywhere from the nearest occupied cell, then a median wide enough to remove the plateau a
     # single stray point leaves after the maximum filter.
@@ -452,14 +462,10 @@ def unknown_object_occluder(points_xyz: np.ndarray, support_plane, up: np.ndarra
     corner_height = total / np.maximum(count, 1.0)
     plane_point = -offset * normal
     vertices, faces, is_side = _height_field_mesh(cells, corner_height, origin_xy, cell_m, basis, normal, plane_point)
-    # The outermost of the many samples along a side lies about two sigma beyond it: pull the sides back by
-    # that much (never more than a quarter of the footprint), then grow everything by the requested dilation.
-    footprint_size = cell_m * float(min(np.any(cells, axis=0).sum(), np.any(cells, axis=1).sum()))
-    compensation = min(2.0 * noise_m, 0.25 * footprint_size)
-    sideways = float(dilation_m) - compensation
-    if sideways:  # the vertical sides alone decide how the footprint's outline moves
-        vertices = offset_vertices(vertices, faces[is_side], np.full(int(is_side.sum()), sideways))
-    if dilation_m:  # the top rises; the bottom stays on the plane the object stands on
+    if dilation_m:
+        # Sideways, the vertical sides alone decide how the outline moves; the top rises; the bottom stays on
+        # the plane the object stands on.
+        vertices = offset_vertices(vertices, faces[is_side], np.full(int(is_side.sum()), float(dilation_m)))
         vertices[: len(vertices) // 2] += float(dilation_m) * normal
     source = {**source, "method": "height_field", "cell_m": float(cell_m), "noise_m": noise_m,
               "noise_compensation_m": float(compensation), "footprint_m2": float(cells.sum() * cell_m ** 2)}

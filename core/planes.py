@@ -3,7 +3,12 @@
 Hypotheses come from region growing on a k-NN graph (local-PCA normals, edges kept
 only between points whose normals and tangent planes agree), each fitted by MSAC and
 least squares, then grown over the whole cloud (distance band + normal agreement +
-graph connectivity). Coplanar pieces that touch are merged; near-parallel planes
+graph connectivity). When that explains less than half of the cloud, as on a camera
+tracker's sparse cloud (noise about as large as the spacing, so local normals are
+useless), the points left are searched globally: sequential MSAC over
+the points left, each plane measuring its own noise (Gaussian + uniform background) and
+kept only if it is a coherent, planar density peak (`_msac_planes`). Final fits are
+robust (Tukey IRLS). Coplanar pieces that touch are merged; near-parallel planes
 (a table top 1 cm over the floor) stay apart because the distance band is derived
 from the cloud's own noise, not from a fixed size. The cloud may be in arbitrary
 units: every threshold comes from the measured noise and spacing unless the caller
@@ -105,6 +110,33 @@ def _trimmed_fit(points: np.ndarray) -> tuple[np.ndarray, float]:
     resid = np.abs(points @ normal + offset)
     keep = resid <= 3.0 * 1.4826 * np.median(resid) + 1e-12 * float(np.ptp(points))
     return fit_plane(points[keep]) if keep.sum() >= 3 else (normal, offset)
+
+
+def _robust_fit(points: np.ndarray, iterations: int = 10) -> tuple[np.ndarray, float]:
+    """Plane by iteratively reweighted least squares with Tukey's biweight (scale: the residuals' MAD).
+
+    Unlike one trimming pass, points of a neighbouring surface or object that sit inside
+    the band (the bottom of a can on a table) lose their pull smoothly as the fit moves
+    off them; on clean Gaussian noise it is 95 % as efficient as least squares.
+    """
+    normal, offset = _trimmed_fit(points)
+    for _ in range(iterations):
+        resid = points @ normal + offset
+        scale = 1.4826 * float(np.median(np.abs(resid)))
+        if scale <= 1e-12 * max(float(np.ptp(points)), 1e-300):
+            break
+        w = np.clip(1.0 - (resid / (4.685 * scale)) ** 2, 0.0, None) ** 2
+        if np.count_nonzero(w) < 3:
+            break
+        centroid = (w[:, None] * points).sum(axis=0) / w.sum()
+        centred = points - centroid
+        _, evecs = np.linalg.eigh((w[:, None] * centred).T @ centred)
+        new_normal = evecs[:, 0] * (1.0 if evecs[:, 0] @ normal >= 0 else -1.0)
+        converged = new_normal @ normal > 1.0 - 1e-12
+        normal, offset = new_normal, float(-new_normal @ centroid)
+        if converged:
+            break
+    return normal, offset
 
 
 def _plane_basis(normal: np.ndarray) -> np.ndarray:
@@ -270,8 +302,9 @@ def detect_planes(points_xyz, options: PlaneOptions | None = None, up=None,
             found.append(plane)
             queue.insert(0, region)
 
-    progress(0.6, "searching the remaining points")
-    found += _msac_planes(sub, owner, knn, found, threshold / 3.0, rng, opts, sub_support, should_cancel)
+    if np.mean(owner >= 0) < 0.5:  # region growing failed on most of the cloud: a sparse, noisy one
+        progress(0.6, "searching the remaining points")
+        found += _msac_planes(sub, owner, knn, found, threshold / 3.0, rng, opts, sub_support, should_cancel)
     progress(0.7, "merging planes")
     found = _merge(sub, found, spacing, opts)
     check_cancel(should_cancel)
@@ -401,26 +434,35 @@ def _msac_hypotheses(sub, free, seeds, knn, families, threshold, rng, count=600,
 
 
 def _adapt_scale(sub, free, normal, offset, sigma0, iterations=12):
-    """Refit a plane and its own noise: inliers within 3 sigma, sigma from their median residual.
+    """Refit a plane and measure its own noise: (normal, offset, inliers within 3 sigma, sigma).
 
-    The fixed point settles on the surface's noise whether it starts too small (a
-    uniformly filled band has a larger median and widens) or too large; outliers
-    outside the band never enter it. Sigma stays within [sigma0 / 2, 4 sigma0].
+    The residuals within a window of 10 sigma0 are modelled as the plane's Gaussian plus a
+    uniform background (clutter, objects, other surfaces crossing it) and fitted by EM,
+    so the background does not inflate sigma the way a median of the band would; the
+    plane is refitted (robustly) to the points within 3 sigma. Sigma stays within
+    [sigma0 / 2, 3 sigma0].
     """
-    sigma = sigma0
-    inliers = free[:0]
+    sigma, window = sigma0, 10.0 * sigma0
     for _ in range(iterations):
         resid = sub[free] @ normal + offset
+        near = np.abs(resid) < window
+        r = resid[near]
+        if len(r) < 3:
+            break
+        inlier_frac = 0.5
+        for _ in range(20):  # EM for the Gaussian + uniform mixture
+            gauss = inlier_frac * np.exp(-0.5 * (r / sigma) ** 2) / (np.sqrt(2 * np.pi) * sigma)
+            resp = gauss / (gauss + (1.0 - inlier_frac) / (2.0 * window))
+            inlier_frac = float(np.clip(resp.mean(), 1e-3, 1.0 - 1e-3))
+            sigma = float(np.clip(np.sqrt((resp * r**2).sum() / max(resp.sum(), 1e-12)), 0.5 * sigma0, 3.0 * sigma0))
         inliers = free[np.abs(resid) < 3.0 * sigma]
         if len(inliers) < 3:
             break
-        normal, offset = _trimmed_fit(sub[inliers])
-        resid = sub[inliers] @ normal + offset
-        new_sigma = float(np.clip(1.4826 * np.median(np.abs(resid)), 0.5 * sigma0, 4.0 * sigma0))
-        if abs(new_sigma - sigma) < 0.02 * sigma:
-            sigma = new_sigma
+        new_normal, new_offset = _robust_fit(sub[inliers])
+        moved = abs(new_normal @ normal) < 1.0 - 1e-9 or abs(new_offset - offset) > 0.01 * sigma
+        normal, offset = new_normal, new_offset
+        if not moved:
             break
-        sigma = new_sigma
     resid = sub[free] @ normal + offset
     return normal, offset, free[np.abs(resid) < 3.0 * sigma], sigma
 
@@ -451,7 +493,7 @@ def _accept(sub, free, inliers, normal, offset, sigma, min_points):
     if sizes.max() < min_points:
         return None
     keep = sizes[comp] >= max(min_points, 0.2 * sizes.max())
-    if keep.sum() < 0.5 * len(inliers):
+    if keep.sum() < 0.6 * len(inliers):
         return None  # mostly strays: a slab through clutter, not a surface
     inliers, pts = inliers[keep], pts[keep]
     resid = np.abs(sub[free] @ normal + offset)
@@ -553,7 +595,7 @@ def _assign_all(points, sub_index, found, spacing, min_support) -> list[Plane]:
         idx = np.flatnonzero(owner == pid)
         if len(idx) < min_support:
             continue
-        normal, offset = _trimmed_fit(points[idx])
+        normal, offset = _robust_fit(points[idx])
         if not _is_planar(points[idx], normal, offset, band):
             continue
         polygon, area = plane_outline(points[idx], normal, offset)

@@ -240,35 +240,37 @@ def select_intrinsics(m: Map, prior: CameraModel, frames: list[int], focal_gain:
 
     Focal is weakly observable on short or gentle paths, where a free focal wanders (with k1
     compensating) for no real gain in fit; this model selection keeps the prior in that case.
-    Returns the chosen map and a summary dict.
+    Each candidate starts from its own intrinsics (the focal-only fit has k1 = 0), so a k1 picked
+    up on the way cannot leak into a simpler model. Returns the chosen map and a summary dict.
     """
     s = m.settings
     rows = m.rows_with_points(frames)
     cap = 3.0 * s.max_reprojection_px
-    candidates = [("prior", False, False, 0.0)]
+    candidates = [("prior", replace(prior, k1=0.0), False, False, 0.0)]
     if s.refine_focal:
-        candidates.append(("focal", True, False, focal_gain))
+        candidates.append(("focal", replace(m.cam, k1=0.0), True, False, focal_gain))
         if s.refine_k1:
-            candidates.append(("focal+k1", True, True, k1_gain))
-    best, best_cost, best_name, costs = None, np.inf, "", {}
-    for name, focal, k1, gain in candidates:
-        c = m.copy()
+            candidates.append(("focal+k1", None, True, True, k1_gain))
+    best, best_cost, best_name, costs, focals = None, np.inf, "", {}, {}
+    for name, start, focal, k1, gain in candidates:
+        c = (best if start is None else m).copy()
         c.settings = replace(s, refine_focal=focal, refine_k1=k1)
-        if not focal:
-            c.cam = prior
+        if start is not None:
+            c.cam = start
             c.update_undistorted()
         c.adjust(frames, refine_intrinsics=focal, max_iterations=50)
         cost = c.truncated_cost(rows, cap)
-        costs[name] = cost
+        costs[name], focals[name] = cost, (c.cam.f, c.cam.k1)
         if best is None or cost < (1.0 - gain) * best_cost:
             best, best_cost, best_name = c, cost, name
-    return best, {"intrinsics_model": best_name, "intrinsics_costs_px2": {k: round(v, 4) for k, v in costs.items()}}
+    return best, {"intrinsics_model": best_name, "intrinsics_costs_px2": {k: round(v, 4) for k, v in costs.items()},
+                  "intrinsics_candidates": {k: [round(f, 2), round(k1, 4)] for k, (f, k1) in focals.items()}}
 
 
 def solve_full(obs: Observations, cam: CameraModel, keyframes: list[int], init: InitPair,
                settings: MapperSettings, progress, should_cancel, warnings: list) -> Map:
     """Keyframe SfM from the init pair, then every other frame; returns the solved map."""
-    m = Map(cam, obs, settings)
+    m = Map(cam, obs, replace(settings, refine_k1=False))  # k1 only through select_intrinsics
     a, b = init.frame_a, init.frame_b
     m.poses[a] = (np.eye(3), np.zeros(3))
     m.poses[b] = (init.view.R, init.view.t)
@@ -306,6 +308,7 @@ def solve_full(obs: Observations, cam: CameraModel, keyframes: list[int], init: 
     if failed:
         warnings.append(f"{len(failed)} keyframe(s) could not be registered: {failed[:10]}")
     solved = sorted(m.keyframes)
+    m.settings = settings
     m, m.selection = select_intrinsics(m, cam, solved)
 
     # every other frame: PnP against the keyframe map, then motion-only refinement

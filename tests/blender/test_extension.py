@@ -62,9 +62,11 @@ def test_process_writes_report_and_blend(bpy, cli, tmp_path):
     assert cam.animation_data is not None and len(clip.tracking.tracks) > 20
 
 
-def test_static_camera_is_a_clear_error(cli, tmp_path, capsys):
-    assert cli("track", DATA / "h264.mp4", "--out", tmp_path / "o") == 1
-    assert "camera does not move" in capsys.readouterr().err
+@pytest.mark.parametrize("name,message", [("static_textured.mp4", "camera does not move"),
+                                          ("h264.mp4", "trackable texture")])
+def test_untrackable_footage_is_a_clear_error(cli, tmp_path, capsys, name, message):
+    assert cli("track", DATA / name, "--out", tmp_path / "o") == 1
+    assert message in capsys.readouterr().err
     assert not (tmp_path / "o" / "report.json").exists()
 
 

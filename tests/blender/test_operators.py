@@ -74,7 +74,7 @@ def test_cancel_leaves_the_file_unchanged(bpy):
 
 
 def test_tracking_error_is_reported_not_raised_silently(bpy):
-    _import(bpy, DATA / "h264.mp4")  # a static camera
+    _import(bpy, DATA / "static_textured.mp4")
     with pytest.raises(RuntimeError, match="camera does not move"):
         bpy.ops.ar_scene.track()
     assert "camera does not move" in bpy.context.scene.ar_scene.last_error
@@ -177,7 +177,7 @@ def _draw_all(bpy):
 def test_panels_draw_in_every_state(bpy):
     labels = _draw_all(bpy)  # no footage
     assert any("No footage" in t for t in labels)
-    _import(bpy, DATA / "h264.mp4")
+    _import(bpy, DATA / "static_textured.mp4")
     with pytest.raises(RuntimeError):
         bpy.ops.ar_scene.track()  # failed track
     assert any("camera does not move" in t for t in _draw_all(bpy))

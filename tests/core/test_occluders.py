@@ -123,7 +123,7 @@ def test_unknown_object_on_a_plane_from_noisy_points_with_outliers(noise_m):
     assert occ.kind == "unknown" and occ.source["method"] == "height_field"
     assert occ.source["cluster_points"] == len(points)
     assert np.isclose(occ.source["noise_m"], noise_m, rtol=0.25)
-    # Measured: IoU 0.98 / 0.95 and volume -1 % / -6 % at 2 / 5 mm noise (without noise compensation the
+    # Measured: IoU 0.98 / 0.95 and volume -2 % / -2 % at 2 / 5 mm noise (without noise compensation the
     # footprint grew by two sigma on every side: IoU 0.90 / 0.80).
     assert footprint_iou(occ, 0.05) >= 0.9
     assert np.isclose(mesh.volume, np.prod(BOX_SIZE), rtol=0.1)
@@ -156,8 +156,8 @@ def test_dilation_grows_sides_and_top_by_the_given_amount():
     grown = unknown_object_occluder(points, (UP, 0.0), UP, dilation_m=0.01)
     assert_closed(grown)
     assert grown.to_report()["dilation_mm"] == pytest.approx(10.0)
-    lo0, hi0 = plain.trimesh().bounds
-    lo1, hi1 = grown.trimesh().bounds
+    lo0, hi0 = plain.to_trimesh().bounds
+    lo1, hi1 = grown.to_trimesh().bounds
     np.testing.assert_allclose(lo1[:2], lo0[:2] - 0.01, atol=0.001)
     np.testing.assert_allclose(hi1, hi0 + 0.01, atol=0.001)
     assert abs(lo1[2]) < 1e-9  # the bottom stays on the plane
@@ -165,8 +165,8 @@ def test_dilation_grows_sides_and_top_by_the_given_amount():
     hull = unknown_object_occluder(points, None, UP)
     grown_hull = unknown_object_occluder(points, None, UP, dilation_m=0.005)
     assert_closed(grown_hull)
-    np.testing.assert_allclose(grown_hull.trimesh().bounds, hull.trimesh().bounds + [[-0.005] * 3, [0.005] * 3],
-                               atol=0.002)
+    expected = hull.to_trimesh().bounds + [[-0.005] * 3, [0.005] * 3]
+    np.testing.assert_allclose(grown_hull.to_trimesh().bounds, expected, atol=0.002)
 
 
 def test_too_few_or_flat_points_give_none_with_a_reason():
@@ -194,7 +194,7 @@ def test_gallery_occluder_posed_and_dilated():
     assert occ.source == {"gallery_id": "ycb-cracker"} and occ.kind == "gallery"
     np.testing.assert_allclose(mesh.center_mass, [1.0, 2.0, 0.3], atol=1e-12)
     grown = gallery_occluder(box.vertices, box.faces, world_from_object, dilation_m=0.005)
-    assert np.isclose(grown.trimesh().volume, 0.21 * 0.11 * 0.06, rtol=1e-6)  # every face moved out 5 mm
+    assert np.isclose(grown.to_trimesh().volume, 0.21 * 0.11 * 0.06, rtol=1e-6)  # every face moved out 5 mm
 
     sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.1)
     grown = gallery_occluder(sphere.vertices, sphere.faces, np.eye(4), dilation_m=0.003)

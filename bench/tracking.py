@@ -1,0 +1,163 @@
+"""Camera-tracking benchmark → bench/results/tracking.md and tracking.json.
+
+Clips are rendered by tools/gen_clip.py with exact ground truth (cached under bench/work/clips/, re-rendered
+only when their recipe changes): orbit, walk, pan (tripod), pure rotation (tripod) and a fast shake with motion
+blur, at 960×540 plus one 1920×1080, with true focal lengths up to ±15 % off the 26 mm phone default that
+every system is given as its initial guess. Systems: ours (`core.tracking.track`), Blender's libmv and COLMAP
+(bench/anchors.py), each in its own subprocess so wall time and peak RSS are its own.
+Metrics (bench/metrics.py): frames registered, ATE as % of path after Sim(3) alignment, mean reprojection
+error (as each system reports it), focal error, AR sliding drift/jitter of virtual points pinned to the table
+top, and for tripod clips the rotation error relative to the first frame.
+Run: `python bench/tracking.py [--quick] [--systems ours,blender,colmap] [--clips NAME,...]`.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from bench.anchors import run_system  # noqa: E402
+from bench.metrics import evaluate  # noqa: E402
+from core.atomic import write_json, write_text  # noqa: E402
+from core.camera import PHONE_FOCAL_MM, Intrinsics, opencv_from_blender_cam  # noqa: E402
+
+CLIPS_DIR = REPO / "bench" / "work" / "clips"
+RESULTS = REPO / "bench" / "results"
+SYSTEMS = ("ours", "blender", "colmap")
+TRIPOD_MOTIONS = ("pan", "rotate")
+
+#: name → gen_clip options. Focal lengths: 26 mm default, 22.1 (−15 %) and 29.9 (+15 %).
+FULL_CLIPS = {
+    "orbit_960": dict(width=960, height=540, frames=90, motion="orbit", focal_mm=26.0, seed=11, samples=6),
+    "walk_960": dict(width=960, height=540, frames=90, motion="walk", focal_mm=22.1, seed=12, samples=6),
+    "pan_960": dict(width=960, height=540, frames=90, motion="pan", focal_mm=29.9, seed=13, samples=6),
+    "rotate_960": dict(width=960, height=540, frames=90, motion="rotate", focal_mm=26.0, seed=14, samples=6),
+    "shake_960": dict(width=960, height=540, frames=90, motion="shake", focal_mm=22.1, seed=15, samples=6,
+                      motion_blur=True, noise=0.01),
+    "orbit_1080": dict(width=1920, height=1080, frames=60, motion="orbit", focal_mm=29.9, seed=16, samples=4,
+                       noise=0.005),
+}
+QUICK_CLIPS = {
+    "quick_orbit_640": dict(width=640, height=360, frames=40, motion="orbit", focal_mm=22.1, seed=21, samples=6),
+    "quick_pan_640": dict(width=640, height=360, frames=40, motion="pan", focal_mm=26.0, seed=22, samples=6),
+}
+COMMON = dict(objects="3", distractors=2, fps=30)
+
+
+def ensure_clip(name: str, recipe: dict) -> Path:
+    """Render the clip unless a cached one with the same recipe exists."""
+    out = CLIPS_DIR / name
+    recipe = {**COMMON, **recipe}
+    gt_path = out / "ground_truth.json"
+    if gt_path.exists() and (out / "clip.mp4").exists():
+        gen = json.loads(gt_path.read_text())["generator"]
+        if all(gen.get(k) == v for k, v in recipe.items()):
+            return out
+    cmd = [sys.executable, str(REPO / "tools" / "gen_clip.py"), "--out", str(out)]
+    for key, value in recipe.items():
+        flag = "--" + key.replace("_", "-")
+        if value is True:
+            cmd.append(flag)
+        elif value is not False:
+            cmd += [flag, str(value)]
+    print(f"[tracking] rendering {name} ...", flush=True)
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    return out
+
+
+def table_anchor_points(gt: dict) -> np.ndarray:
+    """A 4×3 grid of virtual points pinned to the table top (inset 10 cm from its edges)."""
+    sx, sy = np.array(gt["table"]["size_xy"]) / 2 - 0.1
+    z = gt["table"]["top_z"]
+    return np.array([[x, y, z] for x in np.linspace(-sx, sx, 4) for y in np.linspace(-sy, sy, 3)])
+
+
+def score(run, gt: dict, tripod: bool) -> dict:
+    row = {"system": run.system, "wall_s": round(run.wall_s, 1), "peak_mb": round(run.peak_mb),
+           "fps": round(gt["frame_count"] / run.wall_s, 2) if run.wall_s > 0 else None, "error": run.error}
+    rec = run.reconstruction
+    if rec is None:
+        return row
+    true = opencv_from_blender_cam(np.array([f["world_from_cam"] for f in gt["frames"]]))
+    true_frames = np.array([f["frame"] for f in gt["frames"]])
+    metrics = evaluate(rec.frames, rec.world_from_cv_cam, rec.intrinsics, true_frames, true,
+                       Intrinsics.from_dict(gt["intrinsics"]), table_anchor_points(gt), tripod)
+    errs = rec.frame_error_px[np.isfinite(rec.frame_error_px)]
+    row.update(metrics, reprojection_px=float(errs.mean()) if len(errs) else None, mode=rec.mode,
+               focal_px=rec.intrinsics.fx, true_focal_px=gt["intrinsics"]["fx"])
+    return row
+
+
+def _fmt(v, digits=2):
+    if v is None:
+        return "–"
+    return f"{v:.{digits}f}" if isinstance(v, float) else str(v)
+
+
+def write_report(rows: list[dict], quick: bool) -> None:
+    lines = ["# Camera tracking benchmark", "",
+             f"{'Quick set' if quick else 'Full set'}, generated by `bench/tracking.py` on "
+             f"{time.strftime('%Y-%m-%d %H:%M')}; 2 CPU cores. Every system starts from the 26 mm phone-default "
+             "focal length. ATE: camera-centre RMSE after Sim(3) alignment, % of the true path length. Drift/jitter: "
+             "pixel sliding of virtual points pinned to the table top (RMS about the mean / frame to frame). "
+             "Tripod clips report rotation error relative to frame 1 instead of ATE.", ""]
+    header = ("| system | registered % | ATE % path | reproj px | focal err % | wall s | fps | peak MB | drift px "
+              "| jitter px | tripod rot med/max ° | note |")
+    for clip in dict.fromkeys(r["clip"] for r in rows):
+        rs = [r for r in rows if r["clip"] == clip]
+        lines += [f"## {clip} — {rs[0]['description']}", "", header, "|" + "---|" * 12]
+        for r in rs:
+            rot = (f"{_fmt(r.get('rotation_median_deg'))} / {_fmt(r.get('rotation_max_deg'))}"
+                   if r.get("rotation_median_deg") is not None else "–")
+            note = (r.get("error") or "")[:120].replace("|", "/") or (f"mode {r['mode']}" if r.get("mode") else "")
+            lines.append(f"| {r['system']} | {_fmt(r.get('frames_registered_pct'), 1)} | {_fmt(r.get('ate_pct'))} | "
+                         f"{_fmt(r.get('reprojection_px'))} | {_fmt(r.get('focal_error_pct'), 1)} | "
+                         f"{_fmt(r.get('wall_s'), 1)} | {_fmt(r.get('fps'))} | {_fmt(r.get('peak_mb'))} | "
+                         f"{_fmt(r.get('drift_px'))} | {_fmt(r.get('jitter_px'))} | {rot} | {note} |")
+        lines.append("")
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    write_text(RESULTS / "tracking.md", "\n".join(lines))
+    write_json(RESULTS / "tracking.json", {"schema_version": 1, "quick": quick, "rows": rows})
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="two small clips (smoke run)")
+    ap.add_argument("--systems", default=",".join(SYSTEMS))
+    ap.add_argument("--clips", default="", help="comma-separated subset of clip names")
+    args = ap.parse_args(argv)
+    clips = QUICK_CLIPS if args.quick else FULL_CLIPS
+    if args.clips:
+        wanted = args.clips.split(",")
+        clips = {k: v for k, v in {**FULL_CLIPS, **QUICK_CLIPS}.items() if k in wanted}
+    systems = [s for s in args.systems.split(",") if s]
+    rows = []
+    for name, recipe in clips.items():
+        clip_dir = ensure_clip(name, recipe)
+        gt = json.loads((clip_dir / "ground_truth.json").read_text())
+        tripod = recipe["motion"] in TRIPOD_MOTIONS
+        desc = (f"{recipe['motion']}, {recipe['width']}×{recipe['height']}, {recipe['frames']} frames, "
+                f"true focal {recipe['focal_mm']} mm" + (", motion blur" if recipe.get("motion_blur") else "")
+                + (f", noise σ {recipe['noise']}" if recipe.get("noise") else ""))
+        for system in systems:
+            print(f"[tracking] {name}: {system} ...", flush=True)
+            run = run_system(system, clip_dir / "clip.mp4", PHONE_FOCAL_MM, tripod=tripod)
+            row = {"clip": name, "description": desc, **score(run, gt, tripod)}
+            print(f"[tracking]   {json.dumps({k: row.get(k) for k in ('frames_registered_pct', 'ate_pct', 'rotation_median_deg', 'focal_error_pct', 'drift_px', 'wall_s', 'error')})}",
+                  flush=True)
+            rows.append(row)
+            write_report(rows, args.quick)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
