@@ -34,9 +34,37 @@ class ARScenePreferences(bpy.types.AddonPreferences):
         layout.prop(self, "cache_dir")
         layout.prop(self, "proxy_max_side")
         layout.prop(self, "worker_threads")
-        layout.label(text="Gallery folders:")
-        for item in self.galleries:
-            layout.prop(item, "path", text="")
+        row = layout.row()
+        row.label(text="Gallery folders (the first is used when a scene names none):")
+        row.operator("ar_scene.prefs_gallery_add", text="", icon="ADD")
+        for i, item in enumerate(self.galleries):
+            row = layout.row(align=True)
+            row.prop(item, "path", text="")
+            row.operator("ar_scene.prefs_gallery_remove", text="", icon="X").index = i
+
+
+class AR_SCENE_OT_prefs_gallery_add(bpy.types.Operator):
+    """Add a gallery folder to the preferences"""
+
+    bl_idname = "ar_scene.prefs_gallery_add"
+    bl_label = "Add Gallery Folder"
+
+    def execute(self, context):
+        get(context).galleries.add()
+        return {"FINISHED"}
+
+
+class AR_SCENE_OT_prefs_gallery_remove(bpy.types.Operator):
+    """Remove this gallery folder from the preferences (the folder itself is kept)"""
+
+    bl_idname = "ar_scene.prefs_gallery_remove"
+    bl_label = "Remove Gallery Folder"
+
+    index: bpy.props.IntProperty(name="Index", description="Which gallery folder entry to remove")
+
+    def execute(self, context):
+        get(context).galleries.remove(self.index)
+        return {"FINISHED"}
 
 
 def get(context=None) -> ARScenePreferences | None:
@@ -45,4 +73,4 @@ def get(context=None) -> ARScenePreferences | None:
     return addon.preferences if addon else None
 
 
-CLASSES = (ARSceneGalleryFolder, ARScenePreferences)
+CLASSES = (ARSceneGalleryFolder, ARScenePreferences, AR_SCENE_OT_prefs_gallery_add, AR_SCENE_OT_prefs_gallery_remove)

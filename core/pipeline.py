@@ -10,6 +10,7 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from . import cache
@@ -35,6 +36,8 @@ class ProcessOptions:
     gallery_dir: str | None = None
     dilation_mm: float = 0.0  # grow occluders at the silhouette (conservative occlusion)
     cache_dir: str | None = None  # reuse reconstructions keyed by footage and settings
+    proxy_max_side: int = 960  # track on frames downscaled to this longer side
+    threads: int = 0  # OpenCV worker threads; 0 = every core
     preview: bool = False
     simulate: bool = False
     track_only: bool = False
@@ -106,7 +109,10 @@ def run_tracking(result: CoreResult, options: ProcessOptions, progress: Progress
     """Solve the camera (or reuse a cached solve); a TrackingError propagates, tripod mode is 'degraded'."""
     t0 = time.perf_counter()
     a, b = result.frame_range
-    track_options = TrackOptions(frame_start=a, frame_end=b, focal_mm=options.focal_mm)
+    if options.threads:
+        cv2.setNumThreads(options.threads)
+    track_options = TrackOptions(frame_start=a, frame_end=b, focal_mm=options.focal_mm,
+                                 proxy_max_side=options.proxy_max_side)
     key = cache.tracking_key(result.footage.path, asdict(track_options)) if options.cache_dir else None
     rec = cache.load_reconstruction(options.cache_dir, key) if key else None
     if rec is None:
