@@ -112,9 +112,17 @@ def _summary(report: dict, out: str) -> str:
     return line
 
 
+def _empty_file() -> None:
+    """Batch runs build their scene from an empty file (no startup cube, light or camera)."""
+    import bpy
+
+    bpy.ops.wm.read_homefile(use_empty=True)
+
+
 def cmd_process(args) -> int:
     from . import jobs
 
+    _empty_file()
     options = pipeline.ProcessOptions(frames=args.frames, focal_mm=args.focal_mm, gallery_dir=args.gallery,
                                       preview=args.preview, simulate=args.simulate)
     report = jobs.process(args.footage, args.out, options, progress=_print_progress)
@@ -125,6 +133,7 @@ def cmd_process(args) -> int:
 def cmd_track(args) -> int:
     from . import jobs
 
+    _empty_file()
     options = pipeline.ProcessOptions(frames=args.frames, focal_mm=args.focal_mm, track_only=True)
     report = jobs.process(args.footage, args.out, options, progress=_print_progress)
     print(_summary(report, args.out))
@@ -134,6 +143,7 @@ def cmd_track(args) -> int:
 def cmd_demo(args) -> int:
     from . import jobs
 
+    _empty_file()
     if not jobs.SAMPLE_FOOTAGE.is_file():
         raise ARSceneError(f"the bundled sample clip is missing: {jobs.SAMPLE_FOOTAGE}")
     gallery = str(jobs.SAMPLE_GALLERY) if (jobs.SAMPLE_GALLERY / "gallery.json").is_file() else None

@@ -11,15 +11,25 @@ import bpy
 TREE_NAME = "AR Composite"
 
 
-def setup_render(scene: bpy.types.Scene, samples: int = 16) -> None:
-    """Cycles on the CPU, transparent film, footage-sized output; shadow catchers need Cycles."""
+def setup_render(scene: bpy.types.Scene, samples: int = 8) -> None:
+    """Cycles on the CPU, transparent film, footage-sized output; shadow catchers need Cycles.
+
+    Preview settings: few samples, short light paths, no caustics and no denoiser (on 2 cores
+    OIDN costs more per frame than it saves); an artist raises them for the final render.
+    """
     scene.render.engine = "CYCLES"
     cycles = scene.cycles
     cycles.device = "CPU"
     cycles.samples = samples
     cycles.use_adaptive_sampling = True
+    cycles.adaptive_threshold = 0.05
     cycles.use_denoising = False
-    cycles.max_bounces = 4
+    cycles.max_bounces = 2
+    cycles.diffuse_bounces = 1
+    cycles.glossy_bounces = 1
+    cycles.transmission_bounces = 0
+    cycles.volume_bounces = 0
+    cycles.caustics_reflective = cycles.caustics_refractive = False
     cycles.use_auto_tile = False
     scene.render.film_transparent = True
     scene.render.use_persistent_data = True

@@ -12,7 +12,7 @@ from . import compositing
 
 
 def render_preview(scene: bpy.types.Scene, clip: bpy.types.MovieClip, out_path: str | Path,
-                   distorted: bool, samples: int = 16, progress: ProgressFn = no_progress) -> float:
+                   distorted: bool, samples: int = 8, progress: ProgressFn = no_progress) -> float:
     """Render the scene's frame range to an H.264 MP4 atomically; returns seconds taken."""
     compositing.setup_render(scene, samples)
     compositing.setup_compositor(scene, clip, distorted)

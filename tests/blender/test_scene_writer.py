@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from core.camera import Intrinsics, blender_from_opencv_cam, invert_rigid, project
-from core.footage import open_footage
 from core.reconstruction import Reconstruction
 
 DATA = Path(__file__).resolve().parents[1] / "data"
@@ -43,18 +42,23 @@ def _synthetic_reconstruction(n_frames=12):
                           rng.integers(0, 255, (40, 3)), np.full(40, 0.2), np.array(obs))
 
 
-def test_apply_to_scene_writes_camera_points_and_tracks(bpy):
+def _result_in_extension():
+    """The synthetic reconstruction as the installed extension's own CoreResult (its classes, not ours)."""
     pipeline = import_module(f"{PKG}.core.pipeline")
-    jobs = import_module(f"{PKG}.addon.jobs")
     ext_rec = import_module(f"{PKG}.core.reconstruction")
     ext_cam = import_module(f"{PKG}.core.camera")
-    rec = _synthetic_reconstruction()
-    rec = ext_rec.Reconstruction(ext_cam.Intrinsics(**rec.intrinsics.to_dict()), rec.frames, rec.world_from_cv_cam,
-                                 rec.frame_error_px, rec.frame_track_count, rec.points_xyz, rec.points_rgb,
-                                 rec.points_error_px, rec.observations)
-    info = open_footage(DATA / "h264.mp4")
-    ext_info = import_module(f"{PKG}.core.footage").open_footage(info.path)
-    result = pipeline.CoreResult(ext_info, rec.intrinsics, "solved", (1, 12), reconstruction=rec)
+    r = _synthetic_reconstruction()
+    rec = ext_rec.Reconstruction(ext_cam.Intrinsics(**r.intrinsics.to_dict()), r.frames, r.world_from_cv_cam,
+                                 r.frame_error_px, r.frame_track_count, r.points_xyz, r.points_rgb,
+                                 r.points_error_px, r.observations)
+    info = import_module(f"{PKG}.core.footage").open_footage(str(DATA / "h264.mp4"))
+    return pipeline.CoreResult(info, rec.intrinsics, "solved", (1, 12), reconstruction=rec)
+
+
+def test_apply_to_scene_writes_camera_points_and_tracks(bpy):
+    jobs = import_module(f"{PKG}.addon.jobs")
+    result = _result_in_extension()
+    rec = result.reconstruction
     scene = bpy.context.scene
     applied = jobs.apply_to_scene(scene, result)
 
@@ -90,16 +94,7 @@ def test_apply_to_scene_writes_camera_points_and_tracks(bpy):
 
 def test_rerun_replaces_generated_tracks_but_keeps_the_artists(bpy):
     jobs = import_module(f"{PKG}.addon.jobs")
-    pipeline = import_module(f"{PKG}.core.pipeline")
-    footage = import_module(f"{PKG}.core.footage")
-    ext_rec = import_module(f"{PKG}.core.reconstruction")
-    ext_cam = import_module(f"{PKG}.core.camera")
-    r = _synthetic_reconstruction()
-    rec = ext_rec.Reconstruction(ext_cam.Intrinsics(**r.intrinsics.to_dict()), r.frames, r.world_from_cv_cam,
-                                 r.frame_error_px, r.frame_track_count, r.points_xyz, r.points_rgb,
-                                 r.points_error_px, r.observations)
-    result = pipeline.CoreResult(footage.open_footage(str(DATA / "h264.mp4")), rec.intrinsics, "solved", (1, 12),
-                                 reconstruction=rec)
+    result = _result_in_extension()
     applied = jobs.apply_to_scene(bpy.context.scene, result)
     mine = applied.clip.tracking.tracks.new(name="artist_track", frame=1)
     n_generated = applied.track_count
