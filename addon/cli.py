@@ -52,13 +52,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("process", help="run the whole pipeline on a clip",
                        description="Track, orient, fit the gallery and write scene.blend + report.json.")
-    p.add_argument("footage", help="video file, image folder or sequence pattern (name_%%04d.jpg)")
+    p.add_argument("footage", help="video file, image folder, sequence pattern (name_%%04d.jpg), "
+                                   "or a phone capture folder (Stray Scanner: rgb.mp4 + odometry.csv)")
     p.add_argument("--gallery", metavar="DIR", help="scan gallery folder to fit objects from")
     p.add_argument("--out", metavar="DIR", default="out", help="output folder (default: out)")
     p.add_argument("--preview", action="store_true", help="render preview.mp4 (Cycles, CPU)")
     p.add_argument("--simulate", action="store_true", help="simulate and bake rigid-body physics")
     p.add_argument("--frames", metavar="A:B", type=_frames, help="only footage frames A..B (1-based)")
     p.add_argument("--focal-mm", metavar="F", type=_positive, help="35 mm-equivalent focal length prior")
+    p.add_argument("--sidecar", metavar="FILE",
+                   help="phone IMU or pose log (CSV/JSON) recorded with the video (capture folders need none)")
 
     t = sub.add_parser("track", help="solve the camera only", description="Track the camera; write report.json, points.ply, scene.blend.")
     t.add_argument("footage")
@@ -124,7 +127,7 @@ def cmd_process(args) -> int:
 
     _empty_file()
     options = pipeline.ProcessOptions(frames=args.frames, focal_mm=args.focal_mm, gallery_dir=args.gallery,
-                                      preview=args.preview, simulate=args.simulate)
+                                      preview=args.preview, simulate=args.simulate, sidecar=args.sidecar)
     report = jobs.process(args.footage, args.out, options, progress=_print_progress)
     print(_summary(report, args.out))
     return 0

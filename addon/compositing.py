@@ -33,6 +33,11 @@ def setup_render(scene: bpy.types.Scene, samples: int = 8) -> None:
     cycles.use_auto_tile = False
     scene.render.film_transparent = True
     scene.render.use_persistent_data = True
+    # The footage passes through the compositor: a filmic/AgX view transform would change its colours.
+    scene.view_settings.view_transform = "Standard"
+    scene.view_settings.look = "None"
+    scene.view_settings.exposure = 0.0
+    scene.view_settings.gamma = 1.0
 
 
 def _new_tree(scene: bpy.types.Scene):

@@ -144,7 +144,7 @@ def save_outputs(result: pipeline.CoreResult, out_dir: str | Path, save_blend: b
         intrinsics_source="solved" if rec is not None else result.intrinsics_source,
         version=extension_version(), frame_range=result.frame_range, reconstruction=rec,
         points_file=outputs["points"], orientation=result.orientation, planes=result.planes_report(),
-        objects=result.objects_report(), occluders=[o.to_report() for o in result.occluders],
+        objects=result.objects_report(), occluders=[o.to_report() for o in result.occluders], sidecar=result.sidecar,
         stages=result.stages, outputs=outputs))
     write_json(out / "report.json", report)
     return report

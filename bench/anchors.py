@@ -73,9 +73,8 @@ def run_system(system: str, video: Path, focal_guess_mm: float, tripod: bool = F
     if proc.returncode == 0 and out.exists():
         rec = Reconstruction.load_npz(out)
     else:
-        tail = (work / "log.txt").read_text(errors="replace").strip().splitlines()[-3:]
-        error = ("not available: " if proc.returncode == NOT_AVAILABLE else f"exit {proc.returncode}: ") + \
-            " | ".join(tail)
+        lines = (work / "log.txt").read_text(errors="replace").strip().splitlines() or ["no output"]
+        error = ("not available: " if proc.returncode == NOT_AVAILABLE else "failed: ") + lines[-1]
     shutil.rmtree(work, ignore_errors=True)
     return AnchorRun(system, rec, wall, peak_mb, error)
 
@@ -111,7 +110,6 @@ def track_blender(video: Path, focal_guess_mm: float, tripod: bool = False, rede
     settings.default_frames_limit = 25
     settings.default_margin = 10
     settings.use_keyframe_selection = True
-    settings.refine_intrinsics_focal_length = True
     settings.use_tripod_solver = tripod
     cam = tracking.camera
     cam.sensor_width = 36.0
@@ -122,6 +120,7 @@ def track_blender(video: Path, focal_guess_mm: float, tripod: bool = False, rede
     with bpy.context.temp_override(window=window, area=area, region=region, space_data=space, edit_movieclip=clip):
         for start in range(1, frames, redetect_every):
             scene.frame_set(start)
+            space.clip_user.frame_current = start  # no redraw in background: the editor's frame must be set too
             before = {t.name for t in tracks}
             bpy.ops.clip.detect_features(placement="FRAME", margin=int(16 * scale), threshold=0.02,
                                          min_distance=int(40 * scale))
@@ -129,16 +128,18 @@ def track_blender(video: Path, focal_guess_mm: float, tripod: bool = False, rede
                 t.select = t.name not in before
             bpy.ops.clip.track_markers(backwards=False, sequence=True)
         scene.frame_set(1)
+        space.clip_user.frame_current = 1
         for t in tracks:
             t.select = True
         bpy.ops.clip.clean_tracks(frames=10, error=0.0, action="DELETE_TRACK")
+        # First solve with the focal guess held, drop the worst tracks, then refine the focal length.
+        settings.refine_intrinsics_focal_length = False
         bpy.ops.clip.solve_camera()
         recon = tracking.objects[0].reconstruction
-        for max_error in (3.0, 1.0):  # drop the worst tracks and solve again
-            if not recon.is_valid or recon.average_error < 0.5 * max_error:
-                break
-            bpy.ops.clip.clean_tracks(frames=10, error=max_error, action="DELETE_TRACK")
-            bpy.ops.clip.solve_camera()
+        if recon.is_valid and recon.average_error > 0.5:
+            bpy.ops.clip.clean_tracks(frames=10, error=max(1.0, 2.0 * recon.average_error), action="DELETE_TRACK")
+        settings.refine_intrinsics_focal_length = True
+        bpy.ops.clip.solve_camera()
     recon = tracking.objects[0].reconstruction
     if not recon.is_valid or len(recon.cameras) == 0:
         raise RuntimeError("Blender's solver found no valid reconstruction")
@@ -242,29 +243,41 @@ def _from_colmap(model, width: int, height: int) -> Reconstruction:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description="Run one reference tracker on a clip (subprocess of run_anchor).")
+    ap = argparse.ArgumentParser(description="Run one reference tracker on a clip (subprocess of run_system).")
     ap.add_argument("--system", choices=SYSTEMS, required=True)
     ap.add_argument("--video", type=Path, required=True)
     ap.add_argument("--focal-mm", type=float, default=26.0, help="initial 35 mm-equivalent focal length")
     ap.add_argument("--tripod", action="store_true", help="Blender: use the tripod solver")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args(argv)
+    try:
+        rec = _run(args)
+    except Exception as exc:  # the last log line is the parent's one-line reason
+        import traceback
+
+        traceback.print_exc()
+        print(f"{type(exc).__name__}: {exc}")
+        return 1
+    if rec is None:
+        return NOT_AVAILABLE
+    rec.save_npz(args.out)
+    print(json.dumps({"frames": len(rec.frames), "focal_px": rec.intrinsics.fx}))
+    return 0
+
+
+def _run(args) -> Reconstruction | None:
     if args.system == "ours":
         try:
             from core.footage import open_footage
             from core.tracking import TrackOptions, track
         except Exception as exc:  # the tracker is optional for the benchmark
             print(f"core.tracking could not be imported: {exc}")
-            return NOT_AVAILABLE
-        rec = track(open_footage(args.video), TrackOptions(focal_mm=args.focal_mm))
-    elif args.system == "blender":
-        rec = track_blender(args.video, args.focal_mm, args.tripod)
-    else:
-        with tempfile.TemporaryDirectory(prefix="colmap_") as work:
-            rec = track_colmap(args.video, args.focal_mm, Path(work))
-    rec.save_npz(args.out)
-    print(json.dumps({"frames": len(rec.frames), "focal_px": rec.intrinsics.fx}))
-    return 0
+            return None
+        return track(open_footage(args.video), TrackOptions(focal_mm=args.focal_mm))
+    if args.system == "blender":
+        return track_blender(args.video, args.focal_mm, args.tripod)
+    with tempfile.TemporaryDirectory(prefix="colmap_") as work:
+        return track_colmap(args.video, args.focal_mm, Path(work))
 
 
 if __name__ == "__main__":

@@ -254,6 +254,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenes", type=int, default=12)
     ap.add_argument("--quick", action="store_true", help="3 scenes per case")
+    ap.add_argument("--cases", default="0123", help="which cases to run (digits, see `cases` below)")
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "gallery.md"))
     args = ap.parse_args()
     n = 3 if args.quick else args.scenes
@@ -262,6 +263,8 @@ def main() -> None:
              ("known scale, thin (30–90 pts)", True, (30, 90)), ("unknown scale, thin (30–90 pts)", False, (30, 90))]
     results = []
     for i, (name, known, ppo) in enumerate(cases):
+        if str(i) not in args.cases:
+            continue
         r = run(gallery, n, known, ppo, seed=100 + i)
         results.append((name, r))
         print(name, {k: v for k, v in r.items() if k not in ("failures", "outliers")}, flush=True)

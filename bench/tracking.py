@@ -109,7 +109,9 @@ def write_report(rows: list[dict], quick: bool) -> None:
              f"{time.strftime('%Y-%m-%d %H:%M')}; 2 CPU cores. Every system starts from the 26 mm phone-default "
              "focal length. ATE: camera-centre RMSE after Sim(3) alignment, % of the true path length. Drift/jitter: "
              "pixel sliding of virtual points pinned to the table top (RMS about the mean / frame to frame). "
-             "Tripod clips report rotation error relative to frame 1 instead of ATE.", ""]
+             "Tripod clips report rotation error relative to frame 1 instead of ATE. Blender gets its tripod solver on "
+             "tripod clips, as a user would pick it; ours and COLMAP decide alone. Reprojection error is as each "
+             "system reports it.", ""]
     header = ("| system | registered % | ATE % path | reproj px | focal err % | wall s | fps | peak MB | drift px "
               "| jitter px | tripod rot med/max ° | note |")
     for clip in dict.fromkeys(r["clip"] for r in rows):
@@ -129,6 +131,17 @@ def write_report(rows: list[dict], quick: bool) -> None:
     write_json(RESULTS / "tracking.json", {"schema_version": 1, "quick": quick, "rows": rows})
 
 
+def _previous_rows(quick: bool, clips: dict) -> list[dict]:
+    """Rows of an earlier run of the same set, so systems can be run one at a time."""
+    path = RESULTS / "tracking.json"
+    if not path.exists():
+        return []
+    data = json.loads(path.read_text())
+    if data.get("quick") != quick:
+        return []
+    return [r for r in data.get("rows", []) if r["clip"] in clips]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="two small clips (smoke run)")
@@ -140,7 +153,7 @@ def main(argv=None) -> int:
         wanted = args.clips.split(",")
         clips = {k: v for k, v in {**FULL_CLIPS, **QUICK_CLIPS}.items() if k in wanted}
     systems = [s for s in args.systems.split(",") if s]
-    rows = []
+    rows = _previous_rows(args.quick, clips)
     for name, recipe in clips.items():
         clip_dir = ensure_clip(name, recipe)
         gt = json.loads((clip_dir / "ground_truth.json").read_text())
@@ -154,7 +167,9 @@ def main(argv=None) -> int:
             row = {"clip": name, "description": desc, **score(run, gt, tripod)}
             print(f"[tracking]   {json.dumps({k: row.get(k) for k in ('frames_registered_pct', 'ate_pct', 'rotation_median_deg', 'focal_error_pct', 'drift_px', 'wall_s', 'error')})}",
                   flush=True)
-            rows.append(row)
+            rows = [r for r in rows if (r["clip"], r["system"]) != (name, system)] + [row]
+            rows.sort(key=lambda r: (list(clips).index(r["clip"]) if r["clip"] in clips else len(clips),
+                                     SYSTEMS.index(r["system"])))
             write_report(rows, args.quick)
     return 0
 

@@ -5,10 +5,12 @@ search over its stable rest poses × yaw (× scale) with robust ICP on the plane
 is accepted only if it explains enough of the cluster, clearly beats the other entries, and does not block
 sight lines the cameras had (`fitting_verify`). Anything else stays an *unknown* object with a bounding box.
 
-Scale: with `scale_known=False` each cluster is first fitted with a free scale; the scene's scale is the
-score-weighted median of the accepted fits, all clusters are fitted again at that scale (so similar shapes of
-different sizes are told apart), and each accepted fit finally refines its own scale to report the scale it
-implies (`scale_m_per_unit`).
+Scale: with `scale_known=False` each cluster is first fitted with a free scale; every cluster's plausible
+entries vote for the scale they imply and the scene's scale is the one most clusters agree on (wrong entries
+imply scattered scales). Clusters are then fitted again at that scale (so similar shapes of different sizes are
+told apart), and each accepted fit finally frees its scale to report the scale it implies (`scale_m_per_unit`).
+Symmetry: declared symmetries shrink the yaw search and are reported as undetermined angles; near-symmetries
+found in the mesh and turned poses that fit about as well are reported as ambiguities in `warnings`.
 
 Not done: detecting objects that moved during the clip (a static cloud cannot show it; `moving` is always False)
 and fitting objects that rest on no detected plane (they are reported as unknown, with a warning).
@@ -20,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .camera import invert_rigid
-from .errors import GalleryError
+from .errors import GalleryError, PointCloudError
 from .fitting_cluster import Cluster, find_clusters
 from .fitting_search import PlaneFit, evaluate_fit, fit_on_plane, icp_on_plane, turned_alternatives
 from .fitting_verify import free_space_violations
@@ -43,7 +45,7 @@ class FitOptions:
     max_blocked_ratio: float = 0.1  # of the sight lines passing the object, at most this many may go through it
     min_blocked: int = 3
     yaw_step_deg: float = 15.0
-    n_refine: int = 4
+    n_refine: int = 3
     max_cluster_points: int = 500  # larger clusters are subsampled for speed
     entries: list[str] | None = None  # restrict to these gallery ids
     seed: int = 0
@@ -224,7 +226,7 @@ def fit_gallery(points_xyz, planes: list, gallery: Gallery, cameras: list | None
     opts = options or FitOptions()
     points = np.asarray(points_xyz, dtype=np.float64).reshape(-1, 3)
     if not np.all(np.isfinite(points)):
-        raise ValueError("points_xyz holds non-finite coordinates")
+        raise PointCloudError("the point cloud holds non-finite coordinates (NaN or inf): clean or re-export it")
     up = np.asarray(up, dtype=np.float64)
     up = up / np.linalg.norm(up)
     ids = opts.entries if opts.entries is not None else [e.id for e in gallery.entries]
@@ -241,9 +243,9 @@ def fit_gallery(points_xyz, planes: list, gallery: Gallery, cameras: list | None
         i: _unknown(points, c.indices, c, ["rests on no detected plane: fitted only as an unknown object"])
         for i, c in enumerate(clusters) if c.support is None}
 
-    def run(scale, prog) -> dict[int, tuple[_View, list[_Candidate], FittedObject]]:
+    def run(scale, prog, skip=()) -> dict[int, tuple[_View, list[_Candidate], FittedObject]]:
         out = {}
-        todo = [(i, c) for i, c in enumerate(clusters) if c.support is not None]
+        todo = [(i, c) for i, c in enumerate(clusters) if c.support is not None and i not in skip]
         for n, (i, c) in enumerate(todo):
             prog(n / max(len(todo), 1), f"fitting cluster {n + 1} of {len(todo)}")
             view, found = fitter.candidates(c, scale, should_cancel)
@@ -255,21 +257,56 @@ def fit_gallery(points_xyz, planes: list, gallery: Gallery, cameras: list | None
             results[i] = obj
     else:
         first = run(None, sub_progress(progress, 0.05, 0.5))
-        accepted = [(found[0].fit.scale, obj.score) for _, found, obj in first.values() if obj.gallery_id]
-        if not accepted:
+        scale = _consensus_scale([found for _, found, _ in first.values()], opts)
+        if scale is None:
             for i, (_, _, obj) in first.items():
                 results[i] = obj
         else:
-            scale = _weighted_median(np.array([a[0] for a in accepted]), np.array([a[1] for a in accepted]))
-            second = run(scale, sub_progress(progress, 0.5, 0.95))
+            # Fits already at the consensus scale stand; the others are searched again at that scale.
+            agreed = {i for i, (_, found, obj) in first.items()
+                      if obj.gallery_id is not None and abs(np.log(found[0].fit.scale / scale)) < 0.01}
+            second = run(scale, sub_progress(progress, 0.5, 0.95), skip=agreed)
+            second.update({i: first[i] for i in agreed})
             for i, (view, _, obj) in second.items():
-                results[i] = _refine_scale(fitter, view, obj) if obj.gallery_id is not None else obj
+                results[i] = _refine_scale(fitter, view, obj, scale) if obj.gallery_id is not None else obj
     progress(1.0, f"{sum(o.gallery_id is not None for o in results.values())} gallery objects, "
                   f"{sum(o.gallery_id is None for o in results.values())} unknown")
     return [results[i] for i in sorted(results)]
 
 
-def _refine_scale(fitter: _ClusterFitter, view: _View, obj: FittedObject) -> FittedObject:
+def _consensus_scale(per_cluster: list[list[_Candidate]], opts: FitOptions, window: float = 0.05) -> float | None:
+    """The scene scale most clusters agree on (units per metre), from each cluster's plausible entries.
+
+    Every cluster votes with its top entries that pass the acceptance tests; a scale's support is the sum over
+    clusters of their best vote within ±5 %. Wrong entries imply scattered scales, right ones agree.
+    """
+    votes = []  # (cluster, log scale, rank)
+    for k, found in enumerate(per_cluster):
+        for c in found[:3]:
+            f = c.fit
+            if (f.score >= opts.min_score and f.coverage >= opts.min_coverage
+                    and f.concentration >= opts.min_concentration):
+                votes.append((k, np.log(f.scale), c.rank))
+    if not votes:
+        return None
+    v = np.array(votes)
+
+    def support(centre: float) -> tuple[float, np.ndarray]:
+        near = np.abs(v[:, 1] - centre) < window
+        total, members = 0.0, []
+        for k in np.unique(v[near, 0]):
+            mine = np.flatnonzero(near & (v[:, 0] == k))
+            j = mine[np.argmax(v[mine, 2])]
+            total += v[j, 2]
+            members.append(j)
+        return total, np.array(members)
+
+    best = max((support(c) for c in v[:, 1]), key=lambda t: t[0])
+    chosen = v[best[1]]
+    return float(np.exp(_weighted_median(chosen[:, 1], chosen[:, 2])))
+
+
+def _refine_scale(fitter: _ClusterFitter, view: _View, obj: FittedObject, scene_scale: float) -> FittedObject:
     """Free the scale of a fit made at the scene's consensus scale, to report the scale this object implies."""
     model = fitter.models[obj.gallery_id]
     tau = fitter.opts.inlier_m
@@ -280,12 +317,12 @@ def _refine_scale(fitter: _ClusterFitter, view: _View, obj: FittedObject) -> Fit
     turn = plane_from_object[:3, :3] @ rest[:3, :3].T / scale
     yaw0 = float(np.arctan2(turn[1, 0], turn[0, 0]))
     t0 = plane_from_object[:2, 3] - scale * (turn @ rest[:3, 3])[:2]
+    fixed = evaluate_fit(model, view.data, obj.stable_pose, yaw0, t0, scale, tau, scene_scale)
     yaw, t_xy, s = icp_on_plane(model, view.data, rest, yaw0, t0, scale, True, tau, 10)
-    free = evaluate_fit(model, view.data, obj.stable_pose, yaw, t_xy, s, tau)
-    if free.score >= obj.score - 0.02:  # keep the consensus fit if freeing the scale made it clearly worse
-        obj.world_from_object = view.world_from_plane @ free.plane_from_object
-        obj.score, obj.inlier_ratio, obj.residual_m = free.score, free.inlier_ratio, free.residual_m
-        obj.point_indices = view.idx[free.dist_m < 2.0 * tau]
-        scale = free.scale
-    obj.scale_m_per_unit = 1.0 / scale
+    free = evaluate_fit(model, view.data, obj.stable_pose, yaw, t_xy, s, tau, scene_scale)
+    f = free if free.score > fixed.score else fixed  # both measured at the scene's scale
+    obj.world_from_object = view.world_from_plane @ f.plane_from_object
+    obj.score, obj.inlier_ratio, obj.residual_m = f.score, f.inlier_ratio, f.residual_m
+    obj.point_indices = view.idx[f.dist_m < 2.0 * tau]
+    obj.scale_m_per_unit = 1.0 / f.scale
     return obj

@@ -80,12 +80,17 @@ def to_mesh_frame(points_plane: np.ndarray, p_from_o: np.ndarray) -> np.ndarray:
 
 def icp_on_plane(model: GalleryModel, data: np.ndarray, rest: np.ndarray, yaw: float, t_xy: np.ndarray, scale: float,
                  free_scale: bool, tau_m: float, iterations: int) -> tuple[float, np.ndarray, float]:
-    """Robust point-to-plane Gauss–Newton over (yaw, tx, ty[, log scale]) with shrinking Tukey weights."""
+    """Robust point-to-plane Gauss–Newton over (yaw, tx, ty[, log scale]) with shrinking Tukey weights.
+
+    Weights use distances at the starting scale, so a growing model does not loosen its own tolerance.
+    """
     r_rest, t_rest = rest[:3, :3], rest[:3, 3]
     t_xy = np.array(t_xy, dtype=np.float64)
+    ref_scale = scale
     for it in range(iterations):
         p_from_o = plane_from_object(rest, yaw, t_xy, scale)
         dist, idx = model.coarse_tree.query(to_mesh_frame(data, p_from_o), distance_upper_bound=8.0 * tau_m)
+        dist = dist * (scale / ref_scale)
         ok = np.isfinite(dist)
         cutoff = tau_m * (5.0 - 3.0 * it / max(iterations - 1, 1))  # 5τ → 2τ
         w = np.where(ok & (dist < cutoff), (1.0 - (np.minimum(dist, cutoff) / cutoff) ** 2) ** 2, 0.0)
@@ -118,7 +123,8 @@ def icp_on_plane(model: GalleryModel, data: np.ndarray, rest: np.ndarray, yaw: f
 
 def fit_on_plane(model: GalleryModel, data_plane: np.ndarray, scale: float | None, tau_m: float,
                  yaw_step_deg: float = 15.0, n_refine: int = 4, icp_iterations: int = 12,
-                 max_coarse_points: int = 150, rng: np.random.Generator | None = None) -> PlaneFit | None:
+                 max_coarse_points: int = 100, max_icp_points: int = 250, min_coarse_score: float = 0.12,
+                 rng: np.random.Generator | None = None) -> PlaneFit | None:
     """Best resting pose of `model` for the cluster `data_plane` (plane frame); `scale=None` also fits the scale."""
     rng = rng or np.random.default_rng(0)
     coarse = data_plane
@@ -155,23 +161,36 @@ def fit_on_plane(model: GalleryModel, data_plane: np.ndarray, scale: float | Non
     d, _ = model.coarse_tree.query(mesh_pts, distance_upper_bound=2.0 * tau_m)
     d = np.minimum(d, 2.0 * tau_m).reshape(len(starts), len(coarse))
     coarse_scores = np.clip(1.0 - (d / (2.0 * tau_m)) ** 2, 0.0, None).mean(axis=1)
+    if coarse_scores.max() < min_coarse_score:
+        return None  # nowhere near: not worth refining
+    icp_data = data_plane
+    if len(icp_data) > max_icp_points:
+        icp_data = icp_data[rng.choice(len(icp_data), max_icp_points, replace=False)]
     best: PlaneFit | None = None
-    for i in np.argsort(-coarse_scores)[:n_refine]:
+    order = np.argsort(-coarse_scores)
+    ref_scale = starts[order[0]][3]
+    for i in order[:n_refine]:
         k, yaw, t_xy, s = starts[i]
-        yaw, t_xy, s = icp_on_plane(model, data_plane, model.stable_transforms[k], yaw, t_xy, s, scale is None,
+        yaw, t_xy, s = icp_on_plane(model, icp_data, model.stable_transforms[k], yaw, t_xy, s, scale is None,
                                     tau_m, icp_iterations)
-        fit = evaluate_fit(model, data_plane, k, yaw, t_xy, s, tau_m)
+        fit = evaluate_fit(model, data_plane, k, yaw, t_xy, s, tau_m, ref_scale)
         if best is None or fit.score > best.score:
             best = fit
     return best
 
 
 def evaluate_fit(model: GalleryModel, data_plane: np.ndarray, k: int, yaw: float, t_xy: np.ndarray, scale: float,
-                 tau_m: float) -> PlaneFit:
+                 tau_m: float, ref_scale: float | None = None) -> PlaneFit:
+    """Scores of one pose. Distances are metres at `ref_scale` (default: the pose's own scale).
+
+    Fits of different scales must be compared at one reference scale: measured in the mesh frame, a larger
+    model would see the same scene residuals as smaller distances and win for that reason alone.
+    """
     rest = model.stable_transforms[k]
     p_from_o = plane_from_object(rest, yaw, t_xy, scale)
     data_mesh = to_mesh_frame(data_plane, p_from_o)
     dist, _ = model.tree.query(data_mesh)
+    dist = dist * (scale / (ref_scale or scale))
     inl = dist < tau_m
     return PlaneFit(k, yaw, np.asarray(t_xy), scale, truncated_score(dist, tau_m), float(inl.mean()),
                     float(np.sqrt(np.mean(dist[inl] ** 2))) if inl.any() else float("nan"),
@@ -210,5 +229,6 @@ def turned_alternatives(model: GalleryModel, data_plane: np.ndarray, fit: PlaneF
         yaw = fit.yaw + turn
         t_xy = centre_xy - fit.scale * (_rz(yaw) @ centre_rest)[:2]
         yaw, t_xy, s = icp_on_plane(model, data_plane, rest, yaw, t_xy, fit.scale, free_scale, tau_m, icp_iterations)
-        out.append((float(np.degrees(turn)), evaluate_fit(model, data_plane, fit.stable_index, yaw, t_xy, s, tau_m)))
+        out.append((float(np.degrees(turn)),
+                    evaluate_fit(model, data_plane, fit.stable_index, yaw, t_xy, s, tau_m, fit.scale)))
     return out

@@ -23,8 +23,11 @@ from .report import STAGE_NAMES, StageStatus
 from .fitting import fit_gallery, scene_scale_m_per_unit
 from .gallery import Gallery
 from .occluders import gallery_occluder, plane_occluder, unknown_object_occluder
-from .orient import orient_scene, relabel_planes, transform_plane
+from .orient import ScaleHint, orient_scene, relabel_planes, transform_plane
 from .planes import detect_planes
+from .sidecar_align import align_to_frames, align_track, angular_speed_from_gyro
+from .sidecar_use import gravity_from_imu, scale_hint_centres
+from .sidecars import ImuLog, PhoneTrack, is_capture_folder, load_capture, load_sidecar
 from .tracking import TrackOptions, track
 
 
@@ -37,6 +40,7 @@ class ProcessOptions:
     dilation_mm: float = 0.0  # grow occluders at the silhouette (conservative occlusion)
     cache_dir: str | None = None  # reuse reconstructions keyed by footage and settings
     proxy_max_side: int = 960  # track on frames downscaled to this longer side
+    sidecar: str | None = None  # a generic IMU or pose file (CSV/JSON) recorded with a plain video
     threads: int = 0  # OpenCV worker threads; 0 = every core
     preview: bool = False
     simulate: bool = False
@@ -58,6 +62,9 @@ class CoreResult:
     world_from_recon: np.ndarray | None = None  # similarity from the tracker's frame to the oriented world
     gallery: Gallery | None = None
     occluders: list = field(default_factory=list)
+    phone_track: PhoneTrack | None = None  # from a capture folder or --sidecar
+    imu: ImuLog | None = None
+    sidecar: dict | None = None  # report.json's sidecar section
 
     def planes_report(self) -> list[dict]:
         return [p.to_report() for p in self.planes]
@@ -141,11 +148,14 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
     t0 = time.perf_counter()
     progress(0.0, "Detecting planes")
     detection = detect_planes(rec.points_xyz, progress=sub_progress(progress, 0.0, 0.3), should_cancel=should_cancel)
-    orientation = orient_scene(rec.points_xyz, list(detection), rec.world_from_cv_cam)
+    gravity, scale_hint = _sidecar_hints(result, rec)
+    orientation = orient_scene(rec.points_xyz, list(detection), rec.world_from_cv_cam, scale=scale_hint,
+                               gravity=gravity)
     world_from_recon = orientation.new_from_old
     rec = rec.transformed(world_from_recon)
     planes = relabel_planes([transform_plane(p, world_from_recon) for p in detection])
-    warnings = list(getattr(detection, "warnings", [])) + list(orientation.warnings)
+    # detection guesses up from the planes alone; orientation's own up (cameras, gravity) supersedes it
+    warnings = [w for w in detection.warnings if not w.startswith("up guessed")] + list(orientation.warnings)
     report = orientation.to_report()
     result.stages["orient"] = StageStatus("done" if planes else "degraded",
                                           "; ".join(warnings) if warnings else "", time.perf_counter() - t0)
@@ -182,6 +192,29 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
     result.orientation = report
     result.world_from_recon = world_from_recon
     progress(1.0, "Oriented")
+
+
+def _sidecar_hints(result: CoreResult, rec: Reconstruction):
+    """Gravity (tracker world, pointing down) and a metric-scale hint from the phone's own data."""
+    if result.phone_track is None and result.imu is None:
+        return None, None
+    report: dict = dict(result.sidecar or {})
+    gravity = scale_hint = None
+    if result.phone_track is not None:
+        alignment = align_track(result.phone_track, result.footage.timestamps_s, rec=rec, imu=result.imu)
+        report["alignment"] = alignment.to_report()
+        scale_hint = ScaleHint(sidecar_cam_centres_m=scale_hint_centres(result.phone_track, rec, alignment))
+        if result.imu is not None:
+            gravity = gravity_from_imu(result.imu, alignment, rec=rec)
+    elif result.imu is not None:
+        alignment = align_to_frames(result.imu.timestamps_s, result.footage.timestamps_s, rec=rec,
+                                    sidecar_angular_speed=angular_speed_from_gyro(result.imu))
+        report["alignment"] = alignment.to_report()
+        gravity = gravity_from_imu(result.imu, alignment, rec=rec)
+    report["gravity_used"] = gravity is not None
+    report["scale_used"] = scale_hint is not None
+    result.sidecar = report
+    return gravity, scale_hint
 
 
 def run_occluders(result: CoreResult, options: ProcessOptions) -> None:
@@ -235,13 +268,27 @@ def apply_similarity(result: CoreResult, new_from_old: np.ndarray) -> None:
 
 
 def prepare(footage_path: str | Path, options: ProcessOptions) -> CoreResult:
-    """Probe the footage and start a result with the prior intrinsics (the footage stage)."""
+    """Probe the footage (a phone capture folder's video and sidecars too) and start a result
+    with the prior intrinsics (the footage stage)."""
     t0 = time.perf_counter()
-    info = open_footage(footage_path)
+    capture = load_capture(footage_path) if is_capture_folder(footage_path) else None
+    info = open_footage(capture.footage_path if capture else footage_path)
     frame_range = resolve_frame_range(info, options.frames)
     intrinsics = Intrinsics.phone_default(info.width, info.height, options.focal_mm)
     source = "user_focal_mm" if options.focal_mm else "phone_default"
     result = CoreResult(info, intrinsics, source, frame_range)
+    if capture is not None:
+        result.phone_track, result.imu = capture.track, capture.imu
+        result.sidecar = {"source": f"capture folder {capture.folder}", "warnings": list(capture.warnings)}
+    if options.sidecar:
+        loaded = load_sidecar(options.sidecar)
+        if isinstance(loaded, PhoneTrack):
+            result.phone_track = loaded
+        elif isinstance(loaded, ImuLog):
+            result.imu = loaded
+        else:
+            result.phone_track, result.imu = loaded.track, loaded.imu
+        result.sidecar = {"source": f"sidecar {options.sidecar}"}
     result.stages["footage"] = StageStatus("done", seconds=time.perf_counter() - t0)
     return result
 

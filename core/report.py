@@ -45,6 +45,7 @@ class ReportInputs:
     planes: list[dict] = field(default_factory=list)
     objects: list[dict] = field(default_factory=list)
     occluders: list[dict] = field(default_factory=list)
+    sidecar: dict | None = None
     stages: dict[str, StageStatus] = field(default_factory=dict)
     outputs: dict[str, str | None] = field(default_factory=dict)
 
@@ -101,6 +102,7 @@ def build_report(inp: ReportInputs) -> dict:
         "planes": inp.planes,
         "objects": inp.objects,
         "occluders": inp.occluders,
+        "sidecar": inp.sidecar,
         "outputs": inp.outputs,
         "stages": stages,
         "timings": timings,

@@ -83,6 +83,9 @@ class FrontEnd:
             del self.ring[old]
 
     def finish(self) -> FrontEndResult:
+        if self.remembered is not None:  # broken to the end (a cut, or blur until the clip ends)
+            self.result.lost_frames.append(self.remembered.frame)
+            self.remembered = None
         return self.result
 
     # -- steps ---------------------------------------------------------------------------------

@@ -35,8 +35,14 @@ def two_view(xy0: np.ndarray, xy1: np.ndarray, K: np.ndarray, threshold_px: floa
     t = t.ravel() / np.linalg.norm(t)
     X = triangulate(K, np.eye(3), np.zeros(3), R, t, xy0[good], xy1[good])
     angles = triangulation_angle_deg(np.zeros(3), -R.T @ t, X)
-    H, hmask = cv2.findHomography(xy0[good], xy1[good], cv2.USAC_MAGSAC, threshold_px)
-    h_ratio = float(hmask.mean()) if hmask is not None else 0.0
+    # share of the pose inliers a homography explains (a pure rotation with a wrong focal still
+    # fits an essential matrix with apparent parallax, but always fits a homography); measured
+    # on explicit transfer errors, MAGSAC's own mask being stricter than its threshold
+    H, _ = cv2.findHomography(xy0[good], xy1[good], cv2.USAC_MAGSAC, 2.0 * threshold_px)
+    h_ratio = 0.0
+    if H is not None:
+        moved = cv2.perspectiveTransform(xy0[good].reshape(-1, 1, 2).astype(np.float64), H).reshape(-1, 2)
+        h_ratio = float((np.linalg.norm(moved - xy1[good], axis=1) < 2.0 * threshold_px).mean())
     return TwoView(R, t, good, float(np.median(angles)), h_ratio)
 
 

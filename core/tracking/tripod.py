@@ -1,17 +1,19 @@
 """Rotation-only (tripod / nodal pan) solve: camera centres fixed at the origin, points as rays.
 
-Used when the footage carries no usable parallax. Rotations start from homographies between
-keyframes (H = K R K^-1) and are refined jointly with the focal length and k1 by a robust
-sparse least-squares fit (scipy), points being unit directions placed at unit depth.
+Used when the footage carries no usable parallax. Keyframe rotations start from homographies
+(H = K R K^-1, chained between consecutive keyframes) and are refined jointly with the focal
+length (and k1 when it clearly helps) by minimising the symmetric transfer error of the tracks
+between keyframe pairs. That problem has only 3 parameters per keyframe plus the intrinsics (no
+per-point unknowns), so a robust dense least-squares fit converges in a few iterations. Every
+other frame then gets the rotation best aligning its rays with the keyframe rays (Kabsch).
+Homographies are MAGSAC fits seeded with a fixed RNG state, so runs are reproducible.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
-from scipy.optimize import least_squares, minimize_scalar
-from scipy.sparse import coo_matrix
 from scipy.spatial.transform import Rotation
 
 from ..progress import check_cancel
@@ -34,154 +36,223 @@ def _rays(cam: CameraModel, xy: np.ndarray) -> np.ndarray:
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
-def _angles(d: np.ndarray) -> np.ndarray:
-    return np.column_stack([np.arctan2(d[:, 0], d[:, 2]), np.arcsin(np.clip(d[:, 1], -1, 1))])
-
-
-def _dirs(ang: np.ndarray) -> np.ndarray:
-    az, el = ang[:, 0], ang[:, 1]
-    return np.column_stack([np.cos(el) * np.sin(az), np.sin(el), np.cos(el) * np.cos(az)])
-
-
-def _project(cam_f, k1, cx, cy, R, d):
-    p = np.einsum("nij,nj->ni", R, d)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        xn = p[:, :2] / p[:, 2:3]
-    radial = 1.0 + k1 * (xn**2).sum(axis=1)
-    uv = xn * radial[:, None] * cam_f + [cx, cy]
-    return np.where(p[:, 2:3] > 1e-6, uv, uv + 1e3)
-
-
-def rotation_between(cam: CameraModel, xy0: np.ndarray, xy1: np.ndarray) -> tuple[np.ndarray, float] | None:
-    """cam1_from_cam0 rotation from a homography of two views; also its median residual in px."""
+def rotation_between(cam: CameraModel, xy0: np.ndarray, xy1: np.ndarray) -> np.ndarray | None:
+    """cam1_from_cam0 rotation nearest to the robust homography of two views (None if it fails)."""
     if len(xy0) < 12:
         return None
-    u0, u1 = cam.undistort(xy0), cam.undistort(xy1)
-    H, mask = cv2.findHomography(u0, u1, cv2.USAC_MAGSAC, 1.5)
+    H, _ = cv2.findHomography(cam.undistort(xy0), cam.undistort(xy1), cv2.USAC_MAGSAC, 1.5)
     if H is None:
         return None
     K = cam.K
-    M = np.linalg.inv(K) @ H @ K
-    U, _, Vt = np.linalg.svd(M)
+    U, _, Vt = np.linalg.svd(np.linalg.inv(K) @ H @ K)
     R = U @ Vt
-    if np.linalg.det(R) < 0:
-        R = -R
-    r0, r1 = _rays(cam, xy0), _rays(cam, xy1)
-    pred = _project(cam.f, 0.0, cam.cx, cam.cy, np.broadcast_to(R, (len(r0), 3, 3)), r0)
-    return R, float(np.median(np.linalg.norm(pred - u1, axis=1)))
+    return -R if np.linalg.det(R) < 0 else R
 
 
-def _fit(cam: CameraModel, frames: list[int], R0: dict, obs: Observations, rows: np.ndarray,
-         refine_focal: bool, refine_k1: bool, fixed_first: bool = True, max_nfev: int = 30):
-    """Joint robust fit of rotations, ray directions and intrinsics over the given rows."""
-    frame_index = {f: i for i, f in enumerate(frames)}
-    tracks, pt_of_row = np.unique(obs.track[rows], return_inverse=True)
-    cam_of_row = np.array([frame_index[int(f)] for f in obs.frame[rows]], np.int64)
-    # initial rays: average of each track's back-projected observations
-    world_rays = np.einsum("nji,nj->ni", np.stack([R0[int(f)] for f in obs.frame[rows]]), _rays(cam, obs.xy[rows]))
-    d0 = np.zeros((len(tracks), 3))
-    np.add.at(d0, pt_of_row, world_rays)
-    d0 /= np.linalg.norm(d0, axis=1, keepdims=True)
-    n_var_cams = len(frames) - (1 if fixed_first else 0)
-    first_var = 1 if fixed_first else 0
-    n_intr = int(refine_focal) + int(refine_k1)
-    x0 = np.concatenate([
-        np.concatenate([Rotation.from_matrix(R0[f]).as_rotvec() for f in frames[first_var:]]) if n_var_cams else [],
-        _angles(d0).ravel(), [cam.f] if refine_focal else [], [cam.k1] if refine_k1 else []])
-    xy = obs.xy[rows]
-    fixed_R = R0[frames[0]]
+@dataclass
+class _Pairs:
+    """Observation pairs of one track in two keyframes: keyframe indices and pixels."""
 
-    def unpack(x):
-        rv = x[: 3 * n_var_cams].reshape(-1, 3)
-        Rs = Rotation.from_rotvec(rv).as_matrix() if n_var_cams else np.zeros((0, 3, 3))
-        if fixed_first:
-            Rs = np.concatenate([fixed_R[None], Rs])
-        ang = x[3 * n_var_cams: 3 * n_var_cams + 2 * len(tracks)].reshape(-1, 2)
-        tail = x[3 * n_var_cams + 2 * len(tracks):]
-        f = tail[0] if refine_focal else cam.f
-        k1 = tail[-1] if refine_k1 else cam.k1
-        return Rs, ang, f, k1
-
-    def residuals(x):
-        Rs, ang, f, k1 = unpack(x)
-        return (_project(f, k1, cam.cx, cam.cy, Rs[cam_of_row], _dirs(ang)[pt_of_row]) - xy).ravel()
-
-    sparsity = _sparsity(cam_of_row, pt_of_row, first_var, n_var_cams, len(x0), n_intr)
-    sol = least_squares(residuals, x0, jac_sparsity=sparsity, loss="cauchy", f_scale=1.0,
-                        x_scale="jac", method="trf", max_nfev=max_nfev, tr_solver="lsmr")
-    Rs, ang, f, k1 = unpack(sol.x)
-    err = np.linalg.norm(sol.fun.reshape(-1, 2), axis=1)
-    new_cam = CameraModel(float(f), cam.cx, cam.cy, float(k1), cam.width, cam.height)
-    return new_cam, {fr: Rs[i] for fr, i in frame_index.items()}, tracks, _dirs(ang), err, float(sol.cost)
+    ka: np.ndarray
+    kb: np.ndarray
+    xa: np.ndarray
+    xb: np.ndarray
 
 
-def _fit_with_focal(cam: CameraModel, frames, R0, obs, rows, refine_k1: bool):
-    """Focal by a bounded 1-D search around the prior, rotations/rays/k1 solved inside.
+def _track_pairs(obs: Observations, keyframes: list[int]) -> _Pairs:
+    """Each track's consecutive keyframe observations, plus its first with its last."""
+    rows = np.concatenate([obs.rows(k) for k in keyframes])
+    index = {k: i for i, k in enumerate(keyframes)}
+    kf = np.array([index[int(f)] for f in obs.frame[rows]], np.int64)
+    order = np.lexsort((kf, obs.track[rows]))
+    rows, kf, tr = rows[order], kf[order], obs.track[rows][order]
+    same = tr[1:] == tr[:-1]
+    a, b = np.flatnonzero(same), np.flatnonzero(same) + 1
+    start = np.ones(len(tr), bool)
+    start[1:] = ~same
+    first = np.maximum.accumulate(np.where(start, np.arange(len(tr)), 0))
+    end = np.ones(len(tr), bool)
+    end[:-1] = ~same
+    last = np.flatnonzero(end)
+    long = last[last - first[last] >= 2]  # spans three or more keyframes
+    a, b = np.concatenate([a, first[long]]), np.concatenate([b, long])
+    return _Pairs(kf[a], kf[b], obs.xy[rows[a]], obs.xy[rows[b]])
 
-    Focal is strongly coupled with every rotation and ray, which makes a joint trust-region
-    step crawl; with the focal fixed the inner problem converges in a few iterations.
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) cross-product matrices of (N, 3) vectors."""
+    z = np.zeros(len(v))
+    return np.stack([np.stack([z, -v[:, 2], v[:, 1]], 1), np.stack([v[:, 2], z, -v[:, 0]], 1),
+                     np.stack([-v[:, 1], v[:, 0], z], 1)], 1)
+
+
+def _transfer(cam: CameraModel, R_a: np.ndarray, R_b: np.ndarray, xy_a: np.ndarray, jacobians: bool = False):
+    """Pixels xy_a of cameras R_a as seen by cameras R_b (pure rotation, shared intrinsics).
+
+    With jacobians, also d(pixels)/d(omega) for left perturbations exp([omega]x) R of R_a and R_b.
     """
-    state = {"R": R0}
+    n = np.column_stack([(cam.undistort(xy_a) - [cam.cx, cam.cy]) / cam.f, np.ones(len(xy_a))])
+    b_from_a = R_b @ np.transpose(R_a, (0, 2, 1))
+    p = np.einsum("nij,nj->ni", b_from_a, n)
+    z = np.where(p[:, 2] > 1e-6, p[:, 2], np.nan)
+    xn = p[:, :2] / z[:, None]
+    r2 = (xn**2).sum(axis=1)
+    uv = xn * (1.0 + cam.k1 * r2)[:, None] * cam.f + [cam.cx, cam.cy]
+    uv = np.nan_to_num(uv, nan=1e4)
+    if not jacobians:
+        return uv
+    # pixels <- normalised (radial distortion) <- p (perspective division)
+    d_norm = cam.f * ((1.0 + cam.k1 * r2)[:, None, None] * np.eye(2) + 2.0 * cam.k1 * xn[:, :, None] * xn[:, None, :])
+    zs = np.nan_to_num(z, nan=1.0)
+    d_div = np.zeros((len(p), 2, 3))
+    d_div[:, 0, 0] = d_div[:, 1, 1] = 1.0 / zs
+    d_div[:, :, 2] = -xn / zs[:, None]
+    d_p = d_norm @ d_div
+    J_a = d_p @ b_from_a @ _skew(n)
+    J_b = -d_p @ _skew(p)
+    return uv, J_a, J_b
 
-    def cost(log_f):
-        trial = CameraModel(float(np.exp(log_f)), cam.cx, cam.cy, cam.k1, cam.width, cam.height)
-        out = _fit(trial, frames, state["R"], obs, rows, False, refine_k1, max_nfev=8)
-        state["R"], state["best"] = out[1], out
-        return out[-1]
 
-    log_f0 = np.log(cam.f)
-    res = minimize_scalar(cost, bounds=(log_f0 - 0.7, log_f0 + 0.7), method="bounded", options={"xatol": 2e-4})
-    cost(res.x)
-    return state["best"]
+def _fit(cam: CameraModel, R0: np.ndarray, pairs: _Pairs, refine_focal: bool, refine_k1: bool,
+         iterations: int = 15, loss_scale_px: float = 1.0):
+    """Keyframe rotations (the first held) and intrinsics minimising the symmetric transfer error.
+
+    Levenberg-Marquardt with Cauchy weights (IRLS) on the rotation manifold: analytic Jacobians
+    for the rotations, central differences for log-focal and k1. Only 3 unknowns per keyframe,
+    so the normal equations are tiny and a handful of iterations converge.
+    """
+    n = len(R0)
+    n_intr = int(refine_focal) + int(refine_k1)
+    n_params = 3 * (n - 1) + n_intr
+    ka, kb = pairs.ka, pairs.kb
+    both_a = np.concatenate([ka, kb])  # forward then backward transfer
+    both_b = np.concatenate([kb, ka])
+    x_from = np.concatenate([pairs.xa, pairs.xb])
+    x_to = np.concatenate([pairs.xb, pairs.xa])
+    R = np.array(R0, float)
+
+    def residuals(c, Rs, jac=False):
+        out = _transfer(c, Rs[both_a], Rs[both_b], x_from, jac)
+        return (out[0] - x_to, out[1], out[2]) if jac else out - x_to
+
+    def with_intrinsics(c, step):
+        i, f, k1 = 0, c.f, c.k1
+        if refine_focal:
+            f, i = f * np.exp(step[0]), 1
+        if refine_k1:
+            k1 = k1 + step[i]
+        return replace(c, f=float(f), k1=float(k1))
+
+    def robust_cost(r):
+        return float(np.log1p((r**2).sum(axis=1) / loss_scale_px**2).sum())
+
+    lam = 1e-3
+    r, J_a, J_b = residuals(cam, R, True)
+    cost = robust_cost(r)
+    for _ in range(iterations):
+        w = 1.0 / (1.0 + (r**2).sum(axis=1) / loss_scale_px**2)  # Cauchy IRLS weights per observation
+        J_i = np.zeros((len(r), 2, n_intr))
+        for j in range(n_intr):  # intrinsics by central differences
+            h = np.zeros(n_intr)
+            h[j] = 1e-5
+            J_i[:, :, j] = (residuals(with_intrinsics(cam, h), R) - residuals(with_intrinsics(cam, -h), R)) / 2e-5
+        H = np.zeros((n_params, n_params))
+        g = np.zeros(n_params)
+        blocks = [(both_a, J_a), (both_b, J_b)]
+        for ki, Ji in blocks:
+            var = ki > 0
+            gi = np.einsum("n,nrj,nr->nj", w[var], Ji[var], r[var])
+            np.add.at(g, (3 * (ki[var, None] - 1) + np.arange(3)), gi)
+            for kj, Jj in blocks:
+                both = var & (kj > 0)
+                Hij = np.einsum("n,nri,nrj->nij", w[both], Ji[both], Jj[both])
+                acc = np.zeros((n - 1, n - 1, 3, 3))
+                np.add.at(acc, (ki[both] - 1, kj[both] - 1), Hij)
+                H[: 3 * (n - 1), : 3 * (n - 1)] += acc.transpose(0, 2, 1, 3).reshape(3 * (n - 1), 3 * (n - 1))
+            if n_intr:
+                Hi = np.einsum("n,nri,nrj->nij", w[var], Ji[var], J_i[var])
+                acc = np.zeros((n - 1, 3, n_intr))
+                np.add.at(acc, ki[var] - 1, Hi)
+                H[: 3 * (n - 1), 3 * (n - 1):] += acc.reshape(3 * (n - 1), n_intr)
+        if n_intr:
+            H[3 * (n - 1):, : 3 * (n - 1)] = H[: 3 * (n - 1), 3 * (n - 1):].T
+            H[3 * (n - 1):, 3 * (n - 1):] = np.einsum("n,nri,nrj->ij", w, J_i, J_i)
+            g[3 * (n - 1):] = np.einsum("n,nrj,nr->j", w, J_i, r)
+        while True:
+            step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-9), g)
+            R_new = R.copy()
+            R_new[1:] = Rotation.from_rotvec(step[: 3 * (n - 1)].reshape(-1, 3)).as_matrix() @ R[1:]
+            cam_new = with_intrinsics(cam, step[3 * (n - 1):])
+            r_new, Ja_new, Jb_new = residuals(cam_new, R_new, True)
+            cost_new = robust_cost(r_new)
+            if cost_new <= cost:
+                break
+            lam *= 10.0
+            if lam > 1e6:
+                break
+        if cost_new > cost:
+            break
+        converged = cost - cost_new < 1e-7 * cost
+        R, cam, r, J_a, J_b, cost = R_new, cam_new, r_new, Ja_new, Jb_new, cost_new
+        lam = max(lam / 10.0, 1e-7)
+        if converged:
+            break
+    err = np.linalg.norm(r, axis=1).reshape(2, -1).max(axis=0) / np.sqrt(2.0)  # per pair, per view
+    return cam, R, err, cost
 
 
 def solve_tripod(obs: Observations, cam: CameraModel, keyframes: list[int], refine_focal: bool,
-                 refine_k1: bool, progress, should_cancel, max_error_px: float = 1.0) -> TripodSolution | None:
+                 refine_k1: bool, progress, should_cancel, max_error_px: float = 1.0,
+                 k1_gain: float = 0.1) -> TripodSolution | None:
     """Rotation-only solve of every frame; None when a rotation model does not fit the tracks."""
-    cv2.setRNGSeed(0)  # MAGSAC homographies seed the focal search: keep runs reproducible
-    R0 = {keyframes[0]: np.eye(3)}
+    cv2.setRNGSeed(0)
+    R0 = [np.eye(3)]
     for a, b in zip(keyframes[:-1], keyframes[1:]):
         check_cancel(should_cancel)
         ra, rb = obs.common(a, b)
         rel = rotation_between(cam, obs.xy[ra], obs.xy[rb])
         if rel is None:
             return None
-        R0[b] = rel[0] @ R0[a]
+        R0.append(rel @ R0[-1])
     progress(0.3, "fitting rotations")
-    rows = np.concatenate([obs.rows(k) for k in keyframes])
-    rows = rows[_tracks_seen_twice(obs.track[rows])]
-    if refine_focal:
-        cam, R0, _, _, _, _ = _fit_with_focal(cam, keyframes, R0, obs, rows, refine_k1)
-    cam, R_key, _, _, err, _ = _fit(cam, keyframes, R0, obs, rows, False, False)
+    pairs = _track_pairs(obs, keyframes)
+    cam, R_key, err, cost = _fit(cam, np.array(R0), pairs, refine_focal, False)
+    if refine_k1 and refine_focal:
+        cam_k, R_k, err_k, cost_k = _fit(cam, R_key, pairs, True, True)
+        if cost_k < (1.0 - k1_gain) * cost:
+            cam, R_key, err = cam_k, R_k, err_k
     inl = err < 3 * max_error_px
     if inl.mean() < 0.7 or err[inl].mean() > max_error_px:
         return None
     check_cancel(should_cancel)
     progress(0.6, "solving every frame")
-    # every other frame: rotation aligning its rays with the keyframe rays (Kabsch), no refit
-    cam, R_all, tracks, dirs, err, _ = _fit(cam, keyframes, R_key, obs, rows[inl], False, False, max_nfev=10)
-    dir_of_track = np.full((obs.n_tracks, 3), np.nan)
-    dir_of_track[tracks] = dirs
-    for f in obs.frames.tolist():
-        if f in R_all:
+    rotations = {k: R_key[i] for i, k in enumerate(keyframes)}
+    dirs = _mean_rays(obs, cam, rotations)
+    for f in obs.frames.tolist():  # every other frame: Kabsch against the keyframe rays
+        if f in rotations:
             continue
         r = obs.rows(f)
-        d = dir_of_track[obs.track[r]]
+        d = dirs[obs.track[r]]
         ok = np.isfinite(d[:, 0])
-        if ok.sum() < 12:
-            continue
-        R_all[f] = _kabsch(d[ok], _rays(cam, obs.xy[r[ok]]))
-    # rays of the tracks no keyframe saw, averaged over the frames that did
-    rows = np.concatenate([obs.rows(f) for f in R_all])
-    rows = rows[~np.isfinite(dir_of_track[obs.track[rows], 0])]
-    if len(rows):
-        world = np.einsum("nji,nj->ni", np.stack([R_all[int(f)] for f in obs.frame[rows]]), _rays(cam, obs.xy[rows]))
-        acc = np.zeros((obs.n_tracks, 3))
-        np.add.at(acc, obs.track[rows], world)
-        new = np.unique(obs.track[rows])
-        dir_of_track[new] = acc[new] / np.linalg.norm(acc[new], axis=1, keepdims=True)
-    tracks = np.flatnonzero(np.isfinite(dir_of_track[:, 0]))
-    return TripodSolution(cam, R_all, tracks, dir_of_track[tracks], float(err.mean()))
+        if ok.sum() >= 12:
+            rotations[f] = _kabsch(d[ok], _rays(cam, obs.xy[r[ok]]))
+    known = np.isfinite(dirs[:, 0])
+    extra = _mean_rays(obs, cam, rotations)  # rays of tracks no keyframe saw, from every solved frame
+    dirs[~known] = extra[~known]
+    tracks = np.flatnonzero(np.isfinite(dirs[:, 0]))
+    return TripodSolution(cam, rotations, tracks, dirs[tracks], float(err[inl].mean()))
+
+
+def _mean_rays(obs: Observations, cam: CameraModel, rotations: dict) -> np.ndarray:
+    """(n_tracks, 3) world ray of each track averaged over the given frames (NaN if unseen)."""
+    rows = np.concatenate([obs.rows(f) for f in rotations])
+    R = np.stack([rotations[int(f)] for f in obs.frame[rows]])
+    world = np.einsum("nji,nj->ni", R, _rays(cam, obs.xy[rows]))
+    acc = np.zeros((obs.n_tracks, 3))
+    np.add.at(acc, obs.track[rows], world)
+    norm = np.linalg.norm(acc, axis=1, keepdims=True)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(norm > 0, acc / norm, np.nan)
 
 
 def _kabsch(world: np.ndarray, cam_rays: np.ndarray) -> np.ndarray:
@@ -189,27 +260,3 @@ def _kabsch(world: np.ndarray, cam_rays: np.ndarray) -> np.ndarray:
     U, _, Vt = np.linalg.svd(cam_rays.T @ world)
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
     return U @ D @ Vt
-
-
-def _tracks_seen_twice(track: np.ndarray) -> np.ndarray:
-    _, inv, counts = np.unique(track, return_inverse=True, return_counts=True)
-    return counts[inv] >= 2
-
-
-def _sparsity(cam_of_row, pt_of_row, first_var, n_var_cams, n_params, n_intr):
-    """Which parameters each residual (x and y of every row) depends on."""
-    n = len(cam_of_row)
-    res = np.arange(2 * n).reshape(n, 2)
-    cols, rows = [], []
-    var = np.flatnonzero(cam_of_row >= first_var)
-    for j in range(3):
-        cols.append(np.repeat(3 * (cam_of_row[var] - first_var) + j, 2))
-        rows.append(res[var].ravel())
-    for j in range(2):
-        cols.append(np.repeat(3 * n_var_cams + 2 * pt_of_row + j, 2))
-        rows.append(res.ravel())
-    for j in range(n_intr):
-        cols.append(np.full(2 * n, n_params - n_intr + j))
-        rows.append(res.ravel())
-    r, c = np.concatenate(rows), np.concatenate(cols)
-    return coo_matrix((np.ones(len(r), np.int8), (r, c)), shape=(2 * n, n_params)).tocsr()

@@ -2,6 +2,8 @@
 import json
 from pathlib import Path
 
+import numpy as np
+
 import pytest
 
 DATA = Path(__file__).resolve().parents[1] / "data"
@@ -112,3 +114,39 @@ def test_rerun_keeps_user_objects(bpy, cli, tmp_path):
     assert bpy.data.objects["UserCube"].location[:] == pytest.approx((1, 2, 3))
     cams = [o for o in bpy.data.objects if o.get("ar_scene_generated") and o.type == "CAMERA"]
     assert len(cams) == 1
+
+
+def test_phone_capture_folder_gives_gravity_and_metric_scale(cli, tmp_path):
+    """A Stray Scanner folder made from the generated orbit (table top truly 0.75 m above the floor)."""
+    out = tmp_path / "out"
+    assert cli("process", DATA / "sidecars" / "orbit_320" / "stray", "--out", out) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["sidecar"]["alignment"]["fraction_matched"] == 1.0
+    assert report["up"]["source"] == "gravity" and report["scale"]["source"] == "sidecar_poses"
+    planes = {p["label"]: p for p in report["planes"] if p["label"] in ("floor", "table")}
+    x, y, _ = np.mean(planes["table"]["polygon"], axis=0)  # compare both planes under the table's centre
+
+    def height(p):
+        n = p["normal"]
+        return -(p["offset"] + n[0] * x + n[1] * y) / n[2]
+
+    # the 320×180 solve's cloud is bent by a few degrees (see bench/results/planes.md), so the floor is
+    # checked loosely; the table's height above it checks the metric scale from the phone poses
+    assert abs(height(planes["floor"])) < 0.08
+    assert np.degrees(np.arccos(planes["floor"]["normal"][2])) < 5.0
+    # metric scale: the solved camera path has the true path's length (the phone poses set it)
+    truth = json.loads((ORBIT.parent / "ground_truth.json").read_text())
+    true_c = np.array([f["world_from_cam"] for f in truth["frames"]])[:, :3, 3]
+    est_c = np.array([f["world_from_cam"] for f in report["frames"]])[:, :3, 3]
+    path = lambda c: np.linalg.norm(np.diff(c, axis=0), axis=1).sum()  # noqa: E731
+    assert path(est_c) == pytest.approx(path(true_c), rel=0.01)
+    # the table top (truly 0.75 m up) comes out within the bend of the low-resolution cloud
+    assert height(planes["table"]) - height(planes["floor"]) == pytest.approx(0.75, rel=0.12)
+
+
+def test_bad_sidecar_is_a_clear_error(cli, tmp_path, capsys):
+    bad = tmp_path / "imu.csv"
+    bad.write_text("timestamp,ax,ay\n0,1,2\n")
+    assert cli("process", ORBIT, "--sidecar", bad, "--out", tmp_path / "o") == 1
+    err = capsys.readouterr().err
+    assert "imu.csv" in err and not (tmp_path / "o" / "report.json").exists()

@@ -36,10 +36,11 @@ def test_trajectory_matches_ground_truth(tracked, truth):
     _, true_poses = truth
     rec = tracked.reconstruction
     result = ate(rec.world_from_cv_cam, true_poses[rec.frames - 1])
-    assert result["ate_pct"] < 1.0  # a 320×180 render: the 0.3 % target is benchmarked at 960×540
+    assert result["ate_pct"] < 0.3
 
 
 def test_focal_length_is_self_calibrated(tracked, truth):
     gt, _ = truth
     fx_true = gt["intrinsics"]["fx"]
-    assert tracked.reconstruction.intrinsics.fx == pytest.approx(fx_true, rel=0.08)
+    assert tracked.reconstruction.intrinsics.fx == pytest.approx(fx_true, rel=0.03)
+    assert not any(tracked.reconstruction.intrinsics.distortion_params)  # the renders have no distortion

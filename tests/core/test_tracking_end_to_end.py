@@ -148,9 +148,10 @@ def test_orbit_is_solved_with_self_calibrated_focal(orbit, tmp_path):
     assert rec.mode == "full"
     assert len(rec.frames) == 24
     assert rec.quality["mean_reprojection_error_px"] < 0.5
-    assert rec.quality["focal_refined"] and abs(rec.intrinsics.fx / F_PX - 1) < 0.03
+    assert rec.quality["focal_refined"] and abs(rec.intrinsics.fx / F_PX - 1) < 0.02
+    assert rec.quality["k1"] == 0.0  # the renders have no distortion
     gt_c = np.array([-p[:3, :3].T @ p[:3, 3] for p in poses])
-    assert umeyama_ate(rec.world_from_cv_cam[:, :3, 3], gt_c) < 0.005 * _path_length(poses)
+    assert umeyama_ate(rec.world_from_cv_cam[:, :3, 3], gt_c) < 0.0025 * _path_length(poses)
     # observations are full-resolution pixels and reproject onto their points
     assert rec.observations[:, 2].max() < W and rec.observations[:, 3].max() < H
     assert len(rec.points_xyz) > 200 and np.median(rec.points_error_px) < 0.5
@@ -170,18 +171,34 @@ def test_tracks_are_refound_after_black_frames(orbit, tmp_path):
     assert umeyama_ate(rec.world_from_cv_cam[:, :3, 3], gt_c) < 0.005 * _path_length(poses)
 
 
-def test_pure_pan_is_reported_as_tripod(scene, tmp_path):
+@pytest.mark.parametrize("focal_mm", [None, 32.0])
+def test_pure_pan_is_reported_as_tripod(scene, tmp_path, focal_mm):
+    # with a 14 % too long focal prior a pan shows apparent parallax to an essential matrix;
+    # the homography test must still see a pure rotation, and the focal must be found
     poses = pan_poses(20)
     info = open_footage(write_sequence(tmp_path / "pan", [render(scene, p) for p in poses]))
-    rec = track(info, TrackOptions(proxy_max_side=W))
+    rec = track(info, TrackOptions(proxy_max_side=W, focal_mm=focal_mm))
     assert rec.mode == "tripod"
     assert len(rec.frames) == 20
+    assert abs(rec.intrinsics.fx / F_PX - 1) < 0.02
     R_rel_gt = poses[-1][:3, :3] @ poses[0][:3, :3].T
     est = np.linalg.inv(rec.world_from_cv_cam[-1]) @ rec.world_from_cv_cam[0]
     cos = (np.trace(est[:3, :3].T @ R_rel_gt) - 1) / 2
-    # 30 deg pan; the Cycles pan clip reaches 0.05 deg, this ray-cast scene only ~0.6 deg (see report)
-    assert np.degrees(np.arccos(np.clip(cos, -1, 1))) < 1.0
+    # 30 deg pan: ~0.2 deg here (the Cycles pan clip reaches 0.04 deg median, 0.08 max)
+    assert np.degrees(np.arccos(np.clip(cos, -1, 1))) < 0.4
     assert np.allclose(np.linalg.norm(rec.points_xyz, axis=1), 1.0)
+
+
+def test_hard_cut_gives_a_reported_partial_solve(orbit, tmp_path):
+    # the second shot is another room: its frames must not be silently glued onto the first
+    poses, images = orbit
+    other = room(seed=7)
+    second = [render(other, look_at([0.4, -2.0, 1.2 + 0.02 * i], [0.2 * i, 0, 0.6])) for i in range(10)]
+    info = open_footage(write_sequence(tmp_path / "cut", list(images[:14]) + second))
+    rec = track(info, TrackOptions(proxy_max_side=W))
+    assert set(rec.frames.tolist()) == set(range(1, 15))
+    assert any("broke after frame(s) 14" in w for w in rec.quality["warnings"])
+    assert any("could not be solved" in w for w in rec.quality["warnings"])
 
 
 def test_static_camera_is_an_error(scene, tmp_path):

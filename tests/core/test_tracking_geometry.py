@@ -138,6 +138,23 @@ def test_pure_rotation_is_detected_and_solved_as_tripod():
         assert _rotation_deg(rel_est, R[f - 1] @ R[0].T) < 0.05
 
 
+def test_tripod_solve_is_reproducible_and_recovers_a_wrong_focal():
+    rng = np.random.default_rng(8)
+    X = rng.normal(size=(500, 3)) + [0, 0, 6]
+    true_cam = CameraModel(720.0, 479.5, 269.5, 0.0, 960, 540)
+    R = np.array([Rotation.from_euler("yxz", [1.2 * i, 0.3 * i, 0.1 * i], degrees=True).as_matrix() for i in range(20)])
+    oc, op, uv = _observe(true_cam, R, np.zeros((20, 3)), X, rng, noise_px=0.3)
+    obs = Observations(op, oc + 1, uv, len(X))
+    keys = select_keyframes(obs, list(range(1, 21)), parallax_px=25.0, max_gap=10)
+    prior = CameraModel(820.0, 479.5, 269.5, 0.0, 960, 540)  # 14 % off
+    a = solve_tripod(obs, prior, keys, True, True, no_progress, never_cancel)
+    b = solve_tripod(obs, prior, keys, True, True, no_progress, never_cancel)
+    assert abs(a.cam.f / 720.0 - 1) < 0.005 and a.cam.k1 == 0.0  # no distortion: k1 is not taken
+    assert a.cam.f == b.cam.f and all(np.array_equal(a.rotations[f], b.rotations[f]) for f in a.rotations)
+    errors = [_rotation_deg(Rf @ a.rotations[1].T, R[f - 1] @ R[0].T) for f, Rf in a.rotations.items()]
+    assert np.median(errors) < 0.02 and max(errors) < 0.05
+
+
 def test_translation_gives_an_init_pair():
     rng = np.random.default_rng(6)
     X = _scene(rng, 500)

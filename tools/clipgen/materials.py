@@ -74,7 +74,7 @@ def textured_material(name: str, rng: np.random.Generator, kind: str, scale: flo
     color = b.ramp(base_noise.outputs["Factor"], colors[:3])
     cells = b.node("ShaderNodeTexVoronoi", Vector=vec, Scale=rng.uniform(7.0, 14.0) * scale,
                    Randomness=rng.uniform(0.7, 1.0))
-    cell_mask = b.node("ShaderNodeTexNoise", Vector=vec, Scale=rng.uniform(1.5, 3.0) * scale, Detail=2.0)
+    cell_mask = b.node("ShaderNodeTexNoise", Vector=vec, Scale=rng.uniform(1.5, 3.0) * scale, Detail=0.0)
     cell_gate = b.ramp(cell_mask.outputs["Factor"], [(0, 0, 0, 1), (1, 1, 1, 1)])
     cell_color = b.mix(0.5, cells.outputs["Color"], colors[3], "MULTIPLY")
     color = b.mix(b.node("ShaderNodeSeparateColor", Color=cell_gate).outputs[0], color, cell_color)
@@ -100,9 +100,7 @@ def textured_material(name: str, rng: np.random.Generator, kind: str, scale: flo
     speckle = b.node("ShaderNodeTexNoise", Vector=vec, Scale=rng.uniform(25.0, 45.0) * scale, Detail=3.0)
     color = b.mix(0.4, color, b.ramp(speckle.outputs["Factor"], [(0.0, 0.0, 0.0, 1.0), (1.0, 1.0, 1.0, 1.0)]),
                   "OVERLAY")
-    rough = b.node("ShaderNodeTexNoise", Vector=vec, Scale=3.0 * scale, Detail=2.0)
-    rough_map = b.node("ShaderNodeMapRange", Value=rough.outputs["Factor"], **{"To Min": 0.35, "To Max": 0.9})
-    bsdf = b.node("ShaderNodeBsdfPrincipled", **{"Base Color": color, "Roughness": rough_map.outputs["Result"]})
+    bsdf = b.node("ShaderNodeBsdfPrincipled", **{"Base Color": color, "Roughness": rng.uniform(0.45, 0.85)})
     out = b.node("ShaderNodeOutputMaterial")
     b.nt.links.new(bsdf.outputs["BSDF"], out.inputs["Surface"])
     return b.mat

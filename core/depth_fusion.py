@@ -1,0 +1,268 @@
+"""LiDAR depth fused into a closed mesh: a TSDF volume in a bounded box, then its zero level set.
+
+Occluders must be closed, and the phone never sees an object's inside or its underside, so the
+field is closed explicitly: voxels only ever seen hidden behind the measured surface count as inside,
+the support plane (the table or floor the object stands on) cuts the solid, and the box's faces
+are outside. The surface is extracted with marching tetrahedra (each voxel cube split into six
+tetrahedra along its main diagonal), which needs no lookup table and gives a watertight mesh
+whenever the field is outside on the box boundary.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from itertools import permutations
+
+import numpy as np
+
+from .camera import Intrinsics
+from .errors import SidecarError
+from .progress import check_cancel, no_progress
+
+#: Largest volume held at once (≈ 10 bytes per voxel); without bounds the voxel grows to fit.
+MAX_VOXELS = 8_000_000
+_CHUNK = 1_000_000
+
+
+@dataclass
+class TsdfVolume:
+    """Voxel (i, j, k) has its centre at origin + voxel_m·(i, j, k). tsdf is the signed distance to the
+    surface in units of trunc_m (positive in front), clipped to ±1; weight counts its observations;
+    behind counts the views that saw it hidden more than trunc_m behind the surface."""
+
+    origin: np.ndarray
+    voxel_m: float
+    trunc_m: float
+    tsdf: np.ndarray
+    weight: np.ndarray
+    behind: np.ndarray
+
+    @classmethod
+    def empty(cls, lo, hi, voxel_m: float, trunc_m: float) -> "TsdfVolume":
+        lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+        shape = tuple(int(n) for n in np.maximum(np.ceil((hi - lo) / voxel_m), 1).astype(int) + 1)
+        if int(np.prod(shape)) > MAX_VOXELS:
+            raise SidecarError(f"depth fusion box {np.round(hi - lo, 3).tolist()} m at {voxel_m * 1000:.1f} mm "
+                               f"voxels needs {int(np.prod(shape)):,} voxels (max {MAX_VOXELS:,}): crop it or "
+                               f"use larger voxels")
+        return cls(lo, float(voxel_m), float(trunc_m), np.ones(shape, np.float32), np.zeros(shape, np.float32),
+                   np.zeros(shape, np.uint16))
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return self.tsdf.shape
+
+    def centres(self, flat_index: np.ndarray) -> np.ndarray:
+        ijk = np.stack(np.unravel_index(flat_index, self.shape), axis=1)
+        return self.origin + self.voxel_m * ijk
+
+    def integrate(self, depth_m: np.ndarray, intr: Intrinsics, world_from_cv_cam: np.ndarray,
+                  confidence: np.ndarray | None = None, min_confidence: int = 1) -> None:
+        """Fuse one depth map (metres along the camera axis, NaN/0 = none) taken from `world_from_cv_cam`."""
+        depth = np.asarray(depth_m, np.float32)
+        valid = np.isfinite(depth) & (depth > 0)
+        if confidence is not None:
+            valid &= np.asarray(confidence) >= min_confidence
+        h, w = depth.shape
+        cam_from_world = np.linalg.inv(np.asarray(world_from_cv_cam, float))
+        rot, t = cam_from_world[:3, :3], cam_from_world[:3, 3]
+        tsdf, weight, behind = self.tsdf.reshape(-1), self.weight.reshape(-1), self.behind.reshape(-1)
+        for start in range(0, tsdf.size, _CHUNK):
+            idx = np.arange(start, min(start + _CHUNK, tsdf.size))
+            pc = self.centres(idx) @ rot.T + t
+            z = pc[:, 2]
+            front = z > 1e-6
+            u = np.full(len(z), -1, np.int64)
+            v = np.full(len(z), -1, np.int64)
+            u[front] = np.rint(intr.fx * pc[front, 0] / z[front] + intr.cx).astype(np.int64)
+            v[front] = np.rint(intr.fy * pc[front, 1] / z[front] + intr.cy).astype(np.int64)
+            seen = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+            seen[seen] = valid[v[seen], u[seen]]
+            sel = np.flatnonzero(seen)
+            sdf = depth[v[sel], u[sel]] - z[sel]
+            near = sdf >= -self.trunc_m
+            upd = idx[sel[near]]
+            val = np.minimum(sdf[near] / self.trunc_m, 1.0).astype(np.float32)
+            wt = weight[upd]
+            tsdf[upd] = np.where(wt > 0, (tsdf[upd] * wt + val) / (wt + 1.0), val)
+            weight[upd] = wt + 1.0
+            hid = idx[sel[~near]]
+            behind[hid] = np.minimum(behind[hid].astype(np.int64) + 1, np.iinfo(np.uint16).max)
+
+    def closed_field(self, support_plane=None) -> np.ndarray:
+        """Signed field (negative inside, trunc units) that is outside on the box faces.
+
+        Voxels never observed in front of the surface but seen hidden behind it are inside; with a
+        support plane (normal pointing to the object side, offset: normal·x + offset = 0) the solid
+        is cut a fifth of a voxel above it (above the plane's own noisy surface), closing the unseen underside."""
+        f = np.where(self.weight > 0, self.tsdf, np.where(self.behind > 0, -1.0, 1.0)).astype(np.float32)
+        if support_plane is not None:
+            normal, offset = support_plane
+            normal = np.asarray(normal, float)
+            normal = normal / np.linalg.norm(normal)
+            axes = [self.origin[a] + self.voxel_m * np.arange(self.shape[a]) for a in range(3)]
+            height = (normal[0] * axes[0][:, None, None] + normal[1] * axes[1][None, :, None]
+                      + normal[2] * axes[2][None, None, :] + float(offset))
+            f = np.maximum(f, np.clip((0.2 * self.voxel_m - height) / self.trunc_m, -1.0, 1.0)).astype(np.float32)
+        f = np.pad(f, 1, constant_values=1.0)
+        f[f == 0.0] = 1e-6  # no surface exactly on a grid point: keeps every triangle non-degenerate
+        return f
+
+
+def marching_tetrahedra(field: np.ndarray, origin, voxel_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices (V, 3), faces (F, 3)) of the zero level set of `field` (negative inside), outward normals.
+
+    field[i, j, k] sits at origin + voxel_m·(i, j, k). Vertices on a grid edge are shared, so the mesh is
+    watertight when the field is positive on the array's faces."""
+    f = np.asarray(field, np.float64)
+    nx, ny, nz = f.shape
+    corner_offsets = np.array([[(b >> 0) & 1, (b >> 1) & 1, (b >> 2) & 1] for b in range(8)])
+    cube_vals = np.stack([f[dx:nx - 1 + dx, dy:ny - 1 + dy, dz:nz - 1 + dz] for dx, dy, dz in corner_offsets], -1)
+    crossing = (cube_vals < 0).any(-1) & (cube_vals >= 0).any(-1)
+    cubes = np.argwhere(crossing)
+    if not len(cubes):
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    corner_ijk = cubes[:, None, :] + corner_offsets[None]  # (M, 8, 3)
+    corner_id = np.ravel_multi_index(corner_ijk.reshape(-1, 3).T, f.shape).reshape(-1, 8)
+    tets = np.array([[0, 1 << a, (1 << a) | (1 << b), 7] for a, b, _ in permutations(range(3))])
+    tet_id = corner_id[:, tets].reshape(-1, 4)  # (M*6, 4) grid vertex ids
+    tet_val = f.reshape(-1)[tet_id]
+    inside = tet_val < 0
+    count = inside.sum(1)
+
+    tris_b, tet_of = [], []
+    for n_in in (1, 3):
+        sel = np.flatnonzero(count == n_in)
+        key = ~inside[sel] if n_in == 1 else inside[sel]  # the lone vertex sorts first
+        order = np.argsort(key, axis=1, kind="stable")
+        lone = order[:, 0]
+        edges = np.stack([np.stack([lone, order[:, j]], 1) for j in (1, 2, 3)], 1)  # (S, 3, 2)
+        tris_b.append(edges)
+        tet_of.append(sel)
+    sel = np.flatnonzero(count == 2)
+    order = np.argsort(~inside[sel], axis=1, kind="stable")  # inside pair first
+    i0, i1, o0, o1 = order.T
+    quad = [np.stack([i0, o0], 1), np.stack([i0, o1], 1), np.stack([i1, o1], 1), np.stack([i1, o0], 1)]
+    tris_b += [np.stack([quad[0], quad[1], quad[2]], 1), np.stack([quad[0], quad[2], quad[3]], 1)]
+    tet_of += [sel, sel]
+
+    edges_local = np.concatenate(tris_b)  # (T, 3, 2) local vertex indices within each tet
+    owner = np.concatenate(tet_of)
+    a_id = np.take_along_axis(tet_id[owner], edges_local[..., 0], 1)
+    b_id = np.take_along_axis(tet_id[owner], edges_local[..., 1], 1)
+    lo_id, hi_id = np.minimum(a_id, b_id), np.maximum(a_id, b_id)
+    edge_key = lo_id * np.int64(f.size) + hi_id
+    unique_keys, faces = np.unique(edge_key.reshape(-1), return_inverse=True)
+    faces = faces.reshape(-1, 3)
+    lo_u, hi_u = unique_keys // f.size, unique_keys % f.size
+    f_lo, f_hi = f.reshape(-1)[lo_u], f.reshape(-1)[hi_u]
+    w = np.clip(f_lo / (f_lo - f_hi), 0.01, 0.99)[:, None]  # never two vertices on one grid point
+    p_lo = np.stack(np.unravel_index(lo_u, f.shape), 1).astype(np.float64)
+    p_hi = np.stack(np.unravel_index(hi_u, f.shape), 1).astype(np.float64)
+    vertices = np.asarray(origin, float) + voxel_m * (p_lo + w * (p_hi - p_lo))
+
+    # orient each triangle from its tet's inside vertices toward its outside ones
+    grid_pos = np.stack(np.unravel_index(tet_id[owner], f.shape), -1).astype(np.float64)  # (T, 4, 3)
+    ins = inside[owner][..., None]
+    outward = (grid_pos * ~ins).sum(1) / np.maximum((~ins).sum(1), 1) - (grid_pos * ins).sum(1) / ins.sum(1)
+    tri = 0.5 * (p_lo + p_hi)[faces]  # edge midpoints: never degenerate, same orientation as the surface
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    flip = (normal * outward).sum(1) < 0
+    faces[flip] = faces[flip][:, ::-1]
+    return vertices, faces.astype(np.int64)
+
+
+def _auto_bounds(depths, intrinsics: Intrinsics, poses, confidences, min_confidence) -> tuple[np.ndarray, np.ndarray]:
+    """Box around the measured points (1st to 99th percentile per axis, subsampled)."""
+    pts = []
+    for i, pose in enumerate(poses):
+        if pose is None:
+            continue
+        d = np.asarray(depths[i], np.float32)[::4, ::4]
+        ok = np.isfinite(d) & (d > 0)
+        if confidences is not None and confidences[i] is not None:
+            ok &= np.asarray(confidences[i])[::4, ::4] >= min_confidence
+        v, u = np.nonzero(ok)
+        z = d[v, u]
+        x = (4 * u - intrinsics.cx) / intrinsics.fx * z
+        y = (4 * v - intrinsics.cy) / intrinsics.fy * z
+        pts.append(np.stack([x, y, z], 1) @ pose[:3, :3].T + pose[:3, 3])
+    if not pts or not sum(len(p) for p in pts):
+        raise SidecarError("depth fusion: no valid depth measurement in any frame with a pose")
+    pts = np.concatenate(pts)
+    return np.percentile(pts, 1, axis=0), np.percentile(pts, 99, axis=0)
+
+
+def fuse_depth_maps(depths, intrinsics: Intrinsics, world_from_cv_cam, bounds=None, voxel_m: float = 0.01,
+                    trunc_m: float = 0.04, confidences=None, min_confidence: int = 1, support_plane=None,
+                    progress=no_progress, should_cancel=None) -> tuple[np.ndarray, np.ndarray]:
+    """Closed mesh (vertices, faces) fused from depth maps in memory or any sequence (see `fuse_depth`)."""
+    poses = list(world_from_cv_cam)
+    if len(poses) != len(depths):
+        raise SidecarError(f"depth fusion: {len(depths)} depth maps but {len(poses)} poses")
+    if bounds is None:
+        lo, hi = _auto_bounds(depths, intrinsics, poses, confidences, min_confidence)
+        voxel_m = max(voxel_m, float(np.cbrt(np.prod(hi - lo) / (0.9 * MAX_VOXELS))))
+        trunc_m = max(trunc_m, 3.0 * voxel_m)
+    else:
+        lo, hi = (np.asarray(b, float).reshape(3) for b in bounds)
+        if np.any(hi <= lo):
+            raise SidecarError(f"depth fusion: empty bounds {lo.tolist()} .. {hi.tolist()}")
+    volume = TsdfVolume.empty(lo, hi, voxel_m, trunc_m)
+    used = 0
+    for i, pose in enumerate(poses):
+        check_cancel(should_cancel)
+        if pose is None:
+            continue
+        depth = depths[i]
+        conf = None if confidences is None else confidences[i]
+        if np.asarray(depth).shape != (intrinsics.height, intrinsics.width):
+            raise SidecarError(f"depth fusion: depth map {i} is {np.asarray(depth).shape[1]}x"
+                               f"{np.asarray(depth).shape[0]}, the intrinsics are {intrinsics.width}x"
+                               f"{intrinsics.height}")
+        volume.integrate(depth, intrinsics, pose, conf, min_confidence)
+        used += 1
+        progress((i + 1) / len(depths), f"fused depth map {i + 1}/{len(depths)}")
+    if not used:
+        raise SidecarError("depth fusion: no depth map has a pose")
+    field = volume.closed_field(support_plane)
+    return marching_tetrahedra(field, volume.origin - volume.voxel_m, volume.voxel_m)
+
+
+def fuse_depth(depth_frames, world_from_cv_cam, bounds=None, voxel_m: float = 0.01, trunc_m: float = 0.04,
+               min_confidence: int = 1, support_plane=None, progress=no_progress,
+               should_cancel=None) -> tuple[np.ndarray, np.ndarray]:
+    """Closed mesh (vertices (V, 3), faces (F, 3)) of the surfaces in `depth_frames` (a DepthFrames).
+
+    world_from_cv_cam: one pose per depth frame (None skips it). bounds: (lo, hi) world box to fuse — crop
+    to an object's box for an occluder — or None for everything measured (voxels then grow to fit
+    MAX_VOXELS). support_plane: (normal, offset) of the plane the cropped object stands on, normal toward it.
+    min_confidence: ARKit confidence (0 low, 1 medium, 2 high) a depth pixel needs."""
+    n = len(depth_frames)
+    confidences = None if depth_frames.confidence_paths is None else _LazyList(depth_frames.confidence, n)
+    return fuse_depth_maps(_LazyList(depth_frames.depth_m, n), depth_frames.intrinsics, world_from_cv_cam, bounds,
+                           voxel_m, trunc_m, confidences, min_confidence, support_plane, progress, should_cancel)
+
+
+class _LazyList:
+    """Read frame i only when asked: keeps one depth map in memory at a time."""
+
+    def __init__(self, read, n: int):
+        self._read, self._n = read, n
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, i: int):
+        return self._read(i)
+
+
+def depth_frame_poses(track, depth_frames) -> list:
+    """The phone's world_from_cv_cam for each depth frame (matched by frame number, else by timestamp)."""
+    if depth_frames.frame_numbers is not None and track.frame_numbers is not None:
+        row = {int(f): i for i, f in enumerate(track.frame_numbers)}
+        return [track.world_from_cam[row[int(f)]] if int(f) in row else None for f in depth_frames.frame_numbers]
+    out = []
+    for t in depth_frames.timestamps_s:
+        i = int(np.argmin(np.abs(track.timestamps_s - t)))
+        out.append(track.world_from_cam[i] if abs(track.timestamps_s[i] - t) < 1e-3 else None)
+    return out

@@ -1,0 +1,220 @@
+"""What the phone's sidecars give the scene: gravity, metric scale and pose priors for the tracker.
+
+The phone's world (ARKit: metres, +Y up) and the tracker's (arbitrary scale and gauge) are related by a
+similarity found from camera centres matched by frame (Umeyama). Gravity comes from the accelerometer,
+expressed in either world through that world's camera rotations; orientation (`core.orient`) takes it
+as `orient_scene(..., gravity=down)` and the scale as `ScaleHint(sidecar_cam_centres_m=...)`.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation, Slerp
+
+from .errors import SidecarError
+from .sidecar_align import Alignment, interpolate_poses
+from .sidecar_table import STANDARD_GRAVITY_M_S2
+
+#: Longest stretch integrated at once when solving for gravity (IMU biases grow quadratically).
+GRAVITY_WINDOW_S = 3.0
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """4×4 similarity `dst_from_src` minimising Σ‖dst − (s R src + t)‖² (Umeyama 1991)."""
+    src, dst = np.asarray(src, float), np.asarray(dst, float)
+    mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
+    xs, xd = src - mu_s, dst - mu_d
+    u, d, vt = np.linalg.svd(xd.T @ xs / len(src))
+    sign = np.diag([1.0, 1.0, np.sign(np.linalg.det(u) * np.linalg.det(vt)) or 1.0])
+    rot = u @ sign @ vt
+    var_s = (xs**2).sum() / len(src)
+    scale = float(np.trace(np.diag(d) @ sign) / var_s) if var_s > 0 else 1.0
+    m = np.eye(4)
+    m[:3, :3] = scale * rot
+    m[:3, 3] = mu_d - scale * rot @ mu_s
+    return m
+
+
+def phone_pose_prior(track, alignment: Alignment) -> list:
+    """Per video frame (index = frame − 1): the phone's world_from_cv_cam (phone world, metres) or None.
+
+    For the tracker: map them into its world with `phone_from_tracker(...)`'s inverse and weigh them as
+    priors in bundle adjustment (see the module docstring of core.sidecar_use for the recipe)."""
+    if alignment.world_from_cv_cam is not None:
+        return list(alignment.world_from_cv_cam)
+    return interpolate_poses(track.timestamps_s, track.world_from_cam, alignment)
+
+
+def _matched_pairs(track, rec, alignment: Alignment | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(rec frame numbers, tracker poses, phone poses) of frames both have."""
+    if alignment is not None:
+        prior = phone_pose_prior(track, alignment)
+        phone_of = {int(f): p for f, p in zip(alignment.frames, prior) if p is not None}
+    elif track.frame_numbers is not None:
+        phone_of = {int(n) + 1: p for n, p in zip(track.frame_numbers, track.world_from_cam)}
+    else:
+        raise SidecarError(f"{track.source or 'pose sidecar'}: no frame numbers; align it with the footage first")
+    keep = [i for i, f in enumerate(rec.frames) if int(f) in phone_of]
+    frames = rec.frames[keep]
+    return frames, rec.world_from_cv_cam[keep], np.array([phone_of[int(f)] for f in frames]).reshape(-1, 4, 4)
+
+
+def phone_from_tracker(track, rec, alignment: Alignment | None = None) -> tuple[np.ndarray, float, int]:
+    """Similarity `phone_world_from_tracker_world`, RMS centre residual (metres) and the frames used.
+
+    Two passes: the second drops frames more than 3× the median residual off (tracking glitches)."""
+    if rec.mode != "full":
+        raise SidecarError("the camera track is rotation-only (tripod): its scale cannot be matched to the phone's")
+    _, ours, phone = _matched_pairs(track, rec, alignment)
+    if len(ours) < 3:
+        raise SidecarError(f"{track.source or 'pose sidecar'}: only {len(ours)} tracked frames have a phone pose")
+    src, dst = ours[:, :3, 3], phone[:, :3, 3]
+    if np.linalg.norm(src - src.mean(axis=0), axis=1).max() < 1e-9:
+        raise SidecarError("the tracked camera did not move: no scale can be matched to the phone's")
+    keep = np.ones(len(src), bool)
+    for _ in range(2):
+        m = umeyama(src[keep], dst[keep])
+        err = np.linalg.norm(src @ m[:3, :3].T + m[:3, 3] - dst, axis=1)
+        keep = err <= max(3.0 * np.median(err), 1e-9)
+    err = np.linalg.norm(src[keep] @ m[:3, :3].T + m[:3, 3] - dst[keep], axis=1)
+    return m, float(np.sqrt(np.mean(err**2))), int(keep.sum())
+
+
+def metric_scale_from_phone(track, rec, alignment: Alignment | None = None) -> tuple[float, float]:
+    """(metres per tracker unit, RMS residual of the matched camera centres in metres)."""
+    m, residual, _ = phone_from_tracker(track, rec, alignment)
+    return float(np.cbrt(np.linalg.det(m[:3, :3]))), residual
+
+
+def scale_hint_centres(track, rec, alignment: Alignment | None = None) -> np.ndarray:
+    """(F, 3) metric centres, one per registered frame, for `ScaleHint(sidecar_cam_centres_m=...)`.
+
+    They are the tracker's centres mapped by the fitted similarity, so orient's spread ratio is the
+    Umeyama scale and frames the phone lost still count."""
+    m, _, _ = phone_from_tracker(track, rec, alignment)
+    return rec.world_from_cv_cam[:, :3, 3] @ m[:3, :3].T + m[:3, 3]
+
+
+def gravity_from_imu(imu, alignment: Alignment, rec=None, imu_offset_s: float = 0.0,
+                     scale_m_per_unit: float | None = None) -> np.ndarray:
+    """Unit world vector pointing down, in the phone's world (rec None) or the tracker's (`rec`).
+
+    With a gravity column it is rotated into the world and averaged. Otherwise the accelerometer's specific
+    force f is rotated into the world and the metric camera path p(t) is fitted per window,
+    p(t) = p0 + v0·t + ½·g·t² + ∬f with |g| = 9.81, so the motion's own accelerations do not tilt gravity.
+    With `rec` and phone poses in the alignment (align_track), gravity is found in the phone's metric world
+    and turned into the tracker's by the rotation that best maps the phone's camera orientations onto the
+    tracker's (works for tripod shots too). With `rec` and no phone poses the tracker's path is used, scaled
+    by `scale_m_per_unit` — or with a fitted scale, which short clips determine poorly.
+    imu_offset_s: IMU clock − the alignment's sidecar clock (0 when they share one, as in Stray Scanner).
+    """
+    if rec is not None and alignment.world_from_cv_cam is not None:
+        down_phone = gravity_from_imu(imu, alignment, None, imu_offset_s)
+        return rotation_tracker_from_phone(alignment, rec) @ down_phone
+    times, poses = _world_poses(alignment, rec)
+    if len(times) < 2:
+        raise SidecarError(f"{imu.source or 'IMU'}: fewer than 2 frames have a pose to express gravity in")
+    t_imu = np.asarray(imu.timestamps_s, float) - imu_offset_s
+    inside = (t_imu >= times[0]) & (t_imu <= times[-1])
+    if inside.sum() < 10:
+        raise SidecarError(f"{imu.source or 'IMU'}: only {int(inside.sum())} IMU samples fall within the aligned "
+                           f"frames ({times[0]:.3f}..{times[-1]:.3f} s): wrong clip or offset?")
+    slerp = Slerp(times, Rotation.from_matrix(poses[:, :3, :3]))
+    t = t_imu[inside]
+    world_from_imu = slerp(t).as_matrix() @ imu.cam_from_imu
+    if imu.gravity is not None:
+        down = np.einsum("nij,nj->ni", world_from_imu, imu.gravity[inside])
+        return _unit(down.mean(axis=0))
+    force = np.einsum("nij,nj->ni", world_from_imu, imu.accel_m_s2[inside])
+    metric = rec is None or scale_m_per_unit is not None
+    centres = poses[:, :3, 3] * (1.0 if rec is None or scale_m_per_unit is None else scale_m_per_unit)
+    estimates, weights = [], []
+    n_windows = max(1, int(np.ceil((times[-1] - times[0]) / GRAVITY_WINDOW_S)))
+    edges = np.linspace(times[0], times[-1], n_windows + 1)
+    for a, b in zip(edges[:-1], edges[1:]):
+        sel_p = (times >= a) & (times <= b)
+        sel_i = (t >= a) & (t <= b)
+        if sel_p.sum() < 4 or sel_i.sum() < 10:
+            continue
+        g = _gravity_in_window(t[sel_i], force[sel_i], times[sel_p], centres[sel_p], metric)
+        if g is not None:
+            estimates.append(_unit(g))
+            weights.append(sel_p.sum())
+    if not estimates:  # too short to fit a path: the mean specific force points up
+        return _unit(-force.mean(axis=0))
+    return _unit(np.average(np.array(estimates), axis=0, weights=weights))
+
+
+def rotation_tracker_from_phone(alignment: Alignment, rec) -> np.ndarray:
+    """3×3 rotation best mapping the phone's camera orientations onto the tracker's (frames both have)."""
+    m = np.zeros((3, 3))
+    for f, pose in zip(rec.frames, rec.world_from_cv_cam):
+        i = int(f) - 1
+        if 0 <= i < len(alignment.world_from_cv_cam) and alignment.world_from_cv_cam[i] is not None:
+            m += pose[:3, :3] @ alignment.world_from_cv_cam[i][:3, :3].T
+    if not np.any(m):
+        raise SidecarError("no tracked frame has a phone pose: the phone's world cannot be related to the track")
+    u, _, vt = np.linalg.svd(m)
+    return u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
+
+
+def _world_poses(alignment: Alignment, rec) -> tuple[np.ndarray, np.ndarray]:
+    """(sidecar-clock times, world_from_cv_cam) of the matched frames, from the tracker or the phone."""
+    times, poses = [], []
+    sidecar_t = alignment.sidecar_times_s
+    if rec is not None:
+        for f, pose in zip(rec.frames, rec.world_from_cv_cam):
+            i = int(f) - 1
+            if 0 <= i < len(sidecar_t) and alignment.matched[i]:
+                times.append(sidecar_t[i])
+                poses.append(pose)
+    else:
+        if alignment.world_from_cv_cam is None:
+            raise SidecarError("the alignment carries no phone poses: use align_track, or pass the Reconstruction")
+        for i, pose in enumerate(alignment.world_from_cv_cam):
+            if pose is not None:
+                times.append(sidecar_t[i])
+                poses.append(pose)
+    order = np.argsort(times)
+    return np.asarray(times)[order], np.asarray(poses).reshape(-1, 4, 4)[order]
+
+
+def _gravity_in_window(t_imu, force_world, t_pose, centres, metric: bool) -> np.ndarray | None:
+    """g (world, m/s², pointing down) from the linear fit s·p_k − p0 − v0·τ − ½·g·τ² = ∬f (s = 1 if metric)."""
+    t0 = t_pose[0]
+    tau_i = t_imu - t0
+    dt = np.diff(tau_i)
+    vel = np.concatenate([np.zeros((1, 3)), np.cumsum(0.5 * (force_world[1:] + force_world[:-1]) * dt[:, None], 0)])
+    disp = np.concatenate([np.zeros((1, 3)), np.cumsum(0.5 * (vel[1:] + vel[:-1]) * dt[:, None], 0)])
+    # the integrals start at the first IMU sample; shift them to the first pose time
+    tau = t_pose - t0
+    d = np.stack([np.interp(tau, tau_i, disp[:, j]) for j in range(3)], axis=1)
+    v_start = np.array([np.interp(0.0, tau_i, vel[:, j]) for j in range(3)])
+    d = d - d[0] - v_start * tau[:, None]
+    n = len(tau)
+    eye = np.eye(3)
+    rows = []
+    for k in range(n):
+        block = [-eye, -tau[k] * eye, -0.5 * tau[k] ** 2 * eye]
+        if not metric:
+            block.append(centres[k][:, None])
+        rows.append(np.hstack(block))
+    a = np.vstack(rows)
+    rhs = d.reshape(-1) - centres.reshape(-1) if metric else d.reshape(-1)
+    sol, *_ = np.linalg.lstsq(a, rhs, rcond=None)
+    if not np.all(np.isfinite(sol)) or np.linalg.norm(sol[6:9]) < 1e-6:
+        return None
+    # gravity's size is known: enforcing it separates g from the path's own curvature (and the scale)
+    weight = 10.0 * np.sqrt(len(rhs)) * max(float(np.abs(rhs).max()), 1e-3) / STANDARD_GRAVITY_M_S2
+    fit = least_squares(lambda x: np.append(a @ x - rhs, weight * (np.linalg.norm(x[6:9]) - STANDARD_GRAVITY_M_S2)),
+                        sol, method="lm")
+    g = fit.x[6:9]
+    return g if np.all(np.isfinite(g)) else None
+
+
+def _unit(v) -> np.ndarray:
+    v = np.asarray(v, float)
+    n = np.linalg.norm(v)
+    if not np.isfinite(n) or n < 1e-12:
+        raise SidecarError("the IMU gives no gravity direction (zero or invalid accelerations)")
+    return v / n

@@ -1,0 +1,87 @@
+"""The AR scene in Blender: holdouts, shadow catchers, rigid bodies, physics and the composite preview."""
+import json
+from importlib import import_module
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+DATA = Path(__file__).resolve().parents[1] / "data"
+ORBIT = DATA / "clips" / "orbit_320" / "clip.mp4"
+PKG = "bl_ext.user_default.ar_scene_author"
+
+
+@pytest.fixture
+def processed(bpy, tmp_path):
+    jobs = import_module(f"{PKG}.addon.jobs")
+    pipeline = import_module(f"{PKG}.core.pipeline")
+    bpy.ops.wm.read_homefile(use_empty=True)
+    report = jobs.process(str(ORBIT), str(tmp_path / "out"), pipeline.ProcessOptions())
+    return bpy, report, tmp_path / "out"
+
+
+def test_planes_occluders_and_rigid_bodies_are_set_up(processed):
+    bpy, report, _ = processed
+    labels = {p["label"] for p in report["planes"]}
+    assert {"floor", "table"} <= labels
+    planes = [o for o in bpy.data.objects if "ar_label" in o]
+    for obj in planes:
+        catcher = obj["ar_label"] in ("floor", "table")
+        assert obj.is_shadow_catcher == catcher and obj.is_holdout == (not catcher)
+    occluders = [o for o in bpy.data.objects if o.get("ar_kind")]
+    assert occluders and all(o.is_holdout for o in occluders)
+    assert all(o["closed"] for o in report["occluders"])
+    scene = bpy.context.scene
+    assert scene.rigidbody_world is not None
+    passive = [o for o in bpy.data.objects if o.rigid_body and o.rigid_body.type == "PASSIVE"]
+    assert len(passive) >= 2 and all(o.hide_render for o in passive)
+    assert scene.render.engine == "CYCLES" and scene.render.film_transparent
+    tree = scene.compositing_node_group if hasattr(scene, "compositing_node_group") else scene.node_tree
+    kinds = {n.bl_idname for n in tree.nodes}
+    assert {"CompositorNodeMovieClip", "CompositorNodeRLayers", "CompositorNodeAlphaOver"} <= kinds
+
+
+def test_a_dropped_virtual_object_rests_on_the_table(processed):
+    bpy, report, _ = processed
+    table = next(p for p in report["planes"] if p["label"] == "table")
+    normal, offset = np.array(table["normal"]), table["offset"]
+    centre = np.mean(np.array(table["polygon"]), axis=0)
+    virtual = import_module(f"{PKG}.addon.virtual")
+    rigid = import_module(f"{PKG}.addon.rigid_bodies")
+    scene = bpy.context.scene
+    monkey, ball = virtual.add_demo_samples(scene, centre + [0.05, 0, 0], centre)
+    bpy.data.objects.remove(monkey)
+    planes_objs = [o for o in bpy.data.objects if o.get("ar_label") == "table"]
+    assert planes_objs
+    pipeline = import_module(f"{PKG}.core.pipeline")
+    core = pipeline.run_core(str(ORBIT), pipeline.ProcessOptions())
+    passive = rigid.build_passive_proxies(scene, core.planes, core.objects, core.gallery)
+    assert rigid.simulate(scene, passive) == "pybullet"
+    scene.frame_set(scene.frame_end)
+    radius = ball.dimensions[2] / 2
+    centre_now = np.array(ball.matrix_world.translation)
+    gap = float(normal @ centre_now + offset) - radius  # ball surface to table plane, along its normal
+    assert abs(gap) < 0.005
+    assert ball.rigid_body.kinematic
+
+
+def test_preview_composites_over_the_footage(processed):
+    bpy, report, out = processed
+    preview = import_module(f"{PKG}.addon.preview")
+    scene = bpy.context.scene
+    scene.frame_end = 3
+    path = out / "preview.mp4"
+    preview.render_preview(scene, scene.active_clip, path, distorted=False, samples=2)
+    cap = cv2.VideoCapture(str(path))
+    frames = []
+    while True:
+        ok, img = cap.read()
+        if not ok:
+            break
+        frames.append(img)
+    assert len(frames) == 3 and frames[0].shape == (180, 320, 3)
+    src = cv2.VideoCapture(str(ORBIT))
+    _, first = src.read()
+    # with nothing in the Virtual collection the composite is the footage (up to video coding)
+    assert np.abs(frames[0].astype(int) - first.astype(int)).mean() < 6

@@ -1,0 +1,145 @@
+"""Sidecar time alignment and what it gives: gravity, metric scale, pose priors.
+
+The "tracker" here is the clip's ground-truth cameras moved into an arbitrary world by a known
+similarity (scale 1 unit = 0.37 m) with small per-frame noise, so every recovered quantity has an
+exact expected value. The phone data (tests/data/sidecars/orbit_320) has drift, jitter, IMU noise and
+bias, and a pose file that starts 0.1 s after the video.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from core.camera import Intrinsics, opencv_from_blender_cam
+from core.errors import SidecarError
+from core.orient import ScaleHint, orient_scene
+from core.reconstruction import Reconstruction
+from core.sidecar_align import align_to_frames, align_track, angular_speed_from_gyro
+from core.sidecar_use import gravity_from_imu, metric_scale_from_phone, phone_pose_prior, scale_hint_centres
+from core.sidecars import load_capture, load_imu_csv, load_pose_file
+
+DATA = Path(__file__).resolve().parents[1] / "data"
+FIXTURE = DATA / "sidecars" / "orbit_320"
+M_PER_UNIT = 0.37
+
+
+@pytest.fixture(scope="module")
+def truth() -> dict:
+    return json.loads((FIXTURE / "truth.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def capture():
+    return load_capture(FIXTURE / "stray")
+
+
+@pytest.fixture(scope="module")
+def frame_times(truth) -> np.ndarray:
+    return np.arange(truth["frame_count"]) / truth["fps"]
+
+
+@pytest.fixture(scope="module")
+def tracker():
+    """(Reconstruction in an arbitrary world, tracker_world_from_clip_world)."""
+    gt = json.loads((DATA / "clips" / "orbit_320" / "ground_truth.json").read_text())
+    clip = opencv_from_blender_cam(np.array([f["world_from_cam"] for f in gt["frames"]]))
+    rng = np.random.default_rng(5)
+    sim = np.eye(4)
+    sim[:3, :3] = Rotation.from_rotvec([0.4, -1.1, 2.0]).as_matrix() / M_PER_UNIT
+    sim[:3, 3] = [3.0, -1.0, 0.5]
+    poses = sim @ clip
+    poses[:, :3, :3] *= M_PER_UNIT
+    poses[:, :3, 3] += rng.normal(scale=0.001 / M_PER_UNIT, size=(len(poses), 3))
+    n = len(poses)
+    rec = Reconstruction(Intrinsics.from_dict(gt["intrinsics"]), np.arange(1, n + 1), poses, np.zeros(n),
+                         np.zeros(n), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 4)))
+    return rec, sim
+
+
+def _angle_deg(a, b) -> float:
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    return float(np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1, 1))))
+
+
+def test_stray_frames_align_by_frame_number(capture, truth, frame_times):
+    al = align_track(capture.track, frame_times)
+    assert al.method == "frame_numbers" and al.fraction_matched == 1.0
+    assert al.offset_s == pytest.approx(truth["stray_offset_s"], abs=1e-6)
+    assert al.max_residual_s < 1e-5
+    prior = phone_pose_prior(capture.track, al)
+    assert len(prior) == 40 and all(p is not None for p in prior)
+    np.testing.assert_allclose(prior[7], capture.track.world_from_cam[7], atol=1e-9)
+
+
+def test_pose_offset_found_from_rotation_speed(truth, frame_times, tracker):
+    track = load_pose_file(FIXTURE / "poses.csv", convention="arkit")
+    naive = align_to_frames(track.timestamps_s, frame_times)
+    assert naive.method == "start"
+    assert naive.offset_s - truth["pose_offset_s"] == pytest.approx(0.1, abs=1e-3)  # the wrong offset
+    al = align_track(track, frame_times, rec=tracker[0])
+    assert al.method == "rotation_speed" and al.correlation > 0.5
+    assert abs(al.offset_s - truth["pose_offset_s"]) < 0.25 / truth["fps"]  # within a quarter frame
+    assert al.fraction_matched == pytest.approx(0.9, abs=0.03)  # the file starts 3 frames late
+    # interpolated at the frame times, the poses agree with the 60 Hz samples around them
+    first = int(np.flatnonzero(al.matched)[0])
+    assert np.linalg.norm(al.world_from_cv_cam[first][:3, 3] - track.world_from_cam[0, :3, 3]) < 0.02
+
+
+def test_imu_offset_found_from_gyro(truth, frame_times, tracker):
+    imu = load_imu_csv(FIXTURE / "imu.csv")
+    al = align_to_frames(imu.timestamps_s, frame_times, sidecar_angular_speed=angular_speed_from_gyro(imu),
+                         rec=tracker[0])
+    assert al.method == "rotation_speed" and al.correlation > 0.9
+    assert abs(al.offset_s - truth["imu_offset_s"]) < 0.1 / truth["fps"]
+
+
+def test_given_offset_and_sidecars_of_other_clips(capture, truth, frame_times):
+    track = load_pose_file(FIXTURE / "poses.csv", convention="arkit")
+    al = align_to_frames(track.timestamps_s, frame_times, offset_s=truth["pose_offset_s"])
+    assert al.method == "given" and al.offset_s == truth["pose_offset_s"]
+    with pytest.raises(SidecarError, match="another clip"):
+        align_to_frames(track.timestamps_s, frame_times, offset_s=truth["pose_offset_s"] + 5.0)
+    with pytest.raises(SidecarError, match="another clip"):  # a 400-frame footage for a 40-frame capture
+        align_track(capture.track, np.arange(400) / 30.0)
+    with pytest.raises(SidecarError, match="another clip"):  # a 10-frame footage for a 40-frame capture
+        align_track(capture.track, np.arange(10) / 30.0)
+
+
+def test_gravity_from_imu_in_phone_and_tracker_worlds(capture, truth, frame_times, tracker):
+    al = align_track(capture.track, frame_times)
+    down = gravity_from_imu(capture.imu, al)
+    assert _angle_deg(down, truth["down_phone_world"]) < 0.5
+    rec, tracker_from_clip = tracker
+    down_rec = gravity_from_imu(capture.imu, al, rec=rec)
+    true_down = tracker_from_clip[:3, :3] @ [0.0, 0.0, -1.0]
+    assert _angle_deg(down_rec, true_down) < 0.5
+    # the generic IMU with a gravity column, on its own clock
+    imu = load_imu_csv(FIXTURE / "imu.csv")
+    al_imu = align_to_frames(imu.timestamps_s, frame_times, offset_s=truth["imu_offset_s"])
+    assert _angle_deg(gravity_from_imu(imu, al_imu, rec=rec), true_down) < 0.2
+    # orientation takes it as is
+    orientation = orient_scene(np.zeros((0, 3)), [], rec.world_from_cv_cam, gravity=down_rec)
+    assert orientation.up_source == "gravity"
+    assert _angle_deg(orientation.new_from_old[:3, :3] @ true_down, [0, 0, -1]) < 0.5
+
+
+def test_metric_scale_from_phone_poses(capture, frame_times, tracker):
+    rec, _ = tracker
+    scale, residual = metric_scale_from_phone(capture.track, rec)  # matched by the Stray frame numbers
+    assert scale == pytest.approx(M_PER_UNIT, rel=0.01)
+    assert residual < 0.03
+    al = align_track(capture.track, frame_times)
+    assert metric_scale_from_phone(capture.track, rec, al)[0] == pytest.approx(scale, rel=1e-9)
+    hint = ScaleHint(sidecar_cam_centres_m=scale_hint_centres(capture.track, rec, al))
+    orientation = orient_scene(np.zeros((0, 3)), [], rec.world_from_cv_cam, scale=hint)
+    assert orientation.scale_source == "sidecar_poses"
+    assert orientation.scale_m_per_unit == pytest.approx(scale, rel=1e-6)
+    tripod = Reconstruction(rec.intrinsics, rec.frames, rec.world_from_cv_cam, rec.frame_error_px,
+                            rec.frame_track_count, rec.points_xyz, rec.points_rgb, rec.points_error_px,
+                            rec.observations, mode="tripod")
+    with pytest.raises(SidecarError, match="tripod"):
+        metric_scale_from_phone(capture.track, tripod)
