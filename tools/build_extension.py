@@ -98,7 +98,8 @@ def stage(plat_wheels: dict[str, list[Path]], stage_dir: Path) -> None:
     shutil.copytree(REPO, stage_dir, ignore=ignore)
     wheels_dir = stage_dir / "wheels"
     wheels_dir.mkdir()
-    all_wheels = sorted({w for ws in plat_wheels.values() for w in ws}, key=lambda p: p.name)
+    by_name = {w.name: w for ws in plat_wheels.values() for w in ws}  # pure wheels are shared by platforms
+    all_wheels = [by_name[name] for name in sorted(by_name)]
     for w in all_wheels:
         shutil.copy2(w, wheels_dir / w.name)
     text = (REPO / "blender_manifest.toml").read_text()
