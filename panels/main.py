@@ -67,6 +67,9 @@ def draw_gallery(layout, context) -> None:
         col = layout.column(align=True)
         for obj in fitted:
             col.label(text=f"{obj['ar_gallery_id']}: score {obj.get('ar_score', 0):.2f}", icon="OBJECT_DATA")
+        row = layout.row(align=True)
+        row.operator("ar_scene.verify_object", icon="CHECKMARK")
+        row.operator("ar_scene.refit_object", icon="FILE_REFRESH")
     elif s.objects_fitted == 0 and s.planes_found:
         layout.label(text="No objects fitted yet", icon="INFO")
 

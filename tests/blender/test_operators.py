@@ -193,3 +193,39 @@ def test_panels_draw_in_every_state(bpy):
     panel_classes = import_module(f"{PKG}.panels.main").CLASSES
     assert {c.bl_space_type for c in panel_classes} == {"VIEW_3D", "CLIP_EDITOR"}
     assert len(panel_classes) == 12
+
+
+def test_verify_a_nudged_fitted_object(bpy):
+    """A fitted object nudged by hand is re-scored against its points; the session result follows."""
+    jobs = import_module(f"{PKG}.addon.jobs")
+    session = import_module(f"{PKG}.addon.session")
+    pipeline = import_module(f"{PKG}.core.pipeline")
+    fitting = import_module(f"{PKG}.core.fitting")
+    _import(bpy)
+    scene = bpy.context.scene
+    scene.ar_scene.gallery_dir = str(jobs.SAMPLE_GALLERY)
+    result = jobs.compute_steps(str(ORBIT), session.options_from_scene(scene), "orient")
+    gallery = import_module(f"{PKG}.core.gallery").Gallery.open(jobs.SAMPLE_GALLERY)
+    model = gallery.load_model("ycbcrackerbox")
+    pose = np.eye(4)
+    pose[:3, 3] = (0.2, 0.1, 0.5)
+    surface = model.points[::5] @ pose[:3, :3].T + pose[:3, 3]
+    rec = result.reconstruction
+    start = len(rec.points_xyz)
+    rec.points_xyz = np.vstack([rec.points_xyz, surface])
+    rec.points_rgb = np.vstack([rec.points_rgb, np.zeros((len(surface), 3), np.uint8)])
+    rec.points_error_px = np.concatenate([rec.points_error_px, np.zeros(len(surface))])
+    result.gallery = gallery
+    result.objects = [fitting.FittedObject("ycbcrackerbox", pose, 1.0, 1.0, 0.0,
+                                           np.arange(start, start + len(surface)))]
+    session.put(scene, result)
+    jobs.apply_to_scene(scene, result)
+    obj = next(o for o in scene.objects if o.get("ar_gallery_id") == "ycbcrackerbox")
+    bpy.context.view_layer.objects.active = obj
+    assert bpy.ops.ar_scene.verify_object() == {"FINISHED"}
+    assert obj["ar_score"] > 0.99
+    obj.location.x += 0.02
+    assert bpy.ops.ar_scene.verify_object() == {"FINISHED"}
+    assert obj["ar_score"] < 0.5
+    assert session.get(scene).objects[0].world_from_object[0, 3] == pytest.approx(0.22)
+    assert isinstance(session.get(scene), pipeline.CoreResult)
