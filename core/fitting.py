@@ -40,6 +40,7 @@ class FitOptions:
     min_inlier_ratio: float = 0.35
     min_coverage: float = 0.75  # of the model's exposed surface, the fraction with inliers nearby
     min_concentration: float = 3.0  # points must pile up on the surface (see fitting_search.surface_concentration)
+    max_above_ratio: float = 0.05  # of the cluster, at most this fraction may stand 1.5 cm above the model's top
     ambiguity_margin: float = 0.04  # the best entry must beat the runner-up by this score
     turn_margin: float = 0.02  # a turned pose scoring within this of the best makes the yaw ambiguous
     max_blocked_ratio: float = 0.1  # of the sight lines passing the object, at most this many may go through it
@@ -185,6 +186,9 @@ class _ClusterFitter:
         elif f.concentration < o.min_concentration:
             why = (f"best match {best.entry_id} does not follow the points' surface (concentration "
                    f"{f.concentration:.1f} < {o.min_concentration:.1f})")
+        elif f.above_ratio > o.max_above_ratio:
+            why = (f"best match {best.entry_id} is too short: {f.above_ratio:.0%} of the points stand more than "
+                   "1.5 cm above its top")
         elif len(found) > 1 and best.rank - found[1].rank < o.ambiguity_margin:
             why = (f"ambiguous: {best.entry_id} (rank {best.rank:.2f}) and {found[1].entry_id} "
                    f"({found[1].rank:.2f}) fit equally well")
@@ -285,7 +289,7 @@ def _consensus_scale(per_cluster: list[list[_Candidate]], opts: FitOptions, wind
         for c in found[:3]:
             f = c.fit
             if (f.score >= opts.min_score and f.coverage >= opts.min_coverage
-                    and f.concentration >= opts.min_concentration):
+                    and f.concentration >= opts.min_concentration and f.above_ratio <= opts.max_above_ratio):
                 votes.append((k, np.log(f.scale), c.rank))
     if not votes:
         return None

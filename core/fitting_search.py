@@ -30,6 +30,7 @@ class PlaneFit:
     residual_m: float
     coverage: float  # of the exposed model surface, the fraction with inliers nearby
     concentration: float  # point density within τ/2 of the surface over the density τ/2–2τ from it
+    above_ratio: float  # fraction of the cluster standing clearly above the model's top (a taller real object)
     dist_m: np.ndarray  # per cluster point, distance to the model surface (metres)
     plane_from_object: np.ndarray  # 4×4 (with scale)
 
@@ -194,7 +195,16 @@ def evaluate_fit(model: GalleryModel, data_plane: np.ndarray, k: int, yaw: float
     inl = dist < tau_m
     return PlaneFit(k, yaw, np.asarray(t_xy), scale, truncated_score(dist, tau_m), float(inl.mean()),
                     float(np.sqrt(np.mean(dist[inl] ** 2))) if inl.any() else float("nan"),
-                    surface_coverage(model, rest, data_mesh[inl]), surface_concentration(dist, tau_m), dist, p_from_o)
+                    surface_coverage(model, rest, data_mesh[inl]), surface_concentration(dist, tau_m),
+                    above_top_ratio(model, rest, data_plane, scale), dist, p_from_o)
+
+
+def above_top_ratio(model: GalleryModel, rest_from_mesh: np.ndarray, data_plane: np.ndarray, scale: float,
+                    clearance_m: float = 0.015) -> float:
+    """Fraction of points more than `clearance_m` above the model's top: stray points rarely stand that high,
+    the top of a taller look-alike (a longer cylinder on a can) does."""
+    top = float(np.max(model.coarse_points @ rest_from_mesh[2, :3]) + rest_from_mesh[2, 3])
+    return float(np.mean(data_plane[:, 2] > scale * (top + clearance_m)))
 
 
 def surface_concentration(dist_m: np.ndarray, tau_m: float) -> float:
