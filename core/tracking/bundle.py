@@ -94,15 +94,14 @@ def bundle_adjust(cam: CameraModel, R: np.ndarray, t: np.ndarray, X: np.ndarray,
             config.set_constant_rig_from_world_pose(c + 1)
     pt_order = np.argsort(obs_pt, kind="stable")
     pt_counts = np.bincount(obs_pt, minlength=n_pts)
-    pt_starts = np.concatenate([[0], np.cumsum(pt_counts)])
+    pt_starts = np.concatenate([[0], np.cumsum(pt_counts)]).tolist()
+    image_of = (obs_cam[pt_order] + 1).tolist()  # plain ints: numpy scalars are slow to pass one by one
+    index_of = point2d_idx[pt_order].tolist()
     point_ids = np.full(n_pts, -1, np.int64)
-    for p in range(n_pts):
-        rows = pt_order[pt_starts[p]:pt_starts[p + 1]]
-        if len(rows) < 2:  # Ceres needs two views to constrain a point
-            continue
+    for p in np.flatnonzero(pt_counts >= 2).tolist():  # Ceres needs two views to constrain a point
         track = pycolmap.Track()
-        for r in rows:
-            track.add_element(int(obs_cam[r]) + 1, int(point2d_idx[r]))
+        for r in range(pt_starts[p], pt_starts[p + 1]):
+            track.add_element(image_of[r], index_of[r])
         point_ids[p] = rec.add_point3D(X[p], track)
         if constant_points[p]:
             config.add_constant_point(int(point_ids[p]))
@@ -120,7 +119,7 @@ def bundle_adjust(cam: CameraModel, R: np.ndarray, t: np.ndarray, X: np.ndarray,
     options.ceres.loss_function_scale = float(loss_scale_px)
     options.ceres.solver_options.max_num_iterations = int(max_iterations)
     options.ceres.solver_options.num_threads = 2
-    options.ceres.solver_options.function_tolerance = 1e-7
+    options.ceres.solver_options.function_tolerance = 1e-6
     pycolmap.create_default_bundle_adjuster(options, config, rec).solve()
 
     R_out, t_out, X_out = R.copy(), t.copy(), X.copy()
@@ -128,7 +127,8 @@ def bundle_adjust(cam: CameraModel, R: np.ndarray, t: np.ndarray, X: np.ndarray,
         if counts[c]:
             m = rec.image(c + 1).cam_from_world().matrix()
             R_out[c], t_out[c] = m[:, :3], m[:, 3]
-    for p in np.flatnonzero(point_ids >= 0):
-        X_out[p] = rec.point3D(int(point_ids[p])).xyz
+    solved = np.flatnonzero(point_ids >= 0)
+    points = rec.points3D
+    X_out[solved] = [points[i].xyz for i in point_ids[solved].tolist()]
     f, cx, cy, k1 = rec.camera(1).params
     return CameraModel(float(f), cam.cx, cam.cy, float(k1), cam.width, cam.height), R_out, t_out, X_out

@@ -1,4 +1,4 @@
-"""2D front end: pyramidal KLT with a forward-backward check, grid re-detection and descriptor
+"""2D front end: pyramidal KLT with anchor re-alignment and a forward-backward check, grid re-detection and descriptor
 re-finding of lost tracks. Streams frames; keeps a short ring of recent frames and one remembered view.
 
 Frame-to-frame KLT accumulates its per-frame error as a random walk (about 0.1 px per frame on
@@ -37,7 +37,7 @@ class FrontEnd:
 
     def __init__(self, width: int, height: int, max_tracks: int = 900, cells_long_side: int = 20,
                  fb_max_px: float = 0.7, relocalize_frames: int = 30, anchor_frames: int = 10,
-                 anchor_agree_px: float = 1.0) -> None:
+                 anchor_agree_px: float = 1.0, described_views: int = 4) -> None:
         self.size = (width, height)
         self.cell = max(width, height) / cells_long_side
         self.grid = (int(np.ceil(width / self.cell)), int(np.ceil(height / self.cell)))
@@ -61,18 +61,19 @@ class FrontEnd:
         self.anchor = np.zeros(0, np.int64)  # per live track: its anchor frame ...
         self.anchor_xy = np.zeros((0, 2), np.float32)  # ... and its position there
         self.remembered: relocalize.View | None = None  # last good view while tracking is broken
+        self.described: list[relocalize.View] = []  # the last few frames described for re-finding
+        self.described_views = described_views
 
     def add_frame(self, frame: int, bgr: np.ndarray) -> None:
         gray = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY) if bgr.ndim == 3 else bgr
         self.result.frames.append(frame)
         if self.prev_gray is not None and len(self.pts):
-            self._flow(gray)
-            self._refine_from_anchors(frame, gray)
+            self._flow(frame, gray)
         broken = self.prev_count >= 40 and len(self.pts) < 0.4 * self.prev_count
         cur_view = None
         if broken or self.remembered is not None:
             cur_view = relocalize.describe(frame, gray, self.pts, self.ids)
-            self._refind(frame, gray, bgr, cur_view, broken)
+            self._refind(frame, bgr, cur_view, broken)
         self._detect(gray, bgr)
         if len(self.pts) < 10:
             self.result.textureless_frames.append(frame)
@@ -89,20 +90,40 @@ class FrontEnd:
         return self.result
 
     # -- steps ---------------------------------------------------------------------------------
-    def _flow(self, gray: np.ndarray) -> None:
-        p0 = self.pts.reshape(-1, 1, 2)
-        p1, st1, _ = cv2.calcOpticalFlowPyrLK(self.prev_gray, gray, p0, None, **_LK)
-        p0b, st2, _ = cv2.calcOpticalFlowPyrLK(gray, self.prev_gray, p1, None, **_LK)
-        fb = np.linalg.norm((p0b - p0).reshape(-1, 2), axis=1)
+    def _flow(self, frame: int, gray: np.ndarray) -> None:
+        """Frame-to-frame KLT, anchor re-alignment, and a forward-backward check where needed.
+
+        A track whose anchor re-alignment agrees with its frame-to-frame position has been
+        measured twice, from two frames, and kept; only the others (anchored on the previous
+        frame, or disagreeing) pay for the backward KLT pass, which drops the inconsistent ones.
+        """
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(self.prev_gray, gray, self.pts.reshape(-1, 1, 2), None, **_LK)
         p1 = p1.reshape(-1, 2)
         w, h = self.size
-        ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < self.fb_max_px)
-        ok &= (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= h - 1)
+        ok = (st.ravel() == 1) & (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= h - 1)
+        p0 = self.pts[ok]
         self.pts, self.ids = p1[ok].astype(np.float32), self.ids[ok]
         self.anchor, self.anchor_xy = self.anchor[ok], self.anchor_xy[ok]
+        confirmed, disagreed = self._refine_from_anchors(gray)
+        check = np.flatnonzero(~confirmed)
+        keep = np.ones(len(self.pts), bool)
+        if len(check):
+            back, st2, _ = cv2.calcOpticalFlowPyrLK(gray, self.prev_gray, self.pts[check].reshape(-1, 1, 2), None, **_LK)
+            fb = np.linalg.norm(back.reshape(-1, 2) - p0[check], axis=1)
+            keep[check] = (st2.ravel() == 1) & (fb < self.fb_max_px)
+        self.anchor[disagreed] = frame  # appearance changed: continue from here
+        self.anchor_xy[disagreed] = self.pts[disagreed]
+        self.pts, self.ids = self.pts[keep], self.ids[keep]
+        self.anchor, self.anchor_xy = self.anchor[keep], self.anchor_xy[keep]
+        stale = self.anchor <= frame - self.anchor_frames + 1
+        self.anchor[stale] = frame
+        self.anchor_xy[stale] = self.pts[stale]
 
-    def _refine_from_anchors(self, frame: int, gray: np.ndarray) -> None:
-        """Re-align tracks against their anchor frame; re-anchor old or disagreeing ones here."""
+    def _refine_from_anchors(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Re-align tracks against their anchor frame: masks of tracks that agree with their
+        frame-to-frame position (moved onto the anchored one) and of tracks that disagree."""
+        confirmed = np.zeros(len(self.pts), bool)
+        disagreed = np.zeros(len(self.pts), bool)
         for a in np.unique(self.anchor).tolist():
             if a == self.prev_frame or a not in self.ring:
                 continue
@@ -113,26 +134,39 @@ class FrontEnd:
             p = p.reshape(-1, 2)
             agree = (st.ravel() == 1) & (np.linalg.norm(p - self.pts[sel], axis=1) < self.anchor_agree_px)
             self.pts[sel[agree]] = p[agree]
-            self.anchor[sel[~agree]] = frame  # appearance changed: continue from here
-            self.anchor_xy[sel[~agree]] = self.pts[sel[~agree]]
-        stale = self.anchor <= frame - self.anchor_frames + 1
-        self.anchor[stale] = frame
-        self.anchor_xy[stale] = self.pts[stale]
+            confirmed[sel[agree]] = True
+            disagreed[sel[~agree]] = True
+        return confirmed, disagreed
 
-    def _refind(self, frame: int, gray: np.ndarray, bgr: np.ndarray, cur: relocalize.View, broken: bool) -> None:
-        """Continue lost tracks by ORB matching against the previous frame or a remembered view."""
+    def _refind(self, frame: int, bgr: np.ndarray, cur: relocalize.View, broken: bool) -> None:
+        """Continue lost tracks by SIFT matching against the previous frame or a remembered view,
+        then against a few earlier described views (photo sets: tracks that skip an image)."""
         if broken and self.remembered is None:
-            prev_pts = self._prev_positions()
-            self.remembered = relocalize.describe(self.prev_frame, self.prev_gray, *prev_pts)
+            last = self.described[-1] if self.described else None
+            if last is not None and last.frame == self.prev_frame:  # described last frame already
+                self.remembered = last
+            else:
+                self.remembered = relocalize.describe(self.prev_frame, self.prev_gray)
+            relocalize.snap(self.remembered, *self._prev_positions())
         view = self.remembered
         ia, ib = relocalize.match(view, cur)
         if len(ia):
             self._continue(frame, bgr, view, cur, ia, ib)
             self.result.refound_frames.append(frame)
             self.remembered = None
+            used = np.zeros(len(cur.xy), bool)
+            used[ib] = True
+            for older in self.described:
+                if older.frame in (view.frame, frame):
+                    continue
+                ja, jb = relocalize.match(older, cur, exclude_b=used | (cur.track_ids >= 0))
+                if len(ja):
+                    self._continue(frame, bgr, older, cur, ja, jb)
+                    used[jb] = True
         elif frame - view.frame > self.relocalize_frames:
             self.result.lost_frames.append(view.frame)
             self.remembered = None
+        self.described = ([v for v in self.described if v.frame != frame] + [cur])[-self.described_views:]
 
     def _prev_positions(self) -> tuple[np.ndarray, np.ndarray]:
         ids, frames, xy = self.table.arrays()
@@ -140,16 +174,19 @@ class FrontEnd:
         return xy[sel], ids[sel]
 
     def _continue(self, frame, bgr, view, cur, ia, ib) -> None:
+        """Matched features continue the view's tracks here (or start one at the view's frame)."""
         live = set(self.ids.tolist())
         old_ids = view.track_ids[ia].copy()
         fresh = old_ids < 0
         if fresh.any():  # matched features with no track yet start one at the remembered frame
             new_ids = self.table.new_tracks(_sample_rgb(bgr, cur.xy[ib[fresh]]))
             old_ids[fresh] = new_ids
+            view.track_ids[ia[fresh]] = new_ids
             self.table.add(view.frame, new_ids, view.xy[ia[fresh]])
         keep = np.array([i not in live for i in old_ids.tolist()], bool)
         if keep.any():
             self._append(frame, cur.xy[ib[keep]], old_ids[keep])
+        cur.track_ids[ib] = old_ids
 
     def _detect(self, gray: np.ndarray, bgr: np.ndarray) -> None:
         """New corners in grid cells that hold fewer tracks than their share."""

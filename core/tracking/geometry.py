@@ -86,10 +86,20 @@ def project_pinhole(K, R, t, X) -> tuple[np.ndarray, np.ndarray]:
 
 
 def pnp(X: np.ndarray, xy: np.ndarray, K: np.ndarray, threshold_px: float = 2.0,
-        min_inliers: int = 12) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """Camera pose from 2D-3D matches: USAC MAGSAC PnP, then Levenberg-Marquardt on the inliers."""
+        min_inliers: int = 12, seed: tuple[np.ndarray, np.ndarray] | None = None,
+        min_seed_inlier_ratio: float = 0.8) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Camera pose from 2D-3D matches: USAC MAGSAC PnP, then Levenberg-Marquardt on the inliers.
+
+    With a seed pose (a neighbouring frame's), the seed's inliers are refined directly and RANSAC
+    only runs when they are too few: between video frames the seed is close, which saves the
+    sampling on almost every frame.
+    """
     if len(X) < min_inliers:
         return None
+    if seed is not None:
+        seeded = _refine_seed(X, xy, K, seed, threshold_px)
+        if seeded is not None and seeded[2].sum() >= max(min_inliers, min_seed_inlier_ratio * len(X)):
+            return seeded
     ok, rvec, tvec, inl = cv2.solvePnPRansac(
         np.ascontiguousarray(X, np.float64), np.ascontiguousarray(xy, np.float64), K, None,
         reprojectionError=threshold_px, confidence=0.9999, iterationsCount=2000, flags=cv2.USAC_MAGSAC)
@@ -104,8 +114,21 @@ def pnp(X: np.ndarray, xy: np.ndarray, K: np.ndarray, threshold_px: float = 2.0,
     return R, t, inliers
 
 
+def _refine_seed(X, xy, K, seed, threshold_px):
+    """Two rounds of LM from the seed on its inliers (a loose gate first, then the threshold)."""
+    R, t = seed
+    for gate in (4.0 * threshold_px, threshold_px):
+        uv, z = project_pinhole(K, R, t, X)
+        inl = (z > 0) & (np.linalg.norm(uv - xy, axis=1) < gate)
+        if inl.sum() < 6:
+            return None
+        R, t = refine_pose(X[inl], xy[inl], K, R, t)
+    uv, z = project_pinhole(K, R, t, X)
+    return R, t, (z > 0) & (np.linalg.norm(uv - xy, axis=1) < threshold_px)
+
+
 def refine_pose(X, xy, K, R, t) -> tuple[np.ndarray, np.ndarray]:
     """Motion-only least squares (map fixed) from an initial pose."""
     rvec, tvec = cv2.solvePnPRefineLM(np.ascontiguousarray(X, np.float64), np.ascontiguousarray(xy, np.float64),
-                                      K, None, cv2.Rodrigues(R)[0], np.asarray(t, np.float64).reshape(3, 1))
+                                      K, None, cv2.Rodrigues(R)[0], np.array(t, np.float64).reshape(3, 1))  # a copy: refined in place
     return cv2.Rodrigues(rvec)[0], tvec.ravel()

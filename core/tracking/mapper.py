@@ -25,6 +25,7 @@ class MapperSettings:
     refine_focal: bool = True
     refine_k1: bool = True
     local_window: int = 6
+    global_window: int = 40  # keyframes a "global" adjustment varies: bounds its memory on long clips
     bundle_all_frames: bool = False
 
 
@@ -77,6 +78,7 @@ class Map:
     xy_und: np.ndarray = None
     keyframes: set = field(default_factory=set)
     selection: dict = field(default_factory=dict)  # which intrinsics model the data supports
+    points_per_chunk: int = 2000
 
     def __post_init__(self) -> None:
         self.point_of_track = np.full(self.obs.n_tracks, -1, np.int64)
@@ -149,12 +151,16 @@ class Map:
         return int(ok.sum())
 
     # -- registration ------------------------------------------------------------------------------
-    def register(self, frame: int, min_inliers: int = 12) -> bool:
+    def register(self, frame: int, min_inliers: int = 12, seed_from_neighbour: bool = False) -> bool:
+        """PnP against the map; seed_from_neighbour starts from the nearest registered frame's pose."""
         rows = self.rows_with_points([frame])
         if len(rows) < min_inliers:
             return False
         X = self.X[self.point_of_track[self.obs.track[rows]]]
-        res = geometry.pnp(X, self.xy_und[rows], self.cam.K, self.settings.max_reprojection_px, min_inliers)
+        seed = None
+        if seed_from_neighbour and self.poses:
+            seed = self.poses[min(self.poses, key=lambda f: abs(f - frame))]
+        res = geometry.pnp(X, self.xy_und[rows], self.cam.K, self.settings.max_reprojection_px, min_inliers, seed)
         if res is None:
             return False
         R, t, inliers = res
@@ -165,10 +171,20 @@ class Map:
         return True
 
     # -- bundle adjustment -------------------------------------------------------------------------
+    def constant_neighbours(self, window, solved) -> list[int]:
+        """Solved frames outside the window that see its points (they hold the window in place)."""
+        seen = np.unique(self.obs.track[self.rows_with_points(window)])
+        inside = set(window)
+        return [f for f in solved if f not in inside and np.isin(self.obs.tracks_in(f), seen).any()]
+
     def adjust(self, variable_frames, constant_frames=(), refine_intrinsics: bool = False,
                max_iterations: int = 30, fix_gauge: bool = True, point_ids: np.ndarray | None = None) -> None:
         """Bundle-adjust the points seen in variable_frames (or the given points); constant_frames only constrain."""
         s = self.settings
+        if not len(variable_frames) and point_ids is not None and len(point_ids) > self.points_per_chunk:
+            for chunk in np.array_split(point_ids, int(np.ceil(len(point_ids) / self.points_per_chunk))):
+                self.adjust([], constant_frames, point_ids=chunk, max_iterations=max_iterations)
+            return  # structure only: every point is independent, so chunks bound the problem size
         if point_ids is None:
             var_rows = self.rows_with_points(variable_frames)
             point_ids = np.unique(self.point_of_track[self.obs.track[var_rows]])
@@ -241,7 +257,7 @@ def view_span_deg(m: Map, frames) -> float:
 
 
 def select_intrinsics(m: Map, prior: CameraModel, frames: list[int], focal_gain: float = 0.02,
-                      k1_gain: float = 0.1, min_span_deg: float = 10.0):
+                      k1_gain: float = 0.1, min_span_deg: float = 10.0, max_points: int = 1200):
     """Choose between the focal prior, a free focal and a free focal + k1.
 
     The cost of a focal error is shallow (focal trades with depth relief), so a cost gain is a
@@ -251,10 +267,18 @@ def select_intrinsics(m: Map, prior: CameraModel, frames: list[int], focal_gain:
     or else when it lowers the cost by focal_gain. k1 must lower the cost by a further k1_gain:
     with focal free, k1 absorbs depth and track errors and is kept only on clear evidence.
     Each candidate starts from its own intrinsics (the focal-only fit has k1 = 0), so a k1 picked
-    up on the way cannot leak into a simpler model. Returns the chosen map and a summary dict.
+    up on the way cannot leak into a simpler model.
+
+    The candidates are compared on an evenly strided subset of at most max_points points (the
+    cameras and intrinsics are what is being compared, and they are fixed by far fewer points);
+    the chosen model then gets one bundle adjustment over every point. Returns the chosen map
+    and a summary dict.
     """
     s = m.settings
+    live = np.unique(m.point_of_track[m.obs.track[m.rows_with_points(frames)]])
+    subset = live[:: max(1, int(np.ceil(len(live) / max_points)))]
     rows = m.rows_with_points(frames)
+    rows = rows[np.isin(m.point_of_track[m.obs.track[rows]], subset)]
     cap = 3.0 * s.max_reprojection_px
     span = view_span_deg(m, frames)
     candidates = [("prior", replace(prior, k1=0.0), False, False, 0.0)]
@@ -269,14 +293,18 @@ def select_intrinsics(m: Map, prior: CameraModel, frames: list[int], focal_gain:
         if start is not None:
             c.cam = start
             c.update_undistorted()
-        c.adjust(frames, refine_intrinsics=focal, max_iterations=50)
+        c.adjust(frames, refine_intrinsics=focal, max_iterations=30, point_ids=subset)
         cost = c.truncated_cost(rows, cap)
         costs[name], focals[name] = cost, (c.cam.f, c.cam.k1)
         plausible = 0.5 < c.cam.f / prior.f < 2.0
         observable = name == "focal" and span >= min_span_deg and cost <= best_cost
         if best is None or plausible and (cost < (1.0 - gain) * best_cost or observable):
             best, best_cost, best_name = c, cost, name
-    return best, {"intrinsics_model": best_name, "view_span_deg": round(span, 2), "intrinsics_costs_px2": {k: round(v, 4) for k, v in costs.items()},
+    rest = np.setdiff1d(live, subset)
+    if len(rest):  # the other points, with the chosen cameras and intrinsics held
+        best.adjust([], frames, point_ids=rest, max_iterations=10)
+    return best, {"intrinsics_model": best_name, "view_span_deg": round(span, 2),
+                  "intrinsics_costs_px2": {k: round(v, 4) for k, v in costs.items()},
                   "intrinsics_candidates": {k: [round(f, 2), round(k1, 4)] for k, (f, k1) in focals.items()}}
 
 
@@ -305,19 +333,14 @@ def solve_full(obs: Observations, cam: CameraModel, keyframes: list[int], init: 
         m.keyframes.add(k)
         solved = sorted(m.keyframes)
         m.triangulate_new(k, solved)
-        if len(m.keyframes) >= 1.5 * last_global:
-            m.adjust(solved, refine_intrinsics=len(solved) >= 5, max_iterations=30)
+        if len(m.keyframes) >= 1.5 * last_global:  # "global": every keyframe, or the nearest on long clips
+            window = sorted(solved, key=lambda f: abs(f - k))[: settings.global_window]
+            m.adjust(window, m.constant_neighbours(window, solved), refine_intrinsics=len(solved) >= 5,
+                     max_iterations=30)
             last_global = len(m.keyframes)
         else:
             window = sorted(solved, key=lambda f: abs(f - k))[: settings.local_window]
-            rows = m.rows_with_points(window)
-            seen = np.unique(m.obs.track[rows])
-            constant = [f for f in solved if f not in window
-                        and np.isin(m.obs.tracks_in(f), seen).any()]
-            if not constant:
-                m.adjust(window, max_iterations=15)
-            else:
-                m.adjust(window, constant, max_iterations=15)
+            m.adjust(window, m.constant_neighbours(window, solved), max_iterations=15)
     if failed:
         warnings.append(f"{len(failed)} keyframe(s) could not be registered: {failed[:10]}")
     solved = sorted(m.keyframes)
@@ -330,7 +353,7 @@ def solve_full(obs: Observations, cam: CameraModel, keyframes: list[int], init: 
         if n % 20 == 0:
             check_cancel(should_cancel)
             progress(0.6 + 0.25 * n / max(len(others), 1), f"registering frame {f}")
-        m.register(f)
+        m.register(f, seed_from_neighbour=True)
     frames = m.registered()
     n_points = len(m.X)
     for f in frames:  # tracks that never spanned two keyframes, refined with the cameras held

@@ -59,6 +59,7 @@ def track(info: FootageInfo, options: TrackOptions | None = None, progress=no_pr
     t0 = time.perf_counter()
     ids, obs_frames, xy = fe.tracks.arrays()
     obs = Observations(ids, obs_frames, xy, fe.tracks.next_id)
+    del ids, obs_frames, xy
     prior = Intrinsics.phone_default(info.width, info.height, opt.focal_mm).scaled(scale)
     cam = CameraModel(prior.fx, prior.cx, prior.cy, 0.0, proxy_w, proxy_h)
     long_side = max(proxy_w, proxy_h)

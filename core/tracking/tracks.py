@@ -1,7 +1,8 @@
 """The 2D track table the front end fills and the geometric back end reads.
 
-Only track observations are kept (a few floats per track and frame), never images, so memory
-grows with the number of observations and not with the clip's pixels.
+Only track observations are kept (16 bytes per track and frame: int32 id and frame, float32
+pixels, which is KLT's own precision), never images, so memory grows with the number of
+observations and not with the clip's pixels.
 """
 from __future__ import annotations
 
@@ -28,16 +29,16 @@ class TrackTable:
 
     def add(self, frame: int, ids: np.ndarray, xy: np.ndarray) -> None:
         if len(ids):
-            self._ids.append(np.asarray(ids, np.int64))
-            self._frames.append(np.full(len(ids), frame, np.int64))
-            self._xy.append(np.asarray(xy, np.float64).reshape(-1, 2))
+            self._ids.append(np.asarray(ids, np.int32))
+            self._frames.append(np.full(len(ids), frame, np.int32))
+            self._xy.append(np.asarray(xy, np.float32).reshape(-1, 2))
             self._frozen = None
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(track ids, frames, xy) of every observation, sorted by frame then track id; one row per pair."""
         if self._frozen is None:
             if not self._ids:
-                self._frozen = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2)))
+                self._frozen = (np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros((0, 2), np.float32))
             else:
                 ids, frames, xy = np.concatenate(self._ids), np.concatenate(self._frames), np.concatenate(self._xy)
                 order = np.lexsort((ids, frames))
@@ -45,6 +46,7 @@ class TrackTable:
                 keep = np.ones(len(ids), bool)  # a re-found track may be written twice in one frame
                 keep[1:] = (ids[1:] != ids[:-1]) | (frames[1:] != frames[:-1])
                 self._frozen = (ids[keep], frames[keep], xy[keep])
+                self._ids, self._frames, self._xy = [self._frozen[0]], [self._frozen[1]], [self._frozen[2]]
         return self._frozen
 
     @property

@@ -212,3 +212,18 @@ def test_black_frames_are_named(tmp_path):
     info = open_footage(write_sequence(tmp_path / "black", [np.zeros((H, W, 3), np.uint8)] * 8))
     with pytest.raises(TrackingError, match=r"frames 1-8 are black or textureless"):
         track(info, TrackOptions(proxy_max_side=W))
+
+
+def test_wide_baseline_photo_set_is_registered_by_descriptor_matching(scene, tmp_path):
+    # six photos 20 deg apart: KLT keeps under a tenth of its tracks from one image to the next,
+    # so the images are linked by SIFT matches (consecutive and to earlier views)
+    poses = orbit_poses(6, arc_deg=100.0)
+    info = open_footage(write_sequence(tmp_path / "photos", [render(scene, p) for p in poses]))
+    rec = track(info, TrackOptions(proxy_max_side=W))
+    assert rec.mode == "full"
+    assert len(rec.frames) == 6
+    assert set(rec.quality["refound_frames"]) >= {2, 3, 4, 5}
+    assert rec.quality["mean_reprojection_error_px"] < 0.5
+    assert abs(rec.intrinsics.fx / F_PX - 1) < 0.02
+    gt_c = np.array([-p[:3, :3].T @ p[:3, 3] for p in poses])
+    assert umeyama_ate(rec.world_from_cv_cam[:, :3, 3], gt_c) < 0.003 * _path_length(poses)
