@@ -32,7 +32,7 @@ NOT_AVAILABLE = 3
 
 
 @dataclass
-class AnchorRun:
+class SystemRun:
     """One system on one clip: its reconstruction (None if it failed), wall time and peak memory."""
 
     system: str
@@ -43,7 +43,7 @@ class AnchorRun:
 
 
 def run_system(system: str, video: Path, focal_guess_mm: float, tripod: bool = False,
-               timeout_s: float = 3600.0) -> AnchorRun:
+               timeout_s: float = 3600.0) -> SystemRun:
     """Run one system in a subprocess; measure its wall time and peak RSS.
 
     `tripod` tells Blender to use its tripod solver, as a user would for a tripod shot; the other
@@ -56,13 +56,14 @@ def run_system(system: str, video: Path, focal_guess_mm: float, tripod: bool = F
     t0 = time.perf_counter()
     with open(work / "log.txt", "w") as log:
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
-        deadline = t0 + timeout_s
+        deadline, timed_out = t0 + timeout_s, False
         while True:
             pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
             if pid:
                 break
             if time.perf_counter() > deadline:
                 proc.kill()
+                timed_out = True
                 pid, status, usage = os.wait4(proc.pid, 0)
                 break
             time.sleep(0.2)
@@ -72,11 +73,13 @@ def run_system(system: str, video: Path, focal_guess_mm: float, tripod: bool = F
     rec, error = None, None
     if proc.returncode == 0 and out.exists():
         rec = Reconstruction.load_npz(out)
+    elif timed_out:
+        error = f"timed out after {timeout_s:.0f} s"
     else:
         lines = (work / "log.txt").read_text(errors="replace").strip().splitlines() or ["no output"]
         error = ("not available: " if proc.returncode == NOT_AVAILABLE else "failed: ") + lines[-1]
     shutil.rmtree(work, ignore_errors=True)
-    return AnchorRun(system, rec, wall, peak_mb, error)
+    return SystemRun(system, rec, wall, peak_mb, error)
 
 
 # --- Blender / libmv -------------------------------------------------------------------------------

@@ -13,6 +13,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+import trimesh
+from PIL import Image
 
 TOOLS = Path(__file__).resolve().parent
 REPO = TOOLS.parent
@@ -87,7 +89,6 @@ def scene_items(args, rng: np.random.Generator) -> list[tuple]:
 
 def convert_passes(pass_dir: Path, out: Path, frames: int, depth: bool, masks: bool) -> None:
     from clipgen.blender_scene import read_exr
-    from PIL import Image
 
     if depth:
         (out / "depth").mkdir(exist_ok=True)
@@ -104,8 +105,6 @@ def convert_passes(pass_dir: Path, out: Path, frames: int, depth: bool, masks: b
 
 
 def add_sensor_noise(frames_dir: Path, sigma: float, rng: np.random.Generator) -> None:
-    from PIL import Image
-
     for path in sorted(frames_dir.glob("frame_*.png")):
         img = np.asarray(Image.open(path), dtype=np.float64)
         img += rng.normal(0.0, sigma * 255.0, img.shape)
@@ -115,6 +114,7 @@ def add_sensor_noise(frames_dir: Path, sigma: float, rng: np.random.Generator) -
 def generate(args) -> dict:
     import bpy
     from clipgen import blender_scene as bs
+    from clipgen.materials import textured_material
 
     t0 = time.perf_counter()
     seeds = np.random.SeedSequence(args.seed).spawn(5)
@@ -123,6 +123,7 @@ def generate(args) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     for sub in ("frames", "depth", "masks", "meshes"):
         shutil.rmtree(out / sub, ignore_errors=True)
+    (out / "clip.mp4").unlink(missing_ok=True)
     frames_dir, mesh_dir = out / "frames", out / "meshes"
     frames_dir.mkdir()
     mesh_dir.mkdir()
@@ -135,7 +136,6 @@ def generate(args) -> dict:
 
     bs.reset()
     bs.build_room(rng_mat, mask_ids["table"])
-    from clipgen.materials import textured_material
     for p in placed:
         mat = textured_material(f"mat_{p.name}", rng_obj_mat, "object", scale=3.0)
         bs.add_mesh(p.name, p.mesh, p.world_from_object, mat, smooth=True, pass_index=mask_ids[p.name])
@@ -166,9 +166,7 @@ def generate(args) -> dict:
         objects.append({"name": p.name, "gallery_id": p.gallery_id, "source_mesh": source,
                         "world_from_object": p.world_from_object.tolist(), "support": p.support,
                         "mesh_world": mesh_rel})
-    table = layout.table_parts()
-    import trimesh
-    trimesh.util.concatenate(list(table.values())).export(mesh_dir / "table.ply")
+    trimesh.util.concatenate(list(layout.table_parts().values())).export(mesh_dir / "table.ply")
 
     intr = Intrinsics.phone_default(args.width, args.height, args.focal_mm)
     gen = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}

@@ -135,3 +135,22 @@ def test_blender_camera_matches_opencv_intrinsics(size):
                          check=True, capture_output=True, text=True, timeout=300)
     errors = np.array(json.loads(res.stdout.strip().splitlines()[-1])["errors_px"])
     assert len(errors) == 6 and errors.max() < 0.3 and errors.mean() < 0.15, errors
+
+
+def test_same_seed_gives_the_same_clip(tmp_path, ycb_dir):
+    outs = []
+    for name in ("a", "b"):
+        out = tmp_path / name
+        subprocess.run([sys.executable, str(REPO / "tools" / "gen_clip.py"), "--out", str(out), "--width", "64",
+                        "--height", "36", "--frames", "2", "--samples", "2", "--seed", "5", "--objects", "2",
+                        "--motion", "walk", "--noise", "0.01", "--frames-only", "--ycb-dir", str(ycb_dir)],
+                       check=True, capture_output=True, timeout=300)
+        outs.append(out)
+    gts = [json.loads((o / "ground_truth.json").read_text()) for o in outs]
+    assert gts[0]["frames"] == gts[1]["frames"] and gts[0]["objects"][0]["name"] == gts[1]["objects"][0]["name"]
+    np.testing.assert_array_equal(np.array(gts[0]["objects"][0]["world_from_object"]),
+                                  np.array(gts[1]["objects"][0]["world_from_object"]))
+    for f in (1, 2):
+        a, b = (np.asarray(Image.open(o / "frames" / f"frame_{f:04d}.png")) for o in outs)
+        np.testing.assert_array_equal(a, b)
+    assert not (outs[0] / "clip.mp4").exists()
