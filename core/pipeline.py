@@ -20,6 +20,7 @@ from .footage import FootageInfo, open_footage
 from .progress import CancelFn, ProgressFn, check_cancel, never_cancel, no_progress, sub_progress
 from .reconstruction import Reconstruction
 from .report import STAGE_NAMES, StageStatus
+from .densify import boxes_above_supports, densify_regions, with_dense_points
 from .fitting import fit_gallery, scene_scale_m_per_unit
 from .gallery import Gallery
 from .occluders import gallery_occluder, plane_occluder, unknown_object_occluder
@@ -165,6 +166,10 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
     if options.gallery_dir:
         t1 = time.perf_counter()
         gallery = result.gallery = Gallery.open(options.gallery_dir)
+        # sparse clouds are too thin on objects: triangulate many more points above the table tops
+        dense = densify_regions(result.footage, rec, boxes_above_supports(planes),
+                                progress=sub_progress(progress, 0.3, 0.35), should_cancel=should_cancel)
+        rec = with_dense_points(rec, dense)
         cameras = [None] * result.footage.frame_count
         for frame, pose in zip(rec.frames, rec.world_from_cv_cam):
             cameras[frame - 1] = (pose, rec.intrinsics)
