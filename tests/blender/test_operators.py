@@ -229,3 +229,26 @@ def test_verify_a_nudged_fitted_object(bpy):
     assert obj["ar_score"] < 0.5
     assert session.get(scene).objects[0].world_from_object[0, 3] == pytest.approx(0.22)
     assert isinstance(session.get(scene), pipeline.CoreResult)
+    assert any("ycbcrackerbox: score" in t for t in _draw_all(bpy))  # the panels' "fitted" state
+
+
+def test_occluders_simulate_and_preview_operators(bpy, tmp_path):
+    _import(bpy)
+    scene = bpy.context.scene
+    with pytest.raises(RuntimeError, match="Virtual"):
+        bpy.ops.ar_scene.simulate()
+    assert bpy.ops.ar_scene.build_occluders() == {"FINISHED"}
+    assert scene.ar_scene.occluders_built == len([o for o in bpy.data.objects if o.get("ar_kind")]) > 0
+    table = next(o for o in bpy.data.objects if o.get("ar_label") == "table")
+    centre = np.mean([table.matrix_world @ v.co for v in table.data.vertices], axis=0)
+    virtual = import_module(f"{PKG}.addon.virtual")
+    virtual.add_demo_samples(scene, centre + np.array([0.1, 0.0, 0.0]), centre)
+    assert bpy.ops.ar_scene.simulate() == {"FINISHED"}
+    ball = bpy.data.objects["Sample Ball"]
+    assert ball.animation_data is not None and ball.rigid_body.kinematic
+    scene.ar_scene.output_dir = str(tmp_path)
+    scene.frame_end = 2
+    assert bpy.ops.ar_scene.render_preview() == {"FINISHED"}
+    assert (tmp_path / "preview.mp4").stat().st_size > 0
+    labels = _draw_all(bpy)  # occluders built, objects simulated
+    assert any("occluders" in t for t in labels)
