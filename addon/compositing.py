@@ -11,7 +11,7 @@ import bpy
 TREE_NAME = "AR Composite"
 
 
-def setup_render(scene: bpy.types.Scene, samples: int = 8) -> None:
+def setup_render(scene: bpy.types.Scene, samples: int = 4) -> None:
     """Cycles on the CPU, transparent film, footage-sized output; shadow catchers need Cycles.
 
     Preview settings: few samples, short light paths, no caustics and no denoiser (on 2 cores

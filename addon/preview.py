@@ -12,10 +12,11 @@ from . import compositing
 
 
 def render_preview(scene: bpy.types.Scene, clip: bpy.types.MovieClip, out_path: str | Path,
-                   distorted: bool, samples: int = 8, progress: ProgressFn = no_progress) -> float:
+                   distorted: bool, samples: int = 4, progress: ProgressFn = no_progress) -> float:
     """Render the scene's frame range to an H.264 MP4 atomically; returns seconds taken."""
     compositing.setup_render(scene, samples)
     compositing.setup_compositor(scene, clip, distorted)
+    scene.render.use_compositing = True  # the footage comes in through the compositor
     t0 = time.perf_counter()
     total = scene.frame_end - scene.frame_start + 1
 

@@ -19,7 +19,7 @@ class ARSceneSettings(bpy.types.PropertyGroup):
     dilation_mm: bpy.props.FloatProperty(
         name="Occluder Dilation", default=0.0, min=0.0, soft_max=20.0, precision=1,
         description="Grow fitted-object and unknown-object occluders by this many millimetres (conservative edges)")
-    preview_samples: bpy.props.IntProperty(name="Preview Samples", default=8, min=1, soft_max=256,
+    preview_samples: bpy.props.IntProperty(name="Preview Samples", default=4, min=1, soft_max=256,
                                            description="Cycles samples per pixel for the preview render")
     scale_distance_m: bpy.props.FloatProperty(
         name="Distance", default=1.0, min=1e-4, unit="LENGTH",

@@ -284,6 +284,7 @@ def write_planes(scene: bpy.types.Scene, planes: list) -> list[bpy.types.Object]
         obj["ar_area_m2"] = float(plane.area_m2)
         obj.is_shadow_catcher = plane.label in SHADOW_CATCHER_LABELS
         obj.is_holdout = plane.label not in SHADOW_CATCHER_LABELS
+        obj.visible_shadow = obj.is_shadow_catcher  # a holdout must not darken the footage with its shadow
         objects.append(obj)
     return objects
 
@@ -350,6 +351,7 @@ def write_occluders(scene: bpy.types.Scene, occluders: list) -> list[bpy.types.O
         obj = _new_object(f"AR Occluder {occ.name}", mesh_from_arrays(f"AR Occluder {occ.name}", occ.vertices,
                                                                       occ.faces), coll)
         obj.is_holdout = True
+        obj.visible_shadow = False  # hides virtual content only; real objects' shadows are in the footage
         obj.display_type = "WIRE"
         obj["ar_kind"] = occ.kind
         obj["ar_dilation_mm"] = float(occ.dilation_m * 1000.0)

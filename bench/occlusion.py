@@ -226,16 +226,6 @@ def add_holdout(bpy, mods, name: str, vertices, faces, collection) -> object:
     return obj
 
 
-def keyframe_camera(cam_obj, world_from_blender_cam: dict[int, np.ndarray]) -> None:
-    from mathutils import Matrix
-
-    cam_obj.rotation_mode = "QUATERNION"
-    for frame, pose in sorted(world_from_blender_cam.items()):
-        cam_obj.matrix_world = Matrix([list(map(float, r)) for r in pose])
-        cam_obj.keyframe_insert("location", frame=frame)
-        cam_obj.keyframe_insert("rotation_quaternion", frame=frame)
-
-
 def truth_scene(bpy, mods, truth: Truth, samples: int):
     """A clean scene of the true camera and the true meshes as holdouts (floor and walls as thin slabs)."""
     from core.occluders import plane_occluder
@@ -253,7 +243,7 @@ def truth_scene(bpy, mods, truth: Truth, samples: int):
     cam = bpy.data.objects.new("Truth Camera", bpy.data.cameras.new("Truth Camera"))
     scene.collection.objects.link(cam)
     mods["scene_writer"].apply_intrinsics(cam, None, truth.intrinsics)
-    keyframe_camera(cam, truth.world_from_blender_cam)
+    cam["bench_poses"] = True  # posed per frame by render_frames: frame_set does not animate a non-active scene
     scene.camera = cam
     scene.render.resolution_x, scene.render.resolution_y = truth.intrinsics.width, truth.intrinsics.height
     scene.render.resolution_percentage = 100
@@ -273,13 +263,19 @@ def set_png_output(scene) -> None:
     settings.color_depth = "8"
 
 
-def render_frames(bpy, scene, frames: list[int], folder: Path) -> dict[int, np.ndarray]:
-    """RGBA (BGRA order, uint8) of each frame rendered by `scene`'s camera."""
+def render_frames(bpy, scene, frames: list[int], folder: Path,
+                  camera_poses: dict[int, np.ndarray] | None = None) -> dict[int, np.ndarray]:
+    """RGBA (BGRA order, uint8) of each frame rendered by `scene`'s camera; `camera_poses` (Blender
+    `world_from_cam` per frame) poses the camera explicitly, for a scene that is not the active one."""
+    from mathutils import Matrix
+
     folder.mkdir(parents=True, exist_ok=True)
     set_png_output(scene)
     out = {}
     for frame in frames:
         scene.frame_set(frame)
+        if camera_poses is not None:
+            scene.camera.matrix_world = Matrix([list(map(float, r)) for r in camera_poses[frame]])
         path = folder / f"{frame:04d}.png"
         scene.render.filepath = str(path)
         bpy.ops.render.render(write_still=True, scene=scene.name)
@@ -313,7 +309,8 @@ def probe_silhouettes(probes, frames, est_cams, gt_cams, est_intr, gt_intr) -> d
 
 
 def render_probe_masks(bpy, scene, objs: dict, probes: list[Probe], batches: list[list[int]], frames: list[int],
-                       silhouettes: dict, side: str, folder: Path, camera: str | None = None) -> dict:
+                       silhouettes: dict, side: str, folder: Path, camera: str | None = None,
+                       poses: dict | None = None) -> dict:
     """name → frame → visible mask: each pass shows only its probes, each probe owns its dilated silhouette
     (`camera`: 'est' or 'gt', which silhouettes; default `side`)."""
     camera = camera or side
@@ -323,7 +320,7 @@ def render_probe_masks(bpy, scene, objs: dict, probes: list[Probe], batches: lis
         for name, obj in objs.items():
             obj.hide_render = name not in names
         t0 = time.perf_counter()
-        rgba = render_frames(bpy, scene, frames, folder / f"{side}_{b}")
+        rgba = render_frames(bpy, scene, frames, folder / f"{side}_{b}", poses)
         print(f"  {side} pass {b + 1}/{len(batches)}: {time.perf_counter() - t0:.1f} s", flush=True)
         for i in batch:
             p = probes[i]
@@ -395,7 +392,7 @@ def remove_oracle(bpy, items) -> None:
 def side_by_side(bpy, truth: Truth, scene_est, scene_gt, frame: int, folder: Path, out: Path) -> None:
     footage = cv2.imread(str(truth.folder / (truth.frames_pattern % frame)), cv2.IMREAD_COLOR)
     est = render_frames(bpy, scene_est, [frame], folder / "sbs_est")[frame]
-    gt = render_frames(bpy, scene_gt, [frame], folder / "sbs_gt")[frame]
+    gt = render_frames(bpy, scene_gt, [frame], folder / "sbs_gt", truth.world_from_blender_cam)[frame]
 
     def over(rgba):
         a = rgba[..., 3:4].astype(np.float32) / 255.0
@@ -577,7 +574,8 @@ def evaluate_clip(bpy, mods, folder: Path, args, side_by_side_path: Path | None,
                for n, v in silhouettes.items()}
     batches = plan_batches(probes, regions)
     print(f"  {len(probes)} probes in {len(batches)} render passes × {len(frames)} frames", flush=True)
-    gt_masks = render_probe_masks(bpy, scene_gt, objs_gt, probes, batches, frames, silhouettes, "gt", work)
+    gt_masks = render_probe_masks(bpy, scene_gt, objs_gt, probes, batches, frames, silhouettes, "gt", work,
+                                  poses=truth.world_from_blender_cam)
     est_masks = render_probe_masks(bpy, scene, objs_est, probes, batches, frames, silhouettes, "est", work)
     for p in probes:
         p.scores = probe_scores(p, est_masks[p.name], gt_masks[p.name], silhouettes)

@@ -222,6 +222,10 @@ def _sidecar_hints(result: CoreResult, rec: Reconstruction):
     return gravity, scale_hint
 
 
+#: Support holdouts start this far below their shadow catcher, so the two surfaces never z-fight.
+SUPPORT_HOLDOUT_GAP_M = 0.002
+
+
 def run_occluders(result: CoreResult, options: ProcessOptions) -> None:
     """Closed holdout meshes: fitted objects (their gallery occluder), walls and other non-support
     planes (slabs), and unknown objects (a height field over their support plane, or a hull)."""
@@ -231,6 +235,10 @@ def run_occluders(result: CoreResult, options: ProcessOptions) -> None:
     for i, plane in enumerate(result.planes):
         if plane.label not in ("floor", "table"):
             occluders.append(plane_occluder(plane.polygon, plane.normal, name=f"Plane {i} ({plane.label})"))
+        else:  # the shadow catcher is a surface; a slab just below it hides what is under or behind it
+            below = plane.polygon - SUPPORT_HOLDOUT_GAP_M * plane.normal
+            occluders.append(plane_occluder(below, plane.normal, thickness_m=0.03,
+                                            name=f"Plane {i} ({plane.label}) holdout"))
     supports = {p.label: p for p in result.planes if p.label in ("floor", "table")}
     points = result.reconstruction.points_xyz
     for i, obj in enumerate(result.objects):
