@@ -38,8 +38,8 @@ class FitOptions:
     min_inliers: int = 15
     min_score: float = 0.3  # truncated-quadratic score of the whole cluster
     min_inlier_ratio: float = 0.35
-    min_coverage: float = 0.75  # of the model's exposed surface, the fraction with inliers nearby
-    min_concentration: float = 3.0  # points must pile up on the surface (see fitting_search.surface_concentration)
+    min_coverage: float = 0.7  # of the model's exposed surface the cameras saw, the fraction with inliers nearby
+    min_concentration: float = 4.0  # points must pile up on the surface, in shells scaled to the measured noise
     max_above_ratio: float = 0.05  # of the cluster, at most this fraction may stand 1.5 cm above the model's top
     ambiguity_margin: float = 0.04  # the best entry must beat the runner-up by this score
     turn_margin: float = 0.02  # a turned pose scoring within this of the best makes the yaw ambiguous
@@ -101,11 +101,13 @@ def _weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
 
 @dataclass
 class _View:
-    """A cluster as the search sees it: (subsampled) point indices, their plane-frame coordinates, the frame."""
+    """A cluster as the search sees it: (subsampled) point indices, their plane-frame coordinates, the frame,
+    and the cameras in that frame ((cam_from_plane, Intrinsics), or None when no cameras are given)."""
 
     idx: np.ndarray
     data: np.ndarray
     world_from_plane: np.ndarray
+    cams_plane: list | None = None
 
 
 @dataclass
@@ -159,12 +161,16 @@ class _ClusterFitter:
         pts = self.points[idx]
         world_from_plane = cluster.support.world_from_plane(np.median(pts, axis=0))
         plane_from_world = invert_rigid(world_from_plane)
-        view = _View(idx, pts @ plane_from_world[:3, :3].T + plane_from_world[:3, 3], world_from_plane)
+        cams_plane = None
+        if self.cameras is not None:
+            cams_plane = [(invert_rigid(np.asarray(c[0], dtype=np.float64)) @ world_from_plane, c[1])
+                          for c in self.cameras if c is not None] or None
+        view = _View(idx, pts @ plane_from_world[:3, :3].T + plane_from_world[:3, 3], world_from_plane, cams_plane)
         found = []
         for entry_id, model in self.models.items():
             check_cancel(should_cancel)
             fit = fit_on_plane(model, view.data, scale, self.opts.inlier_m, self.opts.yaw_step_deg,
-                               self.opts.n_refine, rng=self.rng)
+                               self.opts.n_refine, rng=self.rng, cams_plane=view.cams_plane)
             if fit is not None:
                 found.append(_Candidate(entry_id, fit))
         found.sort(key=lambda c: -c.rank)
@@ -196,7 +202,8 @@ class _ClusterFitter:
             return _unknown(self.points, cluster.indices, cluster, [why])
         model = self.models[best.entry_id]
         # Near-symmetric objects: try the pose turned about the vertical; keep the best, report the ties.
-        poses = [(0.0, f)] + turned_alternatives(model, view.data, f, o.inlier_m, free_scale)
+        poses = [(0.0, f)] + turned_alternatives(model, view.data, f, o.inlier_m, free_scale,
+                                                 cams_plane=view.cams_plane)
         turn, f = max(poses, key=lambda p: p[1].score)
         ties = sorted({round((deg - turn) % 360.0) for deg, alt in poses
                        if alt is not f and alt.score >= f.score - o.turn_margin})
@@ -215,7 +222,7 @@ class _ClusterFitter:
         elif self.cameras is not None:
             warnings.append("no observations given: free-space check skipped")
         return FittedObject(best.entry_id, world_from_object, f.score, f.inlier_ratio, f.residual_m,
-                            view.idx[f.dist_m < 2.0 * o.inlier_m], warnings=warnings,
+                            view.idx[f.dist_m < 2.0 * f.noise_tau_m], warnings=warnings,
                             support_plane=cluster.support.label, stable_pose=f.stable_index)
 
 
@@ -321,12 +328,12 @@ def _refine_scale(fitter: _ClusterFitter, view: _View, obj: FittedObject, scene_
     turn = plane_from_object[:3, :3] @ rest[:3, :3].T / scale
     yaw0 = float(np.arctan2(turn[1, 0], turn[0, 0]))
     t0 = plane_from_object[:2, 3] - scale * (turn @ rest[:3, 3])[:2]
-    fixed = evaluate_fit(model, view.data, obj.stable_pose, yaw0, t0, scale, tau, scene_scale)
+    fixed = evaluate_fit(model, view.data, obj.stable_pose, yaw0, t0, scale, tau, scene_scale, view.cams_plane)
     yaw, t_xy, s = icp_on_plane(model, view.data, rest, yaw0, t0, scale, True, tau, 10)
-    free = evaluate_fit(model, view.data, obj.stable_pose, yaw, t_xy, s, tau, scene_scale)
+    free = evaluate_fit(model, view.data, obj.stable_pose, yaw, t_xy, s, tau, scene_scale, view.cams_plane)
     f = free if free.score > fixed.score else fixed  # both measured at the scene's scale
     obj.world_from_object = view.world_from_plane @ f.plane_from_object
     obj.score, obj.inlier_ratio, obj.residual_m = f.score, f.inlier_ratio, f.residual_m
-    obj.point_indices = view.idx[f.dist_m < 2.0 * tau]
+    obj.point_indices = view.idx[f.dist_m < 2.0 * f.noise_tau_m]
     obj.scale_m_per_unit = 1.0 / f.scale
     return obj

@@ -28,11 +28,12 @@ class PlaneFit:
     score: float
     inlier_ratio: float
     residual_m: float
-    coverage: float  # of the exposed model surface, the fraction with inliers nearby
+    coverage: float  # of the exposed model surface the cameras saw, the fraction with inliers nearby
     concentration: float  # point density within τ/2 of the surface over the density τ/2–2τ from it
     above_ratio: float  # fraction of the cluster standing clearly above the model's top (a taller real object)
     dist_m: np.ndarray  # per cluster point, distance to the model surface (metres)
     plane_from_object: np.ndarray  # 4×4 (with scale)
+    noise_tau_m: float  # acceptance tolerance τ scaled to the cloud's measured noise (coverage, concentration)
 
 
 def _rz(yaw: float) -> np.ndarray:
@@ -52,24 +53,71 @@ def truncated_score(dist_m: np.ndarray, tau_m: float) -> float:
     return float(np.mean(np.clip(1.0 - (dist_m / tau_m) ** 2, 0.0, None)))
 
 
-def surface_coverage(model: GalleryModel, rest_from_mesh: np.ndarray, inliers_mesh: np.ndarray,
-                     clearance_m: float = 0.01, n_samples: int = 1500) -> float:
-    """Fraction of the model's exposed surface (all but what touches the plane) that has an inlier nearby.
+def noise_tolerance(dist_m: np.ndarray, tau_m: float, k_sigma: float = 2.4, max_factor: float = 2.0) -> float:
+    """τ for the acceptance tests, from the spread of the points near the fitted surface.
 
-    The search radius adapts to how densely the inliers could cover that surface, so sparse clouds are not
-    penalised; a wrong model explains only the patches where its surface happens to cross the real one.
+    The nominal τ assumes SfM-grade noise (σ ≈ τ / 2.4); denser, noisier clouds (dense matching at ~1 px) spread
+    their surface points wider, and fixed shells would call the right model's points 'not concentrated'. The
+    robust σ (1.4826 × median |d| of the points within 2τ) widens τ up to `max_factor` × nominal, never
+    below it, so a wrong model cannot buy an arbitrarily loose tolerance with its larger residuals.
+    """
+    near = dist_m[dist_m < 2.0 * tau_m]
+    if len(near) < 5:
+        return tau_m
+    sigma = 1.4826 * float(np.median(near))
+    return float(np.clip(k_sigma * sigma, tau_m, max_factor * tau_m))
+
+
+def seen_by_cameras(samples_plane: np.ndarray, normals_plane: np.ndarray, cams_plane: list,
+                    max_view_angle_deg: float = 70.0) -> np.ndarray:
+    """Per surface sample (plane frame, unit outward normals): does a camera face it and hold it in view?
+
+    Facing means within `max_view_angle_deg` of the normal: surfaces seen at grazing angles cover a pixel or
+    less in every frame and carry almost no triangulated points.
+    """
+    seen = np.zeros(len(samples_plane), dtype=bool)
+    min_cos = np.cos(np.radians(max_view_angle_deg))
+    for cam_from_plane, intr in cams_plane:
+        centre = -cam_from_plane[:3, :3].T @ cam_from_plane[:3, 3]
+        sight = centre - samples_plane
+        facing = np.einsum("ij,ij->i", normals_plane, sight) > min_cos * np.linalg.norm(sight, axis=1)
+        x = samples_plane @ cam_from_plane[:3, :3].T + cam_from_plane[:3, 3]
+        z = np.maximum(x[:, 2], 1e-12)
+        u = intr.fx * x[:, 0] / z + intr.cx
+        v = intr.fy * x[:, 1] / z + intr.cy
+        seen |= facing & (x[:, 2] > 0) & (u >= -0.5) & (u <= intr.width - 0.5) & (v >= -0.5) & (v <= intr.height - 0.5)
+    return seen
+
+
+def surface_coverage(model: GalleryModel, rest_from_mesh: np.ndarray, inliers_mesh: np.ndarray,
+                     p_from_o: np.ndarray | None = None, cams_plane: list | None = None, clearance_m: float = 0.01,
+                     n_samples: int = 1500, min_radius_m: float = 0.008) -> float:
+    """Fraction of the model's exposed surface the cameras saw (all but what touches the plane) with an inlier nearby.
+
+    With `cams_plane` ((cam_from_plane 4×4, Intrinsics) per camera, plane frame) and the pose `p_from_o`, only the
+    samples some camera faces and frames count: sides no camera saw cannot carry points. The search radius adapts
+    to how densely the inliers could cover that surface, so sparse clouds are not penalised, and never drops below
+    `min_radius_m` (pass the noise tolerance: points scattered by σ leave gaps of about σ on the surface); a wrong
+    model explains only the patches where its surface happens to cross the real one.
     """
     if len(inliers_mesh) < 3:
         return 0.0
     step = max(1, len(model.points) // n_samples)
     pts = model.points[::step]
     height = pts @ rest_from_mesh[2, :3] + rest_from_mesh[2, 3]
-    exposed = pts[height > clearance_m]
-    if len(exposed) == 0:
+    exposed = height > clearance_m
+    if cams_plane and p_from_o is not None:
+        normals = model.normals[::step]
+        normals = normals * np.sign(np.einsum("ij,ij->i", normals, pts - model.center) + 1e-12)[:, None]  # outward
+        lin = p_from_o[:3, :3]
+        normals_plane = normals @ lin.T
+        normals_plane /= np.maximum(np.linalg.norm(normals_plane, axis=1), 1e-12)[:, None]
+        exposed &= seen_by_cameras(pts @ lin.T + p_from_o[:3, 3], normals_plane, cams_plane)
+    if exposed.sum() < 10:
         return 0.0
-    area = model.area_m2 * len(exposed) / len(pts)
-    radius = float(np.clip(np.sqrt(area / len(inliers_mesh)), 0.008, 0.03))
-    d, _ = cKDTree(inliers_mesh).query(exposed, distance_upper_bound=radius)
+    area = model.area_m2 * exposed.sum() / len(pts)
+    radius = float(np.clip(np.sqrt(area / len(inliers_mesh)), min_radius_m, max(0.03, min_radius_m)))
+    d, _ = cKDTree(inliers_mesh).query(pts[exposed], distance_upper_bound=radius)
     return float(np.mean(np.isfinite(d)))
 
 
@@ -125,8 +173,11 @@ def icp_on_plane(model: GalleryModel, data: np.ndarray, rest: np.ndarray, yaw: f
 def fit_on_plane(model: GalleryModel, data_plane: np.ndarray, scale: float | None, tau_m: float,
                  yaw_step_deg: float = 15.0, n_refine: int = 4, icp_iterations: int = 12,
                  max_coarse_points: int = 100, max_icp_points: int = 250, min_coarse_score: float = 0.12,
-                 rng: np.random.Generator | None = None) -> PlaneFit | None:
-    """Best resting pose of `model` for the cluster `data_plane` (plane frame); `scale=None` also fits the scale."""
+                 rng: np.random.Generator | None = None, cams_plane: list | None = None) -> PlaneFit | None:
+    """Best resting pose of `model` for the cluster `data_plane` (plane frame); `scale=None` also fits the scale.
+
+    cams_plane: (cam_from_plane 4×4, Intrinsics) per camera, to measure coverage on the surface they saw.
+    """
     rng = rng or np.random.default_rng(0)
     coarse = data_plane
     if len(coarse) > max_coarse_points:
@@ -174,18 +225,20 @@ def fit_on_plane(model: GalleryModel, data_plane: np.ndarray, scale: float | Non
         k, yaw, t_xy, s = starts[i]
         yaw, t_xy, s = icp_on_plane(model, icp_data, model.stable_transforms[k], yaw, t_xy, s, scale is None,
                                     tau_m, icp_iterations)
-        fit = evaluate_fit(model, data_plane, k, yaw, t_xy, s, tau_m, ref_scale)
+        fit = evaluate_fit(model, data_plane, k, yaw, t_xy, s, tau_m, ref_scale, cams_plane)
         if best is None or fit.score > best.score:
             best = fit
     return best
 
 
 def evaluate_fit(model: GalleryModel, data_plane: np.ndarray, k: int, yaw: float, t_xy: np.ndarray, scale: float,
-                 tau_m: float, ref_scale: float | None = None) -> PlaneFit:
+                 tau_m: float, ref_scale: float | None = None, cams_plane: list | None = None) -> PlaneFit:
     """Scores of one pose. Distances are metres at `ref_scale` (default: the pose's own scale).
 
     Fits of different scales must be compared at one reference scale: measured in the mesh frame, a larger
     model would see the same scene residuals as smaller distances and win for that reason alone.
+    Coverage and concentration use τ widened to the measured noise (`noise_tolerance`); `cams_plane` restricts
+    coverage to the surface the cameras saw.
     """
     rest = model.stable_transforms[k]
     p_from_o = plane_from_object(rest, yaw, t_xy, scale)
@@ -193,10 +246,13 @@ def evaluate_fit(model: GalleryModel, data_plane: np.ndarray, k: int, yaw: float
     dist, _ = model.tree.query(data_mesh)
     dist = dist * (scale / (ref_scale or scale))
     inl = dist < tau_m
+    noise_tau = noise_tolerance(dist, tau_m)
+    near = dist < noise_tau
     return PlaneFit(k, yaw, np.asarray(t_xy), scale, truncated_score(dist, tau_m), float(inl.mean()),
                     float(np.sqrt(np.mean(dist[inl] ** 2))) if inl.any() else float("nan"),
-                    surface_coverage(model, rest, data_mesh[inl]), surface_concentration(dist, tau_m),
-                    above_top_ratio(model, rest, data_plane, scale), dist, p_from_o)
+                    surface_coverage(model, rest, data_mesh[near], p_from_o, cams_plane, min_radius_m=max(0.008, noise_tau)),
+                    surface_concentration(dist, noise_tau), above_top_ratio(model, rest, data_plane, scale), dist,
+                    p_from_o, noise_tau)
 
 
 def above_top_ratio(model: GalleryModel, rest_from_mesh: np.ndarray, data_plane: np.ndarray, scale: float,
@@ -219,7 +275,7 @@ def surface_concentration(dist_m: np.ndarray, tau_m: float) -> float:
 
 
 def turned_alternatives(model: GalleryModel, data_plane: np.ndarray, fit: PlaneFit, tau_m: float, free_scale: bool,
-                        icp_iterations: int = 12) -> list[tuple[float, PlaneFit]]:
+                        icp_iterations: int = 12, cams_plane: list | None = None) -> list[tuple[float, PlaneFit]]:
     """Refits after turning the object by 90°, 180° and 270° about the plane normal (through its centre).
 
     Turns the declared symmetry already makes equivalent are skipped. Near-symmetric objects (boxes, bottles)
@@ -240,5 +296,5 @@ def turned_alternatives(model: GalleryModel, data_plane: np.ndarray, fit: PlaneF
         t_xy = centre_xy - fit.scale * (_rz(yaw) @ centre_rest)[:2]
         yaw, t_xy, s = icp_on_plane(model, data_plane, rest, yaw, t_xy, fit.scale, free_scale, tau_m, icp_iterations)
         out.append((float(np.degrees(turn)),
-                    evaluate_fit(model, data_plane, fit.stable_index, yaw, t_xy, s, tau_m, fit.scale)))
+                    evaluate_fit(model, data_plane, fit.stable_index, yaw, t_xy, s, tau_m, fit.scale, cams_plane)))
     return out

@@ -3,11 +3,11 @@
 A point the cameras saw *through* the place where the fit puts a solid object contradicts the fit: for every
 observation (point, frame) whose sight line from the camera crosses the object's bounding sphere, march the ray
 through the entry's solid voxels (mesh frame) and count the points seen clearly behind its first solid voxel.
+Targets inside the solid or within the margin of its surface are skipped: noisy points of the object itself.
 """
 from __future__ import annotations
 
 import numpy as np
-from .camera import invert_rigid
 from .gallery import GalleryModel
 
 
@@ -32,9 +32,15 @@ def free_space_violations(model: GalleryModel, world_from_object: np.ndarray, po
     keep = np.all(np.isfinite(origin), axis=1)
     origin, target = origin[keep], target[keep]
 
-    object_from_world = invert_rigid(world_from_object)
+    object_from_world = np.linalg.inv(world_from_object)  # a similarity when the scene's scale is not known
     o = origin @ object_from_world[:3, :3].T + object_from_world[:3, 3]
     x = target @ object_from_world[:3, :3].T + object_from_world[:3, 3]
+    # Points in the object or on its surface are its own (noisy, or left out of the cluster), not points seen
+    # through it: only points clearly outside it testify to free space. One such point tracked over many
+    # frames would otherwise weigh like many.
+    near_surface, _ = model.tree.query(x, distance_upper_bound=margin_m)
+    outside = ~model.solid.contains(x) & ~np.isfinite(near_surface)
+    o, x = o[outside], x[outside]
     centre = model.center
     radius = 0.5 * float(np.linalg.norm(model.extents))
     seg = x - o

@@ -10,6 +10,8 @@ import trimesh
 from core.camera import Intrinsics
 from core.errors import Cancelled
 from core.fitting import FitOptions, fit_gallery, scene_scale_m_per_unit
+from core.fitting_search import plane_from_object, surface_coverage
+from core.fitting_verify import free_space_violations
 from core.gallery import Gallery
 from core.gallery_symmetry import rotation_error_deg
 
@@ -48,10 +50,10 @@ def _object_points(rng, surface_pts, world_from_object, n, sigma, outlier_fracti
     return np.concatenate([surf, rng.uniform(lo, hi, (n_out, 3))])
 
 
-def _scene(objects, rng, units_per_m=1.0, floor_points=800):
+def _scene(objects, rng, units_per_m=1.0, floor_points=800, sigma=0.002):
     """objects: list of (surface points in object frame, world_from_object, n surface points)."""
     floor = np.column_stack([rng.uniform(-0.6, 0.6, (floor_points, 2)), rng.normal(0, 0.001, floor_points)])
-    clouds = [_object_points(rng, p, tf, n, 0.002, 0.35) for p, tf, n in objects]
+    clouds = [_object_points(rng, p, tf, n, sigma, 0.35) for p, tf, n in objects]
     points = np.concatenate([floor] + clouds) * units_per_m
     plane = _Plane(np.array([0.0, 0.0, 1.0]), 0.0, np.arange(floor_points), np.zeros((0, 3)))
     return points, [plane]
@@ -174,3 +176,53 @@ def test_cancel_and_restricted_entries(gallery):
     assert only.gallery_id is None  # the drill is not among the allowed entries
     (floating,) = fit_gallery(points + [0, 0, 0.3], planes, gallery)
     assert floating.gallery_id is None and "no detected plane" in floating.warnings[0]
+
+
+def test_dense_noisy_cloud_fits_with_noise_scaled_tolerance(gallery):
+    """Dense matching at ~1 px leaves σ ≈ 6 mm: the surface tests widen τ to the measured spread and still accept."""
+    rng = np.random.default_rng(7)
+    drill, box = gallery.load_model("ycbpowerdrill"), gallery.load_model("ycbgelatinbox")
+    t_drill, t_box = _pose(drill, 0, 37.0, (0.25, 0.1)), _pose(box, 0, -64.0, (-0.2, -0.15))
+    points, planes = _scene([(drill.points, t_drill, 600), (box.points, t_box, 400)], rng, sigma=0.006)
+    by_id = {f.gallery_id: f for f in fit_gallery(points, planes, gallery, scale_known=True)}
+    assert set(by_id) == {"ycbpowerdrill", "ycbgelatinbox"}
+    for model, truth in ((drill, t_drill), (box, t_box)):
+        _assert_pose(model, by_id[model.entry.id], truth, rot_deg=5.0, trans_m=0.008)
+
+
+def _camera_looking_along_y(y: float, z: float):
+    world_from_cam = np.eye(4)
+    world_from_cam[:3, :3] = [[1, 0, 0], [0, 0, 1], [0, -1, 0]]  # OpenCV camera looking along +y
+    world_from_cam[:3, 3] = (0.0, y, z)
+    return world_from_cam, Intrinsics.phone_default(1920, 1080)
+
+
+def test_coverage_counts_only_the_surface_the_cameras_saw(gallery):
+    """Points on the half of a box a camera saw cover all the surface it saw, and only part of the whole surface."""
+    box = gallery.load_model("ycbgelatinbox")
+    rest = box.stable_transforms[0]
+    p_from_o = plane_from_object(rest, 0.0, np.zeros(2), 1.0)
+    q = box.points @ p_from_o[:3, :3].T + p_from_o[:3, 3]
+    near_half = box.points[q[:, 1] < np.median(q[:, 1])]  # the half towards the camera at y = −0.5
+    low = 0.5 * float(q[:, 2].max())  # camera below the top: the top and the far sides face away or graze
+    cam = _camera_looking_along_y(-0.5, low)
+    cams_plane = [(np.linalg.inv(cam[0]), cam[1])]
+    seen_only = surface_coverage(box, rest, near_half, p_from_o, cams_plane)
+    everything = surface_coverage(box, rest, near_half)
+    assert seen_only > 0.95 and everything < 0.65
+
+
+def test_free_space_ignores_points_on_or_in_the_object(gallery):
+    """Noisy points of the object itself (not in its cluster) are no evidence of free space; points behind it are."""
+    rng = np.random.default_rng(8)
+    box = gallery.load_model("ycbgelatinbox")
+    world_from_object = _pose(box, 0, 0.0, (0.0, 0.0))
+    centre = trimesh.transform_points(box.center[None], world_from_object)[0]
+    cameras = [_camera_looking_along_y(-0.5, centre[2])]
+    inside = centre + rng.uniform(-0.005, 0.005, (40, 3))
+    behind = np.column_stack([rng.uniform(-0.01, 0.01, 40), np.full(40, 0.3), np.full(40, centre[2])])
+    points = np.concatenate([inside, behind])
+    observations = np.array([[i, 1, 0.0, 0.0] for i in range(len(points))], dtype=float)
+    passing, blocked = free_space_violations(box, world_from_object, points, np.array([], dtype=int), cameras,
+                                             observations, 0.012)
+    assert passing == 40 and blocked == 40
