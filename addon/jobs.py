@@ -78,9 +78,9 @@ def apply_to_scene(scene: bpy.types.Scene, result: pipeline.CoreResult) -> Appli
     applied = AppliedScene(clip, cam)
     settings = scene.ar_scene
     if rec is not None:
-        scene_writer.animate_camera(cam, rec)
+        scene_writer.animate_camera(cam, rec, result.footage)
         scene_writer.write_points(scene, rec)
-        applied.track_count = scene_writer.write_tracks(clip, rec)
+        applied.track_count = scene_writer.write_tracks(clip, rec, result.footage)
         settings.frames_registered = len(rec.frames)
         settings.solve_error_px = float(rec.quality.get("mean_reprojection_error_px", 0.0) or 0.0)
         settings.solve_mode = rec.mode

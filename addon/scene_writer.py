@@ -79,8 +79,8 @@ def load_footage(scene: bpy.types.Scene, info: FootageInfo) -> bpy.types.MovieCl
     clip.frame_start = 1
     scene.active_clip = clip
     scene.frame_start = 1
-    scene.frame_end = info.frame_count
-    fps = info.fps
+    scene.frame_end = int(info.blender_frames()[-1])
+    fps = info.playback_fps
     scene.render.fps = max(1, round(fps))
     scene.render.fps_base = scene.render.fps / fps
     scene.render.resolution_x = info.width
@@ -136,13 +136,14 @@ def apply_intrinsics(cam_obj: bpy.types.Object, clip: bpy.types.MovieClip | None
 
 # --- reconstruction ---------------------------------------------------------------------------
 
-def animate_camera(cam_obj: bpy.types.Object, rec: Reconstruction) -> None:
-    """Keyframe the camera on every registered frame, with continuous Euler angles."""
+def animate_camera(cam_obj: bpy.types.Object, rec: Reconstruction, info: FootageInfo) -> None:
+    """Keyframe the camera on every registered frame (at its Blender frame), with continuous Euler angles."""
     cam_obj.animation_data_clear()
     cam_obj.rotation_mode = "XYZ"
     poses = blender_from_opencv_cam(rec.world_from_cv_cam)
+    to_scene = info.blender_frames()
     prev = None
-    for frame, pose in zip(rec.frames, poses):
+    for frame, pose in zip(to_scene[rec.frames - 1], poses):
         m = Matrix([list(row) for row in pose])
         loc, rot, _ = m.decompose()
         euler = rot.to_euler("XYZ", prev) if prev is not None else rot.to_euler("XYZ")
@@ -151,14 +152,14 @@ def animate_camera(cam_obj: bpy.types.Object, rec: Reconstruction) -> None:
         cam_obj.rotation_euler = euler
         cam_obj.keyframe_insert("location", frame=int(frame))
         cam_obj.keyframe_insert("rotation_euler", frame=int(frame))
-    _keyframe_quality(cam_obj, rec)
+    _keyframe_quality(cam_obj, rec, to_scene)
 
 
-def _keyframe_quality(cam_obj: bpy.types.Object, rec: Reconstruction) -> None:
+def _keyframe_quality(cam_obj: bpy.types.Object, rec: Reconstruction, to_scene: np.ndarray) -> None:
     """Per-frame solve quality as animated custom properties (visible in the Graph Editor)."""
     cam_obj["ar_reprojection_error_px"] = 0.0
     cam_obj["ar_track_count"] = 0
-    for frame, err, count in zip(rec.frames, rec.frame_error_px, rec.frame_track_count):
+    for frame, err, count in zip(to_scene[rec.frames - 1], rec.frame_error_px, rec.frame_track_count):
         cam_obj["ar_reprojection_error_px"] = float(err)
         cam_obj["ar_track_count"] = int(count)
         cam_obj.keyframe_insert('["ar_reprojection_error_px"]', frame=int(frame))
@@ -206,7 +207,7 @@ def _add_points_display(obj: bpy.types.Object) -> None:
     mod.node_group = group
 
 
-def write_tracks(clip: bpy.types.MovieClip, rec: Reconstruction, max_tracks: int = 800) -> int:
+def write_tracks(clip: bpy.types.MovieClip, rec: Reconstruction, info: FootageInfo, max_tracks: int = 800) -> int:
     """Write the solve's 2D tracks into the clip so artists can inspect them in the Clip Editor.
 
     Previously generated tracks (name prefix "AR_") are replaced; the artist's own tracks stay.
@@ -214,9 +215,10 @@ def write_tracks(clip: bpy.types.MovieClip, rec: Reconstruction, max_tracks: int
     """
     tracks = clip.tracking.tracks
     delete_tracks(clip, {t.name for t in tracks if t.name.startswith("AR_")})
-    obs = rec.observations
+    obs = rec.observations.copy()
     if not len(obs):
         return 0
+    obs[:, 1] = info.blender_frames()[obs[:, 1].astype(np.int64) - 1]  # decode index → clip frame
     order = np.argsort(obs[:, 0], kind="stable")
     obs = obs[order]
     ids, starts, counts = np.unique(obs[:, 0].astype(np.int64), return_index=True, return_counts=True)

@@ -41,6 +41,24 @@ class FootageInfo:
     codec: str = ""
     timestamps_s: list[float] = field(default_factory=list)
     files: list[str] = field(default_factory=list)
+    nominal_fps: float = 0.0  # the container's frame rate: Blender plays the clip at this rate
+
+    @property
+    def playback_fps(self) -> float:
+        return self.nominal_fps or self.fps
+
+    def blender_frames(self) -> np.ndarray:
+        """Blender's frame number for each decoded frame (1-based decode index → scene frame).
+
+        Identity for constant-rate clips and image sequences. Blender's MovieClip plays a
+        variable-rate video at its nominal rate, showing at frame f the last picture whose
+        timestamp is ≤ (f − 1) / fps, so a decoded frame lands on round(t · fps) + 1.
+        """
+        n = self.frame_count
+        if not self.variable_frame_rate:
+            return np.arange(1, n + 1)
+        t = np.asarray(self.timestamps_s[:n]) - self.timestamps_s[0]
+        return np.round(t * self.playback_fps).astype(np.int64) + 1
 
     @property
     def variable_frame_rate(self) -> bool:
@@ -54,6 +72,7 @@ class FootageInfo:
         d.pop("files")
         d.pop("timestamps_s")
         d["variable_frame_rate"] = self.variable_frame_rate
+        d["nominal_fps"] = self.playback_fps
         return d
 
 
@@ -143,7 +162,18 @@ def _probe_video(path: Path) -> FootageInfo:
         raise FootageError(f"{path}: truncated or corrupt: the container declares {declared} frames "
                            f"but only {len(stamps)} decode")
     fps = _average_fps(stamps)
-    return FootageInfo(str(path), "video", int(width), int(height), fps, len(stamps), rotation, codec, stamps)
+    return FootageInfo(str(path), "video", int(width), int(height), fps, len(stamps), rotation, codec, stamps,
+                       nominal_fps=_nominal_fps(stamps) or fps)
+
+
+def _nominal_fps(stamps: list[float]) -> float | None:
+    """The stream's base rate (what Blender plays it at): the shortest regular frame interval.
+
+    For variable-rate clips the container's average rate is not it; the 10th percentile of the
+    intervals is robust to the odd duplicated timestamp."""
+    dt = np.diff(stamps)
+    dt = dt[dt > 0]
+    return round(1.0 / float(np.percentile(dt, 10)), 3) if len(dt) else None
 
 
 def _open_capture(path) -> cv2.VideoCapture:

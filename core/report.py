@@ -55,17 +55,20 @@ def _matrix(m: np.ndarray) -> list[list[float]]:
 
 
 def frame_entries(footage: FootageInfo, rec: Reconstruction | None) -> list[dict]:
-    """One entry per footage frame; unregistered frames carry nulls."""
+    """One entry per decoded footage frame (`index`, 1-based) at its Blender frame number (`frame`:
+    the same for constant-rate clips); unregistered frames carry nulls."""
     by_frame = {}
     if rec is not None:
         poses = blender_from_opencv_cam(rec.world_from_cv_cam)
         for i, f in enumerate(rec.frames):
             by_frame[int(f)] = (poses[i], float(rec.frame_error_px[i]), int(rec.frame_track_count[i]))
     out = []
+    blender_frames = footage.blender_frames()
     for f in range(1, footage.frame_count + 1):
         pose = by_frame.get(f)
         out.append({
-            "frame": f,
+            "frame": int(blender_frames[f - 1]),
+            "index": f,
             "time_s": float(footage.timestamps_s[f - 1]) if f - 1 < len(footage.timestamps_s) else None,
             "registered": pose is not None,
             "world_from_cam": _matrix(pose[0]) if pose else None,

@@ -150,3 +150,10 @@ def test_bad_sidecar_is_a_clear_error(cli, tmp_path, capsys):
     assert cli("process", ORBIT, "--sidecar", bad, "--out", tmp_path / "o") == 1
     err = capsys.readouterr().err
     assert "imu.csv" in err and not (tmp_path / "o" / "report.json").exists()
+
+
+def test_variable_frame_rate_clip_plays_at_its_base_rate(bpy):
+    assert bpy.ops.ar_scene.import_footage(filepath=str(DATA / "vfr.mp4")) == {"FINISHED"}
+    scene = bpy.context.scene
+    assert scene.render.fps / scene.render.fps_base == pytest.approx(scene.active_clip.fps)
+    assert scene.frame_end == 18  # the last picture's timestamp (17/24 s) at 24 fps

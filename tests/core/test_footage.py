@@ -117,3 +117,13 @@ def test_frames_outside_the_clip_are_refused():
     info = open_footage(DATA / "h264.mp4")
     with pytest.raises(FootageError, match="outside the footage"):
         list(iter_frames(info, frames=[0, 13]))
+
+
+def test_variable_frame_rate_maps_to_blender_frames():
+    """Blender plays a VFR clip at its nominal rate: frame f shows the last picture with t ≤ (f − 1)/fps
+    (measured with Blender 5.0's MovieClip on this fixture: frames 7, 9, 11 … repeat the previous picture)."""
+    info = open_footage(DATA / "vfr.mp4")
+    assert info.playback_fps == pytest.approx(24.0)
+    assert list(info.blender_frames()) == [1, 2, 3, 4, 5, 6, 8, 10, 12, 14, 16, 18]
+    cfr = open_footage(DATA / "h264.mp4")
+    assert list(cfr.blender_frames()) == list(range(1, 13))
