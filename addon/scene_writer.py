@@ -286,7 +286,7 @@ def write_planes(scene: bpy.types.Scene, planes: list) -> list[bpy.types.Object]
         obj["ar_area_m2"] = float(plane.area_m2)
         obj.is_shadow_catcher = plane.label in SHADOW_CATCHER_LABELS
         obj.is_holdout = plane.label not in SHADOW_CATCHER_LABELS
-        obj.visible_shadow = obj.is_shadow_catcher  # a holdout must not darken the footage with its shadow
+        obj.visible_shadow = False  # real surfaces' own shadows are already in the footage: catch, never cast
         objects.append(obj)
     return objects
 
