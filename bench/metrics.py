@@ -6,26 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from core.camera import Intrinsics, invert_rigid, project
-
-
-def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> np.ndarray:
-    """4×4 similarity `dst_from_src` minimising Σ‖dst − (s R src + t)‖² (Umeyama 1991)."""
-    src, dst = np.asarray(src, float), np.asarray(dst, float)
-    mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
-    xs, xd = src - mu_s, dst - mu_d
-    cov = xd.T @ xs / len(src)
-    u, d, vt = np.linalg.svd(cov)
-    sign = np.eye(3)
-    if np.linalg.det(u) * np.linalg.det(vt) < 0:
-        sign[2, 2] = -1.0
-    rot = u @ sign @ vt
-    var_s = (xs**2).sum() / len(src)
-    scale = float(np.trace(np.diag(d) @ sign) / var_s) if with_scale and var_s > 0 else 1.0
-    m = np.eye(4)
-    m[:3, :3] = scale * rot
-    m[:3, 3] = mu_d - scale * rot @ mu_s
-    return m
+from core.camera import Intrinsics, invert_rigid, project, umeyama  # noqa: F401  (umeyama: re-exported)
 
 
 def align_rotations(est_world_from_cam: np.ndarray, true_world_from_cam: np.ndarray) -> np.ndarray:

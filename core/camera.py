@@ -112,6 +112,22 @@ def invert_rigid(dst_from_src: np.ndarray) -> np.ndarray:
     return inv
 
 
+def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> np.ndarray:
+    """4×4 similarity `dst_from_src` minimising Σ‖dst − (s R src + t)‖² (Umeyama 1991); rigid if not with_scale."""
+    src, dst = np.asarray(src, float), np.asarray(dst, float)
+    mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
+    xs, xd = src - mu_s, dst - mu_d
+    u, d, vt = np.linalg.svd(xd.T @ xs / len(src))
+    sign = np.diag([1.0, 1.0, np.sign(np.linalg.det(u) * np.linalg.det(vt)) or 1.0])
+    rot = u @ sign @ vt
+    var_s = (xs**2).sum() / len(src)
+    scale = float(np.trace(np.diag(d) @ sign) / var_s) if with_scale and var_s > 0 else 1.0
+    m = np.eye(4)
+    m[:3, :3] = scale * rot
+    m[:3, 3] = mu_d - scale * rot @ mu_s
+    return m
+
+
 def project(intr: Intrinsics, cam_from_world: np.ndarray, points_world: np.ndarray) -> np.ndarray:
     """Project world points with an OpenCV camera; returns (N, 2) pixels (NaN behind the camera)."""
     pts = np.asarray(points_world, dtype=np.float64)

@@ -11,28 +11,13 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation, Slerp
 
+from .camera import umeyama
 from .errors import SidecarError
 from .sidecar_align import Alignment, interpolate_poses
 from .sidecar_table import STANDARD_GRAVITY_M_S2
 
 #: Longest stretch integrated at once when solving for gravity (IMU biases grow quadratically).
 GRAVITY_WINDOW_S = 3.0
-
-
-def umeyama(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """4×4 similarity `dst_from_src` minimising Σ‖dst − (s R src + t)‖² (Umeyama 1991)."""
-    src, dst = np.asarray(src, float), np.asarray(dst, float)
-    mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
-    xs, xd = src - mu_s, dst - mu_d
-    u, d, vt = np.linalg.svd(xd.T @ xs / len(src))
-    sign = np.diag([1.0, 1.0, np.sign(np.linalg.det(u) * np.linalg.det(vt)) or 1.0])
-    rot = u @ sign @ vt
-    var_s = (xs**2).sum() / len(src)
-    scale = float(np.trace(np.diag(d) @ sign) / var_s) if var_s > 0 else 1.0
-    m = np.eye(4)
-    m[:3, :3] = scale * rot
-    m[:3, 3] = mu_d - scale * rot @ mu_s
-    return m
 
 
 def phone_pose_prior(track, alignment: Alignment) -> list:
