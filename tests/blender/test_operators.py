@@ -252,3 +252,44 @@ def test_occluders_simulate_and_preview_operators(bpy, tmp_path):
     assert (tmp_path / "preview.mp4").stat().st_size > 0
     labels = _draw_all(bpy)  # occluders built, objects simulated
     assert any("occluders" in t for t in labels)
+
+
+def test_fit_another_entry_to_a_wrongly_fitted_object(bpy):
+    """An object fitted as the wrong entry is refitted as the right one, resting on the table."""
+    jobs = import_module(f"{PKG}.addon.jobs")
+    session = import_module(f"{PKG}.addon.session")
+    fitting = import_module(f"{PKG}.core.fitting")
+    _import(bpy)
+    scene = bpy.context.scene
+    result = jobs.compute_steps(str(ORBIT), session.options_from_scene(scene), "orient")
+    table = next(p for p in result.planes if p.label == "table")
+    gallery = import_module(f"{PKG}.core.gallery").Gallery.open(jobs.SAMPLE_GALLERY)
+    model = gallery.load_model("ycbcrackerbox")
+    rest_from_mesh = model.stable_transforms[int(np.argmax(model.stable_probs))]
+    centre = table.polygon.mean(axis=0)
+    height = -(table.offset + table.normal[0] * centre[0] + table.normal[1] * centre[1]) / table.normal[2]
+    world_from_rest = np.eye(4)
+    world_from_rest[:3, 3] = (centre[0], centre[1], height)
+    truth = world_from_rest @ rest_from_mesh
+    rng = np.random.default_rng(0)
+    surface = model.points[::4] @ truth[:3, :3].T + truth[:3, 3] + rng.normal(0, 0.001, (len(model.points[::4]), 3))
+    surface = surface[surface[:, 2] > height + 0.005]  # the part above the table, as a camera would see it
+    rec = result.reconstruction
+    start = len(rec.points_xyz)
+    rec.points_xyz = np.vstack([rec.points_xyz, surface])
+    rec.points_rgb = np.vstack([rec.points_rgb, np.zeros((len(surface), 3), np.uint8)])
+    rec.points_error_px = np.concatenate([rec.points_error_px, np.zeros(len(surface))])
+    result.gallery = gallery
+    wrong = truth.copy()
+    wrong[0, 3] += 0.05
+    result.objects = [fitting.FittedObject("ycbmustardbottle", wrong, 0.3, 0.3, 0.01,
+                                           np.arange(start, start + len(surface)))]
+    session.put(scene, result)
+    jobs.apply_to_scene(scene, result)
+    obj = next(o for o in scene.objects if o.get("ar_gallery_id") == "ycbmustardbottle")
+    bpy.context.view_layer.objects.active = obj
+    assert bpy.ops.ar_scene.refit_object(entry="ycbcrackerbox") == {"FINISHED"}
+    fitted = session.get(scene).objects[0]
+    assert fitted.gallery_id == "ycbcrackerbox"
+    assert np.linalg.norm(fitted.world_from_object[:3, 3] - truth[:3, 3]) < 0.01
+    assert any(o.get("ar_gallery_id") == "ycbcrackerbox" for o in scene.objects)
