@@ -7,11 +7,10 @@ so a cancel leaves the scene exactly as it was.
 """
 from __future__ import annotations
 
-import threading
-
 import bpy
 
 from ..addon import jobs, session
+from ..addon.background import BackgroundJob
 from ..core.errors import ARSceneError, Cancelled
 from ..core.progress import never_cancel, no_progress
 
@@ -69,51 +68,37 @@ class _StepOperator:
         return {"FINISHED"}
 
     def invoke(self, context, event):
-        job = self._job(context)
-        self._cancel = threading.Event()
-        self._state = {"fraction": 0.0, "message": "Starting", "result": None, "error": None}
-
-        def work():
-            try:
-                self._state["result"] = job(self._progress, self._cancel.is_set)
-            except BaseException as exc:  # handed to the main thread, which reports or re-raises it
-                self._state["error"] = exc
-
-        self._thread = threading.Thread(target=work, daemon=True, name=f"ar_scene.{self.step}")
-        self._thread.start()
+        self._job_thread = BackgroundJob(self._job(context), name=f"ar_scene.{self.step}")
         wm = context.window_manager
         self._timer = wm.event_timer_add(0.1, window=context.window)
         wm.progress_begin(0, 100)
         wm.modal_handler_add(self)
         return {"RUNNING_MODAL"}
 
-    def _progress(self, fraction: float, message: str) -> None:
-        self._state["fraction"], self._state["message"] = fraction, message
-
     def modal(self, context, event):
+        job = self._job_thread
         if event.type == "ESC":
-            self._cancel.set()
+            job.cancel()
         if event.type != "TIMER":
             return {"PASS_THROUGH"}
         wm = context.window_manager
-        wm.progress_update(int(self._state["fraction"] * 100))
+        wm.progress_update(int(job.fraction * 100))
         if context.workspace is not None:
-            context.workspace.status_text_set(f"AR Scene: {self._state['message']} (Esc to cancel)")
-        if self._thread.is_alive():
+            context.workspace.status_text_set(f"AR Scene: {job.message} (Esc to cancel)")
+        if not job.done:
             return {"RUNNING_MODAL"}
         wm.event_timer_remove(self._timer)
         wm.progress_end()
         if context.workspace is not None:
             context.workspace.status_text_set(None)
-        error = self._state["error"]
-        if isinstance(error, Cancelled):
+        try:
+            result = job.result()
+        except Cancelled:
             self.report({"WARNING"}, "Cancelled; the scene is unchanged")
             return {"CANCELLED"}
-        if isinstance(error, ARSceneError):
-            return self._fail(context, error)
-        if error is not None:
-            raise error
-        self._finish(context, self._state["result"])
+        except ARSceneError as exc:
+            return self._fail(context, exc)
+        self._finish(context, result)
         self.report({"INFO"}, context.scene.ar_scene.status)
         return {"FINISHED"}
 

@@ -293,3 +293,54 @@ def test_fit_another_entry_to_a_wrongly_fitted_object(bpy):
     assert fitted.gallery_id == "ycbcrackerbox"
     assert np.linalg.norm(fitted.world_from_object[:3, 3] - truth[:3, 3]) < 0.01
     assert any(o.get("ar_gallery_id") == "ycbcrackerbox" for o in scene.objects)
+
+
+def test_background_job_runs_reports_progress_and_cancels(bpy):
+    """The operators' modal path: the worker thread, its progress, ESC (cancel) and error hand-over."""
+    import time
+
+    background = import_module(f"{PKG}.addon.background")
+    errors = import_module(f"{PKG}.core.errors")
+
+    def work(progress, should_cancel):
+        for i in range(200):
+            progress(i / 200, f"step {i}")
+            if should_cancel():
+                raise errors.Cancelled("cancelled by the user")
+            time.sleep(0.005)
+        return "done"
+
+    job = background.BackgroundJob(work)
+    assert job.wait(10) and job.result() == "done" and job.fraction > 0.9
+    job = background.BackgroundJob(work)
+    time.sleep(0.05)
+    assert not job.done and 0 < job.fraction < 1 and job.message.startswith("step")
+    job.cancel()
+    assert job.wait(10)
+    with pytest.raises(errors.Cancelled):
+        job.result()
+
+    def fails(progress, should_cancel):
+        raise errors.TrackingError("camera does not move")
+
+    job = background.BackgroundJob(fails)
+    job.wait(10)
+    with pytest.raises(errors.TrackingError, match="camera does not move"):
+        job.result()
+
+
+def test_cancelling_a_background_step_leaves_the_scene_unchanged(bpy):
+    background = import_module(f"{PKG}.addon.background")
+    jobs = import_module(f"{PKG}.addon.jobs")
+    session = import_module(f"{PKG}.addon.session")
+    errors = import_module(f"{PKG}.core.errors")
+    _import(bpy)
+    scene = bpy.context.scene
+    before = {k: len(getattr(bpy.data, k)) for k in ("objects", "meshes", "actions")}
+    options = session.options_from_scene(scene, cache_dir=None)
+    job = background.BackgroundJob(lambda p, c: jobs.compute_steps(str(ORBIT), options, "occluders", p, c))
+    job.cancel()  # ESC right away
+    assert job.wait(60)
+    with pytest.raises(errors.Cancelled):
+        job.result()
+    assert {k: len(getattr(bpy.data, k)) for k in before} == before
