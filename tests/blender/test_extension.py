@@ -157,3 +157,34 @@ def test_variable_frame_rate_clip_plays_at_its_base_rate(bpy):
     scene = bpy.context.scene
     assert scene.render.fps / scene.render.fps_base == pytest.approx(scene.active_clip.fps)
     assert scene.frame_end == 18  # the last picture's timestamp (17/24 s) at 24 fps
+
+
+def test_gallery_and_planes_subcommands(cli, tmp_path, capsys, ycb_dir):
+    gallery = tmp_path / "gallery"
+    can = ycb_dir / "YcbTomatoSoupCan" / "model.obj"
+    assert cli("gallery", "add", can, "--gallery", gallery, "--symmetry", "rotational:Z") == 0
+    assert "ycbtomatosoupcan" in capsys.readouterr().out
+    assert cli("gallery", "add", can, "--gallery", gallery) == 1  # duplicate id
+    assert "already has an entry" in capsys.readouterr().err
+    assert cli("gallery", "list", "--gallery", gallery) == 0
+    assert "YcbTomatoSoupCan" in capsys.readouterr().out
+    assert cli("gallery", "check", "--gallery", gallery) == 0
+    (gallery / "entries" / "ycbtomatosoupcan" / "occluder.ply").write_bytes(b"damaged")
+    assert cli("gallery", "check", "--gallery", gallery) == 1
+    assert "occluder" in capsys.readouterr().out
+    assert cli("gallery", "remove", "ycbtomatosoupcan", "--gallery", gallery) == 0
+    assert cli("gallery", "list", "--gallery", tmp_path / "nowhere") == 1
+
+    # planes --json on a point file: a floor and a wall
+    rng = np.random.default_rng(0)
+    floor = np.column_stack([rng.uniform(-1, 1, 600), rng.uniform(-1, 1, 600), rng.normal(0, 0.002, 600)])
+    wall = np.column_stack([rng.uniform(-1, 1, 400), np.full(400, 1.0) + rng.normal(0, 0.002, 400),
+                            rng.uniform(0, 1.5, 400)])
+    ply = tmp_path / "room.ply"
+    write_ply(ply, np.vstack([floor, wall]))
+    capsys.readouterr()
+    assert cli("planes", ply, "--json") == 0
+    planes = json.loads(capsys.readouterr().out)["planes"]
+    normals = sorted(tuple(round(abs(v)) for v in p["normal"]) for p in planes)
+    assert normals == [(0, 0, 1), (0, 1, 0)]
+    assert cli("planes", tmp_path / "missing.ply", "--json") == 1
