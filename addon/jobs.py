@@ -98,11 +98,11 @@ def apply_to_scene(scene: bpy.types.Scene, result: pipeline.CoreResult) -> Appli
         applied.passive_bodies = rigid_bodies.build_passive_proxies(scene, result.planes, result.objects,
                                                                     result.gallery)
         compositing.setup_render(scene)
-        compositing.setup_compositor(scene, clip, distorted=_is_distorted(applied, result))
+        compositing.setup_compositor(scene, clip, distorted=_is_distorted(result))
     return applied
 
 
-def _is_distorted(applied: AppliedScene, result: pipeline.CoreResult) -> bool:
+def _is_distorted(result: pipeline.CoreResult) -> bool:
     rec = result.reconstruction
     return rec is not None and any(abs(k) > 1e-6 for k in rec.intrinsics.distortion_params)
 
@@ -176,7 +176,7 @@ def process(footage_path: str, out_dir: str, options: pipeline.ProcessOptions | 
     preview_file = None
     if options.preview and oriented:
         out = Path(out_dir).resolve()
-        seconds = preview.render_preview(scene, applied.clip, out / "preview.mp4", _is_distorted(applied, result),
+        seconds = preview.render_preview(scene, applied.clip, out / "preview.mp4", _is_distorted(result),
                                          progress=sub_progress(progress, 0.7, 0.98))
         result.stages["preview"] = StageStatus("done", seconds=seconds)
         preview_file = "preview.mp4"

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import bpy
 import numpy as np
-from mathutils import Matrix
+import trimesh
 
 from ..core import physics
 from ..core.occluders import plane_occluder
@@ -45,8 +45,6 @@ def ensure_world(scene: bpy.types.Scene) -> bpy.types.RigidBodyWorld:
 
 
 def _proxy_parts(gallery, entry) -> list[np.ndarray]:
-    import trimesh
-
     return [np.asarray(trimesh.load(str(Path(gallery.root) / p), force="mesh", process=False).vertices)
             for p in entry.paths("proxy")]
 
@@ -61,7 +59,7 @@ def build_passive_proxies(scene: bpy.types.Scene, planes: list, objects: list, g
         if plane.label not in SUPPORT_LABELS:
             continue
         slab = plane_occluder(plane.polygon, plane.normal, thickness_m=0.05, name=f"support {i}")
-        obj = scene_writer._new_object(f"AR Physics {plane.label} {i}",
+        obj = scene_writer.new_object(f"AR Physics {plane.label} {i}",
                                        scene_writer.mesh_from_arrays(f"AR Physics {i}", slab.vertices, slab.faces), coll)
         _add_rigid_body(obj, "PASSIVE", "MESH")
         bodies.append(physics.Body(obj.name, "passive", "mesh", np.eye(4), slab.vertices, slab.faces))
@@ -71,13 +69,11 @@ def build_passive_proxies(scene: bpy.types.Scene, planes: list, objects: list, g
         entry = gallery.get(fit.gallery_id)
         parts = _proxy_parts(gallery, entry)
         for k, part in enumerate(parts):
-            import trimesh
-
             hull = trimesh.convex.convex_hull(part)
-            obj = scene_writer._new_object(f"AR Physics {entry.name} {k}",
+            obj = scene_writer.new_object(f"AR Physics {entry.name} {k}",
                                            scene_writer.mesh_from_arrays(f"AR Physics {entry.name} {k}",
                                                                          hull.vertices, hull.faces), coll)
-            obj.matrix_world = scene_writer._matrix(fit.world_from_object)
+            obj.matrix_world = scene_writer.to_matrix(fit.world_from_object)
             _add_rigid_body(obj, "PASSIVE", "CONVEX_HULL")
         bodies.append(physics.Body(f"AR Physics {entry.name}", "passive", "convex_parts",
                                    np.asarray(fit.world_from_object, dtype=np.float64), parts=parts))
@@ -115,7 +111,7 @@ def simulate(scene: bpy.types.Scene, passive: list[physics.Body], progress: Prog
         obj.animation_data_clear()
         obj.rotation_mode = "QUATERNION"
         for frame, pose in enumerate(tracks[obj.name], start=scene.frame_start):
-            obj.matrix_world = Matrix([list(map(float, r)) for r in pose])
+            obj.matrix_world = scene_writer.to_matrix(pose)
             obj.keyframe_insert("location", frame=frame)
             obj.keyframe_insert("rotation_quaternion", frame=frame)
         obj.rigid_body.kinematic = True  # Blender follows the pybullet keys; untick to re-simulate in Blender

@@ -56,7 +56,7 @@ def _data_collection(data) -> str:
         type(data), "meshes")
 
 
-def _new_object(name: str, data, collection: bpy.types.Collection) -> bpy.types.Object:
+def new_object(name: str, data, collection: bpy.types.Collection) -> bpy.types.Object:
     obj = bpy.data.objects.new(name, data)
     obj[GENERATED_TAG] = True
     collection.objects.link(obj)
@@ -96,7 +96,7 @@ def ensure_camera(scene: bpy.types.Scene, clip: bpy.types.MovieClip | None) -> b
     coll = generated_collection(scene, "tracking")
     cam_obj = next((o for o in coll.objects if o.get(GENERATED_TAG) and o.type == "CAMERA"), None)
     if cam_obj is None:
-        cam_obj = _new_object(CAMERA_NAME, bpy.data.cameras.new(CAMERA_NAME), coll)
+        cam_obj = new_object(CAMERA_NAME, bpy.data.cameras.new(CAMERA_NAME), coll)
     cam = cam_obj.data
     if clip is not None:
         cam.show_background_images = True
@@ -144,8 +144,7 @@ def animate_camera(cam_obj: bpy.types.Object, rec: Reconstruction, info: Footage
     to_scene = info.blender_frames()
     prev = None
     for frame, pose in zip(to_scene[rec.frames - 1], poses):
-        m = Matrix([list(row) for row in pose])
-        loc, rot, _ = m.decompose()
+        loc, rot, _ = to_matrix(pose).decompose()
         euler = rot.to_euler("XYZ", prev) if prev is not None else rot.to_euler("XYZ")
         prev = euler
         cam_obj.location = loc
@@ -183,7 +182,7 @@ def write_points(scene: bpy.types.Scene, rec: Reconstruction) -> bpy.types.Objec
     err = mesh.attributes.new("reprojection_error_px", "FLOAT", "POINT")
     err.data.foreach_set("value", rec.points_error_px.astype(np.float32))
     mesh.update()
-    obj = _new_object("AR Points", mesh, coll)
+    obj = new_object("AR Points", mesh, coll)
     obj[GENERATED_TAG] = "points"
     obj.hide_render = True
     _add_points_display(obj)
@@ -256,7 +255,8 @@ def mesh_from_arrays(name: str, vertices: np.ndarray, faces: list | np.ndarray) 
     return mesh
 
 
-def _matrix(m: np.ndarray) -> Matrix:
+def to_matrix(m: np.ndarray) -> Matrix:
+    """A 4×4 numpy transform as a mathutils Matrix (for matrix_world and keyframes)."""
     return Matrix([list(map(float, row)) for row in np.asarray(m)])
 
 
@@ -275,7 +275,7 @@ def write_planes(scene: bpy.types.Scene, planes: list) -> list[bpy.types.Object]
         polygon = np.asarray(plane.polygon, dtype=np.float64)
         if len(polygon) < 3:
             continue
-        obj = _new_object(f"AR Plane {i} ({plane.label})", mesh_from_arrays(f"AR Plane {i}", polygon,
+        obj = new_object(f"AR Plane {i} ({plane.label})", mesh_from_arrays(f"AR Plane {i}", polygon,
                                                                                [list(range(len(polygon)))]), coll)
         normal = np.asarray(plane.normal, dtype=np.float64)
         if np.dot(_newell_normal(polygon), normal) < 0:  # face the plane's normal (up for floors)
@@ -328,8 +328,8 @@ def write_fitted_objects(scene: bpy.types.Scene, objects: list, gallery) -> list
         if fit.gallery_id is None:
             continue
         entry = gallery.get(fit.gallery_id)
-        obj = _new_object(f"AR {entry.name}", gallery_mesh(gallery, entry), coll)
-        obj.matrix_world = _matrix(fit.world_from_object)
+        obj = new_object(f"AR {entry.name}", gallery_mesh(gallery, entry), coll)
+        obj.matrix_world = to_matrix(fit.world_from_object)
         obj["ar_gallery_id"] = entry.id
         obj["ar_score"] = float(fit.score)
         obj["ar_inlier_ratio"] = float(fit.inlier_ratio)
@@ -350,7 +350,7 @@ def write_occluders(scene: bpy.types.Scene, occluders: list) -> list[bpy.types.O
     clear_generated(coll)
     written = []
     for occ in occluders:
-        obj = _new_object(f"AR Occluder {occ.name}", mesh_from_arrays(f"AR Occluder {occ.name}", occ.vertices,
+        obj = new_object(f"AR Occluder {occ.name}", mesh_from_arrays(f"AR Occluder {occ.name}", occ.vertices,
                                                                       occ.faces), coll)
         obj.is_holdout = True
         obj.visible_shadow = False  # hides virtual content only; real objects' shadows are in the footage
@@ -368,7 +368,7 @@ def ensure_lighting(scene: bpy.types.Scene) -> None:
         sun = bpy.data.lights.new("AR Sun", "SUN")
         sun.energy = 3.0
         sun.angle = np.radians(8.0)
-        obj = _new_object("AR Sun", sun, coll)
+        obj = new_object("AR Sun", sun, coll)
         obj[GENERATED_TAG] = "light"
         obj.rotation_euler = (np.radians(35.0), 0.0, np.radians(30.0))
     world = scene.world or bpy.data.worlds.new("AR World")

@@ -31,7 +31,7 @@ def selected_points(context) -> np.ndarray:
     return co.reshape(-1, 3)[sel] @ m[:3, :3].T + m[:3, 3]
 
 
-def _oriented_result(context) -> pipeline.CoreResult:
+def oriented_result(context) -> pipeline.CoreResult:
     """The scene's current result, recomputed (tracking from the cache) if this session has none."""
     result = session.get(context.scene)
     if result is None or result.tracked is None:
@@ -89,7 +89,7 @@ class AR_SCENE_OT_set_floor(bpy.types.Operator):
                 return {"CANCELLED"}
             normal, offset = fit_plane(pts)
         try:
-            result = _oriented_result(context)
+            result = oriented_result(context)
         except ARSceneError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
@@ -129,7 +129,7 @@ class AR_SCENE_OT_set_scale(bpy.types.Operator):
             self.report({"ERROR"}, "The two points coincide")
             return {"CANCELLED"}
         try:
-            result = _oriented_result(context)
+            result = oriented_result(context)
         except ARSceneError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}

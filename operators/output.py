@@ -6,7 +6,7 @@ from pathlib import Path
 import bpy
 
 from ..addon import compositing, preview, rigid_bodies, virtual
-from .edit import _oriented_result
+from .edit import oriented_result
 from ..core.errors import ARSceneError
 
 
@@ -33,7 +33,7 @@ class AR_SCENE_OT_simulate(bpy.types.Operator):
 
     def execute(self, context):
         try:
-            result = _oriented_result(context)
+            result = oriented_result(context)
         except ARSceneError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
