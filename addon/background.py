@@ -2,6 +2,8 @@
 
 The worker runs pure computation (no bpy); the main thread polls progress and, when the job is
 done, gets its result or re-raises its exception — so only the main thread ever touches bpy.
+`ModalDriver` is the modal operators' event logic, kept apart from the operator so it can be
+driven (and tested) with any window manager and workspace.
 """
 from __future__ import annotations
 
@@ -50,3 +52,35 @@ class BackgroundJob:
         if self._error is not None:
             raise self._error
         return self._result
+
+
+class ModalDriver:
+    """Feeds a modal operator's events to a BackgroundJob: a timer polls progress into the window
+    manager's progress bar and the status bar; ESC asks the job to cancel."""
+
+    def __init__(self, job: BackgroundJob, window_manager, window=None, workspace=None, interval_s: float = 0.1):
+        self.job, self._wm, self._workspace = job, window_manager, workspace
+        self._timer = window_manager.event_timer_add(interval_s, window=window)
+        window_manager.progress_begin(0, 100)
+
+    def handle(self, event_type: str) -> str:
+        """The modal return value ('RUNNING_MODAL', 'PASS_THROUGH'), or 'DONE' once the job has
+        ended and the progress display is cleared (then call `job.result()`)."""
+        if event_type == "ESC":
+            self.job.cancel()
+            self._status(f"AR Scene: cancelling after {self.job.message.lower()} ...")
+            return "RUNNING_MODAL"  # the key is ours while the job runs
+        if event_type != "TIMER":
+            return "PASS_THROUGH"
+        self._wm.progress_update(int(self.job.fraction * 100))
+        self._status(f"AR Scene: {self.job.message} (Esc to cancel)")
+        if not self.job.done:
+            return "RUNNING_MODAL"
+        self._wm.event_timer_remove(self._timer)
+        self._wm.progress_end()
+        self._status(None)
+        return "DONE"
+
+    def _status(self, text: str | None) -> None:
+        if self._workspace is not None:
+            self._workspace.status_text_set(text)

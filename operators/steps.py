@@ -10,7 +10,7 @@ from __future__ import annotations
 import bpy
 
 from ..addon import jobs, session
-from ..addon.background import BackgroundJob
+from ..addon.background import BackgroundJob, ModalDriver
 from ..core.errors import ARSceneError, Cancelled
 from ..core.progress import never_cancel, no_progress
 
@@ -68,31 +68,17 @@ class _StepOperator:
         return {"FINISHED"}
 
     def invoke(self, context, event):
-        self._job_thread = BackgroundJob(self._job(context), name=f"ar_scene.{self.step}")
-        wm = context.window_manager
-        self._timer = wm.event_timer_add(0.1, window=context.window)
-        wm.progress_begin(0, 100)
-        wm.modal_handler_add(self)
+        job = BackgroundJob(self._job(context), name=f"ar_scene.{self.step}")
+        self._driver = ModalDriver(job, context.window_manager, context.window, context.workspace)
+        context.window_manager.modal_handler_add(self)
         return {"RUNNING_MODAL"}
 
     def modal(self, context, event):
-        job = self._job_thread
-        if event.type == "ESC":
-            job.cancel()
-        if event.type != "TIMER":
-            return {"PASS_THROUGH"}
-        wm = context.window_manager
-        wm.progress_update(int(job.fraction * 100))
-        if context.workspace is not None:
-            context.workspace.status_text_set(f"AR Scene: {job.message} (Esc to cancel)")
-        if not job.done:
-            return {"RUNNING_MODAL"}
-        wm.event_timer_remove(self._timer)
-        wm.progress_end()
-        if context.workspace is not None:
-            context.workspace.status_text_set(None)
+        state = self._driver.handle(event.type)
+        if state != "DONE":
+            return {state}
         try:
-            result = job.result()
+            result = self._driver.job.result()
         except Cancelled:
             self.report({"WARNING"}, "Cancelled; the scene is unchanged")
             return {"CANCELLED"}

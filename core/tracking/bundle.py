@@ -119,6 +119,7 @@ def bundle_adjust(cam: CameraModel, R: np.ndarray, t: np.ndarray, X: np.ndarray,
     options.ceres.loss_function_scale = float(loss_scale_px)
     options.ceres.solver_options.max_num_iterations = int(max_iterations)
     options.ceres.solver_options.num_threads = 2
+    options.ceres.min_num_residuals_for_cpu_multi_threading = 2000  # local windows are small but many
     options.ceres.solver_options.function_tolerance = 1e-6
     pycolmap.create_default_bundle_adjuster(options, config, rec).solve()
 

@@ -25,6 +25,7 @@ class MapperSettings:
     refine_focal: bool = True
     refine_k1: bool = True
     local_window: int = 6
+    local_constant: int = 30  # nearest outside keyframes held constant in a local adjustment
     global_window: int = 40  # keyframes a "global" adjustment varies: bounds its memory on long clips
     bundle_all_frames: bool = False
 
@@ -171,11 +172,19 @@ class Map:
         return True
 
     # -- bundle adjustment -------------------------------------------------------------------------
-    def constant_neighbours(self, window, solved) -> list[int]:
-        """Solved frames outside the window that see its points (they hold the window in place)."""
+    def constant_neighbours(self, window, solved, limit: int | None = None) -> list[int]:
+        """Solved frames outside the window that see its points (they hold the window in place).
+
+        With a limit, only the nearest in time: long KLT tracks make every keyframe of a long clip
+        a neighbour, and far ones add residuals (and time) without holding the window any better.
+        """
         seen = np.unique(self.obs.track[self.rows_with_points(window)])
         inside = set(window)
-        return [f for f in solved if f not in inside and np.isin(self.obs.tracks_in(f), seen).any()]
+        found = [f for f in solved if f not in inside and np.isin(self.obs.tracks_in(f), seen).any()]
+        if limit is not None and len(found) > limit:
+            lo, hi = min(window), max(window)
+            found = sorted(sorted(found, key=lambda f: max(lo - f, f - hi))[:limit])
+        return found
 
     def adjust(self, variable_frames, constant_frames=(), refine_intrinsics: bool = False,
                max_iterations: int = 30, fix_gauge: bool = True, point_ids: np.ndarray | None = None) -> None:
@@ -197,7 +206,9 @@ class Map:
         frame_index = {f: i for i, f in enumerate(frames)}
         point_index = np.full(len(self.X), -1, np.int64)
         point_index[point_ids] = np.arange(len(point_ids))
-        obs_cam = np.array([frame_index[int(f)] for f in self.obs.frame[rows]], np.int64)
+        frames_arr = np.array(frames)
+        order = np.argsort(frames_arr)
+        obs_cam = order[np.searchsorted(frames_arr[order], self.obs.frame[rows])]
         obs_pt = point_index[self.point_of_track[self.obs.track[rows]]]
         R = np.stack([self.poses[f][0] for f in frames])
         t = np.stack([self.poses[f][1] for f in frames])
@@ -340,7 +351,7 @@ def solve_full(obs: Observations, cam: CameraModel, keyframes: list[int], init: 
             last_global = len(m.keyframes)
         else:
             window = sorted(solved, key=lambda f: abs(f - k))[: settings.local_window]
-            m.adjust(window, m.constant_neighbours(window, solved), max_iterations=15)
+            m.adjust(window, m.constant_neighbours(window, solved, settings.local_constant), max_iterations=15)
     if failed:
         warnings.append(f"{len(failed)} keyframe(s) could not be registered: {failed[:10]}")
     solved = sorted(m.keyframes)

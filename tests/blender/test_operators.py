@@ -344,3 +344,103 @@ def test_cancelling_a_background_step_leaves_the_scene_unchanged(bpy):
     with pytest.raises(errors.Cancelled):
         job.result()
     assert {k: len(getattr(bpy.data, k)) for k in before} == before
+
+
+class _FakeWindowManager:
+    """Records what the modal driver asks of Blender's window manager."""
+
+    def __init__(self):
+        self.calls = []
+
+    def event_timer_add(self, interval, window=None):
+        self.calls.append(("timer_add", interval))
+        return "timer"
+
+    def event_timer_remove(self, timer):
+        self.calls.append(("timer_remove", timer))
+
+    def progress_begin(self, lo, hi):
+        self.calls.append(("begin", lo, hi))
+
+    def progress_update(self, value):
+        self.calls.append(("update", value))
+
+    def progress_end(self):
+        self.calls.append(("end",))
+
+
+class _FakeWorkspace:
+    def __init__(self):
+        self.status = []
+
+    def status_text_set(self, text):
+        self.status.append(text)
+
+
+def _slow_job(errors):
+    import time
+
+    def work(progress, should_cancel):
+        for i in range(400):
+            progress(i / 400, f"Step {i}")
+            if should_cancel():
+                raise errors.Cancelled("cancelled by the user")
+            time.sleep(0.005)
+        return "done"
+    return work
+
+
+def test_modal_driver_reports_progress_and_finishes(bpy):
+    import time
+
+    background = import_module(f"{PKG}.addon.background")
+    errors = import_module(f"{PKG}.core.errors")
+    wm, ws = _FakeWindowManager(), _FakeWorkspace()
+    driver = background.ModalDriver(background.BackgroundJob(_slow_job(errors)), wm, None, ws)
+    assert wm.calls[:2] == [("timer_add", 0.1), ("begin", 0, 100)]
+    assert driver.handle("MOUSEMOVE") == "PASS_THROUGH"  # the UI stays usable
+    states = []
+    for _ in range(2000):
+        time.sleep(0.01)
+        states.append(driver.handle("TIMER"))
+        if states[-1] == "DONE":
+            break
+    assert states[-1] == "DONE" and "RUNNING_MODAL" in states
+    updates = [c[1] for c in wm.calls if c[0] == "update"]
+    assert updates == sorted(updates) and 0 < updates[len(updates) // 2] < 100
+    assert wm.calls[-2:] == [("timer_remove", "timer"), ("end",)]
+    assert any("Esc to cancel" in (t or "") for t in ws.status) and ws.status[-1] is None
+    assert driver.job.result() == "done"
+
+
+def test_modal_driver_esc_cancels_the_job(bpy):
+    import time
+
+    background = import_module(f"{PKG}.addon.background")
+    errors = import_module(f"{PKG}.core.errors")
+    wm, ws = _FakeWindowManager(), _FakeWorkspace()
+    driver = background.ModalDriver(background.BackgroundJob(_slow_job(errors)), wm, None, ws)
+    time.sleep(0.05)
+    assert driver.handle("ESC") == "RUNNING_MODAL"  # consumed, not passed to the viewport
+    assert "cancelling" in ws.status[-1]
+    for _ in range(500):
+        time.sleep(0.01)
+        if driver.handle("TIMER") == "DONE":
+            break
+    with pytest.raises(errors.Cancelled):
+        driver.job.result()
+    assert ("end",) in wm.calls and ws.status[-1] is None
+
+
+def test_preferences_gallery_list_buttons(bpy):
+    prefs = import_module(f"{PKG}.addon.preferences").get(bpy.context)
+    assert prefs is not None
+    before = len(prefs.galleries)
+    assert bpy.ops.ar_scene.prefs_gallery_add() == {"FINISHED"}
+    assert bpy.ops.ar_scene.prefs_gallery_add() == {"FINISHED"}
+    prefs.galleries[before].path = "/tmp/first"
+    prefs.galleries[before + 1].path = "/tmp/second"
+    assert bpy.ops.ar_scene.prefs_gallery_remove(index=before) == {"FINISHED"}
+    assert [g.path for g in prefs.galleries][before:] == ["/tmp/second"]
+    bpy.ops.ar_scene.prefs_gallery_remove(index=before)
+    assert len(prefs.galleries) == before
