@@ -2,12 +2,14 @@
 from __future__ import annotations
 
 import time
+from contextlib import closing
 
 import numpy as np
 
 from ..camera import Intrinsics
 from ..errors import TrackingError
 from ..footage import FootageInfo, iter_frames
+from ..prefetch import prefetched
 from ..progress import check_cancel, never_cancel, no_progress, sub_progress
 from ..reconstruction import Reconstruction
 from .bundle import CameraModel
@@ -39,11 +41,12 @@ def track(info: FootageInfo, options: TrackOptions | None = None, progress=no_pr
                      relocalize_frames=opt.relocalize_frames)
     n_frames = end - start + 1
     report = sub_progress(progress, 0.0, 0.5)
-    for i, (number, img) in enumerate(iter_frames(info, range(start, end + 1), scale=scale)):
-        if i % 5 == 0:
-            check_cancel(should_cancel)
-            report(i / n_frames, f"tracking features, frame {number}")
-        front.add_frame(number, img)
+    with closing(prefetched(iter_frames(info, range(start, end + 1), scale=scale))) as decoded:
+        for i, (number, img) in enumerate(decoded):
+            if i % 5 == 0:
+                check_cancel(should_cancel)
+                report(i / n_frames, f"tracking features, frame {number}")
+            front.add_frame(number, img)
     fe = front.finish()
     timings["front_end"] = time.perf_counter() - t0
 
