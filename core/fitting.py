@@ -24,7 +24,7 @@ import numpy as np
 from .camera import invert_rigid
 from .errors import GalleryError, PointCloudError
 from .fitting_cluster import Cluster, find_clusters
-from .fitting_search import PlaneFit, evaluate_fit, fit_on_plane, icp_on_plane, turned_alternatives
+from .fitting_search import PlaneFit, evaluate_fit, fit_on_plane, icp_on_plane, truncated_score, turned_alternatives
 from .fitting_verify import free_space_violations
 from .gallery import Gallery, GalleryModel
 from .gallery_symmetry import continuous_axes
@@ -268,28 +268,41 @@ def fit_gallery(points_xyz, planes: list, gallery: Gallery, cameras: list | None
             results[i] = obj
     else:
         first = run(None, sub_progress(progress, 0.05, 0.5))
-        scale = _consensus_scale([found for _, found, _ in first.values()], opts)
-        if scale is None:
+        scales = _consensus_scales([found for _, found, _ in first.values()], opts)
+        if not scales:
             for i, (_, _, obj) in first.items():
                 results[i] = obj
         else:
-            # Fits already at the consensus scale stand; the others are searched again at that scale.
-            agreed = {i for i, (_, found, obj) in first.items()
-                      if obj.gallery_id is not None and abs(np.log(found[0].fit.scale / scale)) < 0.01}
-            second = run(scale, sub_progress(progress, 0.5, 0.95), skip=agreed)
-            second.update({i: first[i] for i in agreed})
-            for i, (view, _, obj) in second.items():
-                results[i] = _refine_scale(fitter, view, obj, scale) if obj.gallery_id is not None else obj
+            # Each leading scale is tried: clusters are searched again at it (fits already at that scale
+            # stand), and the scale whose accepted fits explain the scene best wins. Distractors and
+            # look-alikes of other sizes can out-vote the true scale by a little, and a larger scale makes
+            # the same noise look smaller in metres, so the fits are compared with their residuals in scene
+            # units, converted to metres by one common scale.
+            best_total, best_scale, best_second = -1.0, None, None
+            share = 0.45 / len(scales)
+            for n, scale in enumerate(scales):
+                agreed = {i for i, (_, found, obj) in first.items()
+                          if obj.gallery_id is not None and abs(np.log(found[0].fit.scale / scale)) < 0.01}
+                second = run(scale, sub_progress(progress, 0.5 + n * share, 0.5 + (n + 1) * share), skip=agreed)
+                second.update({i: first[i] for i in agreed})
+                total = sum(_rank_at(found[0].fit, scales[0], opts.inlier_m)
+                            for _, found, obj in second.values() if obj.gallery_id is not None)
+                if total > best_total:
+                    best_total, best_scale, best_second = total, scale, second
+            for i, (view, _, obj) in best_second.items():
+                results[i] = _refine_scale(fitter, view, obj, best_scale) if obj.gallery_id is not None else obj
     progress(1.0, f"{sum(o.gallery_id is not None for o in results.values())} gallery objects, "
                   f"{sum(o.gallery_id is None for o in results.values())} unknown")
     return [results[i] for i in sorted(results)]
 
 
-def _consensus_scale(per_cluster: list[list[_Candidate]], opts: FitOptions, window: float = 0.05) -> float | None:
-    """The scene scale most clusters agree on (units per metre), from each cluster's plausible entries.
+def _consensus_scales(per_cluster: list[list[_Candidate]], opts: FitOptions, window: float = 0.05,
+                      max_scales: int = 3, min_share: float = 0.6) -> list[float]:
+    """Scene scales (units per metre) that many clusters agree on, best supported first.
 
     Every cluster votes with its top entries that pass the acceptance tests; a scale's support is the sum over
-    clusters of their best vote within ±5 %. Wrong entries imply scattered scales, right ones agree.
+    clusters of their best vote within ±5 %. Wrong entries imply scattered scales, right ones agree. Peaks more
+    than two windows apart with at least `min_share` of the best support are all returned.
     """
     votes = []  # (cluster, log scale, rank)
     for k, found in enumerate(per_cluster):
@@ -299,7 +312,7 @@ def _consensus_scale(per_cluster: list[list[_Candidate]], opts: FitOptions, wind
                     and f.concentration >= opts.min_concentration and f.above_ratio <= opts.max_above_ratio):
                 votes.append((k, np.log(f.scale), c.rank))
     if not votes:
-        return None
+        return []
     v = np.array(votes)
 
     def support(centre: float) -> tuple[float, np.ndarray]:
@@ -312,9 +325,21 @@ def _consensus_scale(per_cluster: list[list[_Candidate]], opts: FitOptions, wind
             members.append(j)
         return total, np.array(members)
 
-    best = max((support(c) for c in v[:, 1]), key=lambda t: t[0])
-    chosen = v[best[1]]
-    return float(np.exp(_weighted_median(chosen[:, 1], chosen[:, 2])))
+    peaks = sorted((support(c) for c in v[:, 1]), key=lambda t: -t[0])
+    out: list[tuple[float, float]] = []  # (support, log scale)
+    for total, members in peaks:
+        chosen = v[members]
+        centre = _weighted_median(chosen[:, 1], chosen[:, 2])
+        if total < min_share * peaks[0][0] or len(out) == max_scales:
+            break
+        if all(abs(centre - c) > 2.0 * window for _, c in out):
+            out.append((total, centre))
+    return [float(np.exp(c)) for _, c in out]
+
+
+def _rank_at(fit: PlaneFit, units_per_m: float, tau_m: float) -> float:
+    """A fit's rank (score × coverage) with its residuals read at a common scale, not its own."""
+    return truncated_score(fit.dist_units / units_per_m, tau_m) * fit.coverage
 
 
 def _refine_scale(fitter: _ClusterFitter, view: _View, obj: FittedObject, scene_scale: float) -> FittedObject:

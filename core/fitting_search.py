@@ -31,7 +31,8 @@ class PlaneFit:
     coverage: float  # of the exposed model surface the cameras saw, the fraction with inliers nearby
     concentration: float  # point density within τ/2 of the surface over the density τ/2–2τ from it
     above_ratio: float  # fraction of the cluster standing clearly above the model's top (a taller real object)
-    dist_m: np.ndarray  # per cluster point, distance to the model surface (metres)
+    dist_m: np.ndarray  # per cluster point, distance to the model surface (metres at the reference scale)
+    dist_units: np.ndarray  # the same distances in scene units (comparable across scale hypotheses)
     plane_from_object: np.ndarray  # 4×4 (with scale)
     noise_tau_m: float  # acceptance tolerance τ scaled to the cloud's measured noise (coverage, concentration)
 
@@ -243,8 +244,8 @@ def evaluate_fit(model: GalleryModel, data_plane: np.ndarray, k: int, yaw: float
     rest = model.stable_transforms[k]
     p_from_o = plane_from_object(rest, yaw, t_xy, scale)
     data_mesh = to_mesh_frame(data_plane, p_from_o)
-    dist, _ = model.tree.query(data_mesh)
-    dist = dist * (scale / (ref_scale or scale))
+    dist_mesh, _ = model.tree.query(data_mesh)
+    dist = dist_mesh * (scale / (ref_scale or scale))
     inl = dist < tau_m
     noise_tau = noise_tolerance(dist, tau_m)
     near = dist < noise_tau
@@ -252,7 +253,7 @@ def evaluate_fit(model: GalleryModel, data_plane: np.ndarray, k: int, yaw: float
                     float(np.sqrt(np.mean(dist[inl] ** 2))) if inl.any() else float("nan"),
                     surface_coverage(model, rest, data_mesh[near], p_from_o, cams_plane, min_radius_m=max(0.008, noise_tau)),
                     surface_concentration(dist, noise_tau), above_top_ratio(model, rest, data_plane, scale), dist,
-                    p_from_o, noise_tau)
+                    dist_mesh * scale, p_from_o, noise_tau)
 
 
 def above_top_ratio(model: GalleryModel, rest_from_mesh: np.ndarray, data_plane: np.ndarray, scale: float,
