@@ -226,3 +226,39 @@ def test_free_space_ignores_points_on_or_in_the_object(gallery):
     passing, blocked = free_space_violations(box, world_from_object, points, np.array([], dtype=int), cameras,
                                              observations, 0.012)
     assert passing == 40 and blocked == 40
+
+
+def _candidate(entry, scale, rank, dist_units=None):
+    from core.fitting import _Candidate
+    from core.fitting_search import PlaneFit
+    d = np.zeros(10) if dist_units is None else np.asarray(dist_units, float)
+    fit = PlaneFit(0, 0.0, np.zeros(2), scale, score=rank, inlier_ratio=1.0, residual_m=0.0, coverage=1.0,
+                   concentration=10.0, above_ratio=0.0, dist_m=d / scale, dist_units=d,
+                   plane_from_object=np.eye(4), noise_tau_m=0.006)
+    return _Candidate(entry, fit)
+
+
+def test_consensus_offers_every_well_supported_scale_best_first():
+    from core.fitting import _consensus_scales
+    opts = FitOptions()
+    # three clusters agree on 2.0 units/m; four weaker look-alikes agree on 3.0 (more votes, similar support)
+    per_cluster = [[_candidate("a", 2.0, 0.5), _candidate("x", 3.0, 0.4)],
+                   [_candidate("b", 2.02, 0.5), _candidate("y", 3.03, 0.38)],
+                   [_candidate("c", 1.98, 0.45), _candidate("z", 2.97, 0.35)],
+                   [_candidate("w", 3.01, 0.45), _candidate("v", 5.0, 0.3)]]
+    scales = _consensus_scales(per_cluster, opts)
+    assert len(scales) == 2
+    assert scales[0] == pytest.approx(3.0, rel=0.02) and scales[1] == pytest.approx(2.0, rel=0.02)
+    # a lone weak vote far from both is not a candidate
+    assert all(abs(np.log(s / 5.0)) > 0.1 for s in scales)
+    assert _consensus_scales([[]], opts) == []
+
+
+def test_fits_at_different_scales_are_ranked_by_residuals_in_scene_units():
+    from core.fitting import _rank_at
+    tau = 0.006
+    # the same 3 mm-per-unit residuals look like 1.5 mm at a doubled scale: only a common scale is fair
+    small = _candidate("a", 1.0, 0.0, dist_units=np.full(10, 0.003)).fit
+    large = _candidate("b", 2.0, 0.0, dist_units=np.full(10, 0.006)).fit
+    assert _rank_at(small, 1.0, tau) > _rank_at(large, 1.0, tau)
+    assert _rank_at(large, 1.0, tau) == pytest.approx(0.0)
