@@ -59,8 +59,12 @@ class _Pairs:
     xb: np.ndarray
 
 
-def _track_pairs(obs: Observations, keyframes: list[int]) -> _Pairs:
-    """Each track's consecutive keyframe observations, plus its first with its last."""
+def _track_pairs(obs: Observations, keyframes: list[int], max_pairs: int = 6000) -> _Pairs:
+    """Each track's consecutive keyframe observations, plus its first with its last.
+
+    At most max_pairs, an even stride over the tracks: with 3 unknowns per keyframe a few
+    hundred pairs per keyframe fix the rotations, and the cost of each iteration is per pair.
+    """
     rows = np.concatenate([obs.rows(k) for k in keyframes])
     index = {k: i for i, k in enumerate(keyframes)}
     kf = np.array([index[int(f)] for f in obs.frame[rows]], np.int64)
@@ -76,6 +80,9 @@ def _track_pairs(obs: Observations, keyframes: list[int]) -> _Pairs:
     last = np.flatnonzero(end)
     long = last[last - first[last] >= 2]  # spans three or more keyframes
     a, b = np.concatenate([a, first[long]]), np.concatenate([b, long])
+    if len(a) > max_pairs:
+        keep = np.isin(tr[a], np.unique(tr)[:: int(np.ceil(len(a) / max_pairs))])
+        a, b = a[keep], b[keep]
     return _Pairs(kf[a], kf[b], obs.xy[rows[a]], obs.xy[rows[b]])
 
 
@@ -93,7 +100,7 @@ def _transfer(cam: CameraModel, R_a: np.ndarray, R_b: np.ndarray, xy_a: np.ndarr
     """
     n = np.column_stack([(cam.undistort(xy_a) - [cam.cx, cam.cy]) / cam.f, np.ones(len(xy_a))])
     b_from_a = R_b @ np.transpose(R_a, (0, 2, 1))
-    p = np.einsum("nij,nj->ni", b_from_a, n)
+    p = (b_from_a @ n[:, :, None])[:, :, 0]
     z = np.where(p[:, 2] > 1e-6, p[:, 2], np.nan)
     xn = p[:, :2] / z[:, None]
     r2 = (xn**2).sum(axis=1)
