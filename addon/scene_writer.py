@@ -335,6 +335,7 @@ def write_fitted_objects(scene: bpy.types.Scene, objects: list, gallery) -> list
         obj["ar_inlier_ratio"] = float(fit.inlier_ratio)
         obj["ar_residual_m"] = float(fit.residual_m or 0.0)
         obj["ar_object_index"] = i
+        obj["ar_moving"] = bool(fit.moving)  # it moved during the clip: the pose is where it stood
         proxies = entry.paths("proxy")
         obj["ar_proxy"] = str(Path(gallery.root) / proxies[0]) if proxies else ""
         obj.hide_render = True

@@ -12,8 +12,9 @@ told apart), and each accepted fit finally frees its scale to report the scale i
 Symmetry: declared symmetries shrink the yaw search and are reported as undetermined angles; near-symmetries
 found in the mesh and turned poses that fit about as well are reported as ambiguities in `warnings`.
 
-Not done: detecting objects that moved during the clip (a static cloud cannot show it; `moving` is always False)
-and fitting objects that rest on no detected plane (they are reported as unknown, with a warning).
+Moving objects: the tracker reports the 2D tracks that no static point explains (`core.tracking.moving`); an
+object whose image footprint holds a group of them in several frames is marked `moving`. Not done: fitting objects
+that rest on no detected plane (they are reported as unknown, with a warning).
 """
 from __future__ import annotations
 
@@ -25,7 +26,7 @@ from .camera import invert_rigid
 from .errors import GalleryError, PointCloudError
 from .fitting_cluster import Cluster, find_clusters
 from .fitting_search import PlaneFit, evaluate_fit, fit_on_plane, icp_on_plane, truncated_score, turned_alternatives
-from .fitting_verify import free_space_violations
+from .fitting_verify import free_space_violations, moving_frames
 from .gallery import Gallery, GalleryModel
 from .gallery_symmetry import continuous_axes
 from .progress import CancelFn, ProgressFn, check_cancel, never_cancel, no_progress, sub_progress
@@ -228,11 +229,14 @@ class _ClusterFitter:
 
 def fit_gallery(points_xyz, planes: list, gallery: Gallery, cameras: list | None = None, observations=None,
                 scale_known: bool = True, up=(0.0, 0.0, 1.0), options: FitOptions | None = None,
-                progress: ProgressFn = no_progress, should_cancel: CancelFn = never_cancel) -> list[FittedObject]:
+                progress: ProgressFn = no_progress, should_cancel: CancelFn = never_cancel,
+                moving_observations=None) -> list[FittedObject]:
     """Gallery fits and unknown objects for the clusters of `points_xyz` that rest on `planes`.
 
     cameras: per frame (1-based frame f → cameras[f − 1]) a (world_from_cv_cam 4×4, Intrinsics) or None;
     observations: (M, 4) rows [point index, frame, x, y]. Both enable the free-space check.
+    moving_observations: (K, 4) rows [track, frame, x, y] of tracks that moved by themselves
+    (`Reconstruction.moving_observations`): objects they cover in some frames are marked `moving`.
     """
     opts = options or FitOptions()
     points = np.asarray(points_xyz, dtype=np.float64).reshape(-1, 3)
@@ -291,6 +295,9 @@ def fit_gallery(points_xyz, planes: list, gallery: Gallery, cameras: list | None
                     best_total, best_scale, best_second = total, scale, second
             for i, (view, _, obj) in best_second.items():
                 results[i] = _refine_scale(fitter, view, obj, best_scale) if obj.gallery_id is not None else obj
+    if cameras is not None and moving_observations is not None and len(moving_observations):
+        for obj in results.values():
+            _flag_moving(obj, fitter, cameras, moving_observations)
     progress(1.0, f"{sum(o.gallery_id is not None for o in results.values())} gallery objects, "
                   f"{sum(o.gallery_id is None for o in results.values())} unknown")
     return [results[i] for i in sorted(results)]
@@ -335,6 +342,22 @@ def _consensus_scales(per_cluster: list[list[_Candidate]], opts: FitOptions, win
         if all(abs(centre - c) > 2.0 * window for _, c in out):
             out.append((total, centre))
     return [float(np.exp(c)) for _, c in out]
+
+
+def _flag_moving(obj: FittedObject, fitter: _ClusterFitter, cameras: list, moving_observations,
+                 min_frames: int = 3) -> None:
+    if obj.gallery_id is not None:
+        pts = fitter.models[obj.gallery_id].points
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        m = obj.world_from_object
+    else:
+        (lo, hi), m = obj.bbox_world, np.eye(4)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    frames = moving_frames(corners @ m[:3, :3].T + m[:3, 3], cameras, moving_observations)
+    if len(frames) >= min_frames:
+        obj.moving = True
+        obj.warnings.append(f"features on it moved by themselves in {len(frames)} frames ({frames[0]}–{frames[-1]}): "
+                            "it, or something in front of it, moved during the clip; the fit is of where it stood")
 
 
 def _rank_at(fit: PlaneFit, units_per_m: float, tau_m: float) -> float:

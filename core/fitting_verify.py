@@ -61,3 +61,26 @@ def free_space_violations(model: GalleryModel, world_from_object: np.ndarray, po
     t_max = np.maximum(np.minimum(along + radius, length - margin_m), t_min)
     first = model.solid.first_hit(o, direction, t_min, t_max)
     return int(len(o)), int(np.sum(first < length - margin_m))
+
+
+def moving_frames(corners_world: np.ndarray, cameras: list, moving_observations: np.ndarray,
+                  min_tracks: int = 5) -> list[int]:
+    """Frames in which at least min_tracks independently moving 2D tracks fall inside the image footprint (the
+    bounding rectangle of the projected corners) of an object: it, or something in front of it, moved there."""
+    mov = np.asarray(moving_observations, dtype=np.float64).reshape(-1, 4)
+    out = []
+    for f in np.unique(mov[:, 1]).astype(int).tolist():
+        if not 1 <= f <= len(cameras) or cameras[f - 1] is None:
+            continue
+        world_from_cam, intr = cameras[f - 1]
+        cam_from_world = np.linalg.inv(np.asarray(world_from_cam, dtype=np.float64))
+        x = corners_world @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+        if np.any(x[:, 2] <= 0):
+            continue  # partly behind the camera: no usable footprint
+        u = intr.fx * x[:, 0] / x[:, 2] + intr.cx
+        v = intr.fy * x[:, 1] / x[:, 2] + intr.cy
+        sel = mov[mov[:, 1] == f]
+        inside = (sel[:, 2] >= u.min()) & (sel[:, 2] <= u.max()) & (sel[:, 3] >= v.min()) & (sel[:, 3] <= v.max())
+        if inside.sum() >= min_tracks:
+            out.append(f)
+    return out

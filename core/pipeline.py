@@ -174,7 +174,8 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
         for frame, pose in zip(rec.frames, rec.world_from_cv_cam):
             cameras[frame - 1] = (pose, rec.intrinsics)
         objects = fit_gallery(rec.points_xyz, planes, gallery, cameras, rec.observations, scale_known=False,
-                              progress=sub_progress(progress, 0.35, 1.0), should_cancel=should_cancel)
+                              progress=sub_progress(progress, 0.35, 1.0), should_cancel=should_cancel,
+                              moving_observations=rec.moving_observations)
         factor = scene_scale_m_per_unit(objects)
         if factor:
             rescale = np.diag([factor, factor, factor, 1.0])

@@ -24,6 +24,8 @@ class Reconstruction:
     observations: (M, 4) rows of [point index, frame number, x_px, y_px] in full-resolution
         OpenCV pixel coordinates; each point's rows form one 2D track.
     mode: "full" (6-DoF solve) or "tripod" (rotation only: points lie at unit depth).
+    moving_observations: (K, 4) rows of [track id, frame number, x_px, y_px] of the 2D tracks on things
+        that moved by themselves (no static point explains them); empty when none or not measured.
     scale_m_per_unit: metres per reconstruction unit, once a scale source is known.
     """
 
@@ -38,6 +40,7 @@ class Reconstruction:
     observations: np.ndarray
     mode: str = "full"
     quality: dict = field(default_factory=dict)
+    moving_observations: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.frames = np.asarray(self.frames, dtype=np.int64).reshape(-1)
@@ -48,6 +51,9 @@ class Reconstruction:
         self.points_rgb = np.asarray(self.points_rgb, dtype=np.uint8).reshape(-1, 3)
         self.points_error_px = np.asarray(self.points_error_px, dtype=np.float64).reshape(-1)
         self.observations = np.asarray(self.observations, dtype=np.float64).reshape(-1, 4)
+        self.moving_observations = np.asarray(
+            np.zeros((0, 4)) if self.moving_observations is None else self.moving_observations, dtype=np.float64
+        ).reshape(-1, 4)
         n_f, n_p = len(self.frames), len(self.points_xyz)
         for name, arr, n in (
             ("world_from_cv_cam", self.world_from_cv_cam, n_f),
@@ -77,6 +83,7 @@ class Reconstruction:
             self.intrinsics, self.frames.copy(), poses, self.frame_error_px.copy(),
             self.frame_track_count.copy(), points, self.points_rgb.copy(),
             self.points_error_px.copy(), self.observations.copy(), self.mode, dict(self.quality),
+            self.moving_observations.copy(),
         )
 
     def save_npz(self, path) -> None:
@@ -94,6 +101,7 @@ class Reconstruction:
             points_rgb=self.points_rgb,
             points_error_px=self.points_error_px,
             observations=self.observations,
+            moving_observations=self.moving_observations,
             mode=self.mode,
             quality=json.dumps(self.quality),
         )
@@ -108,4 +116,5 @@ class Reconstruction:
             d["frames"], d["world_from_cv_cam"], d["frame_error_px"], d["frame_track_count"],
             d["points_xyz"], d["points_rgb"], d["points_error_px"], d["observations"],
             str(d["mode"]), json.loads(str(d["quality"])),
+            d["moving_observations"] if "moving_observations" in d.files else None,
         )

@@ -66,7 +66,9 @@ def draw_gallery(layout, context) -> None:
     if fitted:
         col = layout.column(align=True)
         for obj in fitted:
-            col.label(text=f"{obj['ar_gallery_id']}: score {obj.get('ar_score', 0):.2f}", icon="OBJECT_DATA")
+            moved = " (moved during the clip)" if obj.get("ar_moving") else ""
+            col.label(text=f"{obj['ar_gallery_id']}: score {obj.get('ar_score', 0):.2f}{moved}",
+                      icon="ERROR" if moved else "OBJECT_DATA")
         row = layout.row(align=True)
         row.operator("ar_scene.verify_object", icon="CHECKMARK")
         row.operator("ar_scene.refit_object", icon="FILE_REFRESH")

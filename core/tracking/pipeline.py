@@ -16,6 +16,7 @@ from .bundle import CameraModel
 from .frontend import FrontEnd
 from .keyframes import max_motion_px, select_keyframes
 from .mapper import MapperSettings, find_init_pair, solve_full
+from .moving import moving_tracks
 from .observations import Observations
 from .options import TrackOptions
 from .tripod import solve_tripod
@@ -83,6 +84,14 @@ def track(info: FootageInfo, options: TrackOptions | None = None, progress=no_pr
                                   opt.refine_focal, opt.refine_distortion, bundle_all_frames=opt.bundle_all_frames)
         m = solve_full(obs, cam, keyframes, init, settings, solve_progress, should_cancel, warnings)
         rec = _full_reconstruction(m, fe, scale, info)
+        moving = moving_tracks(m.obs, m.poses, m.cam, m.point_of_track >= 0)
+        if len(moving):
+            rows = np.flatnonzero(np.isin(m.obs.track, moving) & np.isin(m.obs.frame, rec.frames))
+            rec.moving_observations = np.column_stack([m.obs.track[rows], m.obs.frame[rows],
+                                                       _to_full_px(m.obs.xy[rows], scale)])
+            warnings.append(f"{len(moving)} tracks move by themselves (a moving object or person) in frames "
+                            f"{_ranges(np.unique(m.obs.frame[rows]))}; they were left out of the solve")
+        rec.quality["moving_tracks"] = int(len(moving))
         rec.quality.update(m.selection)
         rec.quality["focal_refined"] = m.selection["intrinsics_model"] != "prior"
         rec.quality["mode_reason"] = (f"parallax: initialised on frames {init.frame_a} and {init.frame_b} "

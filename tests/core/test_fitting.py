@@ -262,3 +262,41 @@ def test_fits_at_different_scales_are_ranked_by_residuals_in_scene_units():
     large = _candidate("b", 2.0, 0.0, dist_units=np.full(10, 0.006)).fit
     assert _rank_at(small, 1.0, tau) > _rank_at(large, 1.0, tau)
     assert _rank_at(large, 1.0, tau) == pytest.approx(0.0)
+
+
+def _world_from_cam_looking_at(eye, target=(0.0, 0.0, 0.05)) -> np.ndarray:
+    z = np.asarray(target, float) - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    m = np.eye(4)
+    m[:3, :3] = np.column_stack([x, np.cross(z, x), z])  # OpenCV axes: x right, y down, z forward
+    m[:3, 3] = eye
+    return m
+
+
+def test_an_object_covered_by_moving_tracks_is_marked_moving(gallery):
+    rng = np.random.default_rng(12)
+    drill, box = gallery.load_model("ycbpowerdrill"), gallery.load_model("ycbgelatinbox")
+    t_drill, t_box = _pose(drill, 0, 37.0, (0.25, 0.1)), _pose(box, 0, -64.0, (-0.2, -0.15))
+    points, planes = _scene([(drill.points, t_drill, 200), (box.points, t_box, 120)], rng)
+    intr = Intrinsics.phone_default(1920, 1080)
+    cameras = [(_world_from_cam_looking_at(np.array([1.2 * np.cos(a), 1.2 * np.sin(a), 0.6])), intr)
+               for a in np.linspace(0, 2 * np.pi, 10, endpoint=False)]
+    drill_centre = trimesh.transform_points(drill.center[None], t_drill)[0]
+    rows = []
+    for f in range(3, 9):  # eight tracks on the drill that move by themselves in frames 3–8
+        cam_from_world = np.linalg.inv(cameras[f - 1][0])
+        c = cam_from_world[:3, :3] @ drill_centre + cam_from_world[:3, 3]
+        u, v = intr.fx * c[0] / c[2] + intr.cx, intr.fy * c[1] / c[2] + intr.cy
+        rows += [[k, f, u + rng.uniform(-10, 10), v + rng.uniform(-10, 10)] for k in range(8)]
+    moving = np.array(rows)
+    fits = fit_gallery(points, planes, gallery, cameras=cameras, scale_known=True, moving_observations=moving)
+    by_id = {f.gallery_id: f for f in fits}
+    assert by_id["ycbpowerdrill"].moving and any("moved by themselves" in w for w in by_id["ycbpowerdrill"].warnings)
+    assert not by_id["ycbgelatinbox"].moving
+    assert by_id["ycbpowerdrill"].to_report()["moving"] is True
+    # two frames are not enough to call it moving
+    few = moving[moving[:, 1] < 5]
+    fits = fit_gallery(points, planes, gallery, cameras=cameras, scale_known=True, moving_observations=few)
+    assert not any(f.moving for f in fits)

@@ -155,6 +155,32 @@ def test_orbit_is_solved_with_self_calibrated_focal(orbit, tmp_path):
     # observations are full-resolution pixels and reproject onto their points
     assert rec.observations[:, 2].max() < W and rec.observations[:, 3].max() < H
     assert len(rec.points_xyz) > 200 and np.median(rec.points_error_px) < 0.5
+    assert rec.quality["moving_tracks"] == 0 and len(rec.moving_observations) == 0  # a still room
+
+
+def test_an_object_moving_across_the_view_is_reported_and_kept_out_of_the_solve(orbit, tmp_path):
+    poses, images = orbit
+    rng = np.random.default_rng(11)
+    patch = cv2.resize(_texture(rng, 64), (54, 54), interpolation=cv2.INTER_AREA)
+    corners, moved = [], []
+    for i, img in enumerate(images):  # a textured card sliding down and left in front of the room
+        x, y = 200 - 3 * i, 20 + 3 * i
+        img = img.copy()
+        img[y:y + 54, x:x + 54] = patch
+        corners.append((x, y))
+        moved.append(img)
+    info = open_footage(write_sequence(tmp_path / "moving", moved))
+    rec = track(info, TrackOptions(proxy_max_side=W))
+    gt_c = np.array([-p[:3, :3].T @ p[:3, 3] for p in poses])
+    assert len(rec.frames) == 24
+    assert umeyama_ate(rec.world_from_cv_cam[:, :3, 3], gt_c) < 0.0025 * _path_length(poses)
+    assert rec.quality["moving_tracks"] >= 10
+    assert any("move by themselves" in w for w in rec.quality["warnings"])
+    frame_i = rec.moving_observations[:, 1].astype(int) - 1
+    x0, y0 = np.array(corners)[frame_i].T
+    u, v = rec.moving_observations[:, 2], rec.moving_observations[:, 3]
+    inside = (u > x0 - 2) & (u < x0 + 56) & (v > y0 - 2) & (v < y0 + 56)
+    assert inside.mean() > 0.95
 
 
 def test_tracks_are_refound_after_black_frames(orbit, tmp_path):
