@@ -7,7 +7,7 @@ PLATFORM := $(shell $(PY) -c "import platform as p; s={'Linux':'linux','Windows'
 ZIP := dist/ar_scene_author-$(VERSION)-$(PLATFORM).zip
 SOURCES := $(shell find __init__.py blender_manifest.toml addon operators panels core blend_assets -type f -not -path '*/__pycache__/*' 2>/dev/null)
 
-.PHONY: venv dist dist-all demo test test-core bench-tracking bench-planes bench-gallery bench-occlusion bench-sidecars clean
+.PHONY: venv dist dist-all demo test test-core bench-tracking bench-planes bench-gallery bench-occlusion bench-sidecars bench-drift clean
 
 venv: $(VENV)/.stamp
 $(VENV)/.stamp: requirements.lock
@@ -48,6 +48,9 @@ bench-occlusion: $(VENV)/.stamp
 
 bench-sidecars: $(VENV)/.stamp
 	$(VPY) bench/sidecars.py
+
+bench-drift: $(VENV)/.stamp
+	$(VPY) bench/track_drift.py
 
 clean:
 	rm -rf build dist out .blender_user

@@ -50,7 +50,7 @@ QUICK_CLIPS = {
     "quick_orbit_640": dict(width=640, height=360, frames=40, motion="orbit", focal_mm=22.1, seed=21, samples=6),
     "quick_pan_640": dict(width=640, height=360, frames=40, motion="pan", focal_mm=26.0, seed=22, samples=6),
 }
-COMMON = dict(objects="3", distractors=2, fps=30)
+COMMON = dict(objects="3", distractors=2, fps=30, fixed_noise=False)
 
 
 def ensure_clip(name: str, recipe: dict) -> Path:

@@ -45,6 +45,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--motion-blur", action="store_true")
     ap.add_argument("--noise", type=float, default=0.0, help="gaussian sensor noise sigma, as a fraction of 255")
     ap.add_argument("--samples", type=int, default=8)
+    ap.add_argument("--fixed-noise", action="store_true",
+                    help="the same render-noise pattern on every frame (Cycles' seed not animated); the default "
+                         "draws new noise per frame, as a camera sensor does: a pattern fixed to the screen drags "
+                         "every tracker's features towards standing still")
     ap.add_argument("--objects", default="3", help="comma-separated YCB names, or a count to pick at random")
     ap.add_argument("--distractors", type=int, default=1)
     ap.add_argument("--ycb-dir", type=Path, default=REPO.parent / "shared" / "data" / "ycb")
@@ -140,7 +144,8 @@ def generate(args) -> dict:
         mat = textured_material(f"mat_{p.name}", rng_obj_mat, "object", scale=3.0)
         bs.add_mesh(p.name, p.mesh, p.world_from_object, mat, smooth=True, pass_index=mask_ids[p.name])
     bs.add_camera(args.width, args.height, args.focal_mm, poses)
-    bs.configure_render(args.width, args.height, args.frames, args.fps, args.samples, args.motion_blur, args.seed)
+    bs.configure_render(args.width, args.height, args.frames, args.fps, args.samples, args.motion_blur, args.seed,
+                       animated_noise=not args.fixed_noise)
     pass_dir = Path(tempfile.mkdtemp(prefix="clip_passes_"))
     bs.add_pass_outputs(pass_dir, args.depth, args.masks)
     t_setup = time.perf_counter()

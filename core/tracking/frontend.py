@@ -18,8 +18,9 @@ from .tracks import TrackTable
 
 _LK = dict(winSize=(21, 21), maxLevel=3,
            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
-# anchored refinement starts at the frame-to-frame result: one pyramid level, tighter convergence
-_LK_ANCHOR = dict(winSize=(21, 21), maxLevel=1, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+# anchored refinement starts at the frame-to-frame result: one pyramid level, tighter convergence (the
+# window is chosen per clip, see FrontEnd.anchor_window)
+_LK_ANCHOR = dict(maxLevel=1, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
                   criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.003))
 
 
@@ -35,9 +36,17 @@ class FrontEndResult:
 class FrontEnd:
     """Feeds frames one at a time; `finish()` returns the track table."""
 
+    #: Anchor windows (px): the small one unless the footage is noisy. The anchor view is up to anchor_frames
+    #: away, and a translation-only match of a large patch across that much change of viewpoint drifts with
+    #: the patch's perspective distortion (bench/track_drift.py: 21 px windows drift about twice as far over
+    #: 20-40 frames as 11 px ones); under heavy sensor noise a small window averages too few pixels.
+    ANCHOR_WINDOWS = (11, 21)
+    #: Median KLT residual (mean absolute grey-level difference per pixel) above which footage is noisy.
+    NOISY_RESIDUAL = 4.0
+
     def __init__(self, width: int, height: int, max_tracks: int = 900, cells_long_side: int = 20,
                  fb_max_px: float = 0.7, relocalize_frames: int = 30, anchor_frames: int = 10,
-                 anchor_agree_px: float = 1.0, described_views: int = 4) -> None:
+                 anchor_agree_px: float = 1.0, described_views: int = 4, anchor_window: int | None = None) -> None:
         self.size = (width, height)
         self.cell = max(width, height) / cells_long_side
         self.grid = (int(np.ceil(width / self.cell)), int(np.ceil(height / self.cell)))
@@ -63,6 +72,9 @@ class FrontEnd:
         self.remembered: relocalize.View | None = None  # last good view while tracking is broken
         self.described: list[relocalize.View] = []  # the last few frames described for re-finding
         self.described_views = described_views
+        self.anchor_window = anchor_window or self.ANCHOR_WINDOWS[0]
+        # anchor residuals until the window is decided (None: decided, or fixed by the caller)
+        self._residuals: list[np.ndarray] | None = [] if anchor_window is None else None
 
     def add_frame(self, frame: int, bgr: np.ndarray) -> None:
         gray = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY) if bgr.ndim == 3 else bgr
@@ -129,14 +141,30 @@ class FrontEnd:
                 continue
             sel = np.flatnonzero(self.anchor == a)
             guess = self.pts[sel].reshape(-1, 1, 2).copy()
-            p, st, _ = cv2.calcOpticalFlowPyrLK(self.ring[a], gray, self.anchor_xy[sel].reshape(-1, 1, 2),
-                                                guess, **_LK_ANCHOR)
+            p, st, err = cv2.calcOpticalFlowPyrLK(self.ring[a], gray, self.anchor_xy[sel].reshape(-1, 1, 2),
+                                                  guess, winSize=(self.anchor_window,) * 2, **_LK_ANCHOR)
             p = p.reshape(-1, 2)
+            if self._residuals is not None:
+                self._residuals.append(err.ravel()[st.ravel() == 1])
             agree = (st.ravel() == 1) & (np.linalg.norm(p - self.pts[sel], axis=1) < self.anchor_agree_px)
             self.pts[sel[agree]] = p[agree]
             confirmed[sel[agree]] = True
             disagreed[sel[~agree]] = True
+        self._choose_anchor_window()
         return confirmed, disagreed
+
+    def _choose_anchor_window(self, samples: int = 300) -> None:
+        """Once enough tracks were re-aligned, keep the small window or, on noisy footage, switch to the
+        large one for the rest of the clip (one choice per clip: a track switching between the two would
+        jump between their different errors)."""
+        if self._residuals is None:
+            return
+        res = np.concatenate(self._residuals) if self._residuals else np.zeros(0)
+        if len(res) < samples:
+            return
+        if np.median(res) > self.NOISY_RESIDUAL:
+            self.anchor_window = self.ANCHOR_WINDOWS[1]
+        self._residuals = None
 
     def _refind(self, frame: int, bgr: np.ndarray, cur: relocalize.View, broken: bool) -> None:
         """Continue lost tracks by SIFT matching against the previous frame or a remembered view,

@@ -31,3 +31,14 @@ def test_anchored_tracks_do_not_random_walk():
     median, p90, n = _track_shifted_texture(anchor_frames=10)
     assert n > 150
     assert median < 0.16 and p90 < 0.32
+
+
+def test_anchor_window_is_small_on_clean_footage_and_large_on_noisy():
+    tex = _texture(np.random.default_rng(0), 640)
+    for noise, window in ((1.0, FrontEnd.ANCHOR_WINDOWS[0]), (12.0, FrontEnd.ANCHOR_WINDOWS[1])):
+        rng = np.random.default_rng(2)
+        fe = FrontEnd(320, 180, 300, 10)
+        for i in range(8):
+            img = cv2.warpAffine(tex, np.float32([[1, 0, -40 - 0.7 * i], [0, 1, -30]]), (320, 180), flags=cv2.INTER_CUBIC)
+            fe.add_frame(i + 1, np.clip(img + rng.normal(0, noise, img.shape), 0, 255).astype(np.uint8))
+        assert fe.anchor_window == window, noise

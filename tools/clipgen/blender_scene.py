@@ -88,7 +88,7 @@ def add_camera(width: int, height: int, focal_mm: float, poses: np.ndarray) -> b
 
 
 def configure_render(width: int, height: int, frames: int, fps: int, samples: int, motion_blur: bool,
-                     seed: int) -> None:
+                     seed: int, animated_noise: bool = True) -> None:
     s = bpy.context.scene
     s.render.engine = "CYCLES"
     s.cycles.device = "CPU"
@@ -104,6 +104,7 @@ def configure_render(width: int, height: int, frames: int, fps: int, samples: in
     s.cycles.transparent_max_bounces = 2
     s.cycles.caustics_reflective = s.cycles.caustics_refractive = False
     s.cycles.seed = seed
+    s.cycles.use_animated_seed = animated_noise  # new sampling noise each frame, like sensor noise
     s.render.use_persistent_data = True
     s.render.resolution_x, s.render.resolution_y, s.render.resolution_percentage = width, height, 100
     s.render.pixel_aspect_x = s.render.pixel_aspect_y = 1.0
