@@ -27,7 +27,7 @@ from .occluders import gallery_occluder, plane_occluder, unknown_object_occluder
 from .orient import ScaleHint, orient_scene, relabel_planes, transform_plane
 from .planes import detect_planes
 from .sidecar_align import align_to_frames, align_track, angular_speed_from_gyro
-from .sidecar_use import gravity_from_imu, scale_hint_centres
+from .sidecar_use import gravity_from_imu, phone_from_tracker, refine_with_phone_priors, scale_hint_centres
 from .sidecars import ImuLog, PhoneTrack, is_capture_folder, load_capture, load_sidecar
 from .tracking import TrackOptions, track
 
@@ -145,14 +145,15 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
     height); fits are made with unknown scale in that frame, and the scale they imply is then
     applied about the origin (which lies on the floor, so the floor stays at z = 0).
     """
-    rec = result.tracked
     t0 = time.perf_counter()
+    rec, phone_from_tracked = _refine_with_phone(result, result.tracked)
+    check_cancel(should_cancel)
     progress(0.0, "Detecting planes")
     detection = detect_planes(rec.points_xyz, progress=sub_progress(progress, 0.0, 0.3), should_cancel=should_cancel)
     gravity, scale_hint = _sidecar_hints(result, rec)
     orientation = orient_scene(rec.points_xyz, list(detection), rec.world_from_cv_cam, scale=scale_hint,
                                gravity=gravity)
-    world_from_recon = orientation.new_from_old
+    world_from_recon = orientation.new_from_old @ phone_from_tracked
     rec = rec.transformed(world_from_recon)
     planes = relabel_planes([transform_plane(p, world_from_recon) for p in detection])
     # detection guesses up from the planes alone; orientation's own up (cameras, gravity) supersedes it
@@ -198,6 +199,18 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
     result.orientation = report
     result.world_from_recon = world_from_recon
     progress(1.0, "Oriented")
+
+
+def _refine_with_phone(result: CoreResult, rec: Reconstruction) -> tuple[Reconstruction, np.ndarray]:
+    """With phone poses: the track bundle-adjusted with them as priors, in the phone's metric world, and the
+    similarity that took the tracker's world there (identity without phone poses, or for a tripod solve)."""
+    if result.phone_track is None or rec.mode != "full":
+        return rec, np.eye(4)
+    alignment = align_track(result.phone_track, result.footage.timestamps_s, rec=rec, imu=result.imu)
+    refined, report = refine_with_phone_priors(result.phone_track, rec, alignment)
+    result.sidecar = {**(result.sidecar or {}), "phone_priors": report}
+    phone_from_tracked, _, _ = phone_from_tracker(result.phone_track, rec, alignment)
+    return refined, phone_from_tracked
 
 
 def _sidecar_hints(result: CoreResult, rec: Reconstruction):

@@ -143,3 +143,36 @@ def test_metric_scale_from_phone_poses(capture, frame_times, tracker):
                             rec.observations, mode="tripod")
     with pytest.raises(SidecarError, match="tripod"):
         metric_scale_from_phone(capture.track, tripod)
+
+
+def test_phone_poses_as_bundle_adjustment_priors(capture, truth, frame_times):
+    """The refined track lands in the phone's metric world and is closer to the truth than the phone's own
+    drifting poses, at metric scale (rigid alignment only: no scale is fitted to the truth)."""
+    from core.footage import open_footage
+    from core.sidecar_use import refine_with_phone_priors
+    from core.tracking import track
+
+    gt = json.loads((DATA / "clips" / "orbit_320" / "ground_truth.json").read_text())
+    clip = opencv_from_blender_cam(np.array([f["world_from_cam"] for f in gt["frames"]]))
+    rec = track(open_footage(DATA / "clips" / "orbit_320" / "clip.mp4"))
+    al = align_track(capture.track, frame_times)
+    refined, report = refine_with_phone_priors(capture.track, rec, al)
+    assert report["prior_frames"] == len(rec.frames) and 0.005 <= report["prior_std_m"] < 0.05
+    assert refined.quality["phone_priors"] == report
+
+    def rigid_rmse(centres, frames):
+        from core.camera import umeyama
+        true = clip[frames - 1, :3, 3]
+        m = umeyama(centres, true, with_scale=False)
+        return float(np.sqrt(np.mean(np.sum((centres @ m[:3, :3].T + m[:3, 3] - true) ** 2, axis=1))))
+
+    phone = rigid_rmse(capture.track.world_from_cam[:, :3, 3], np.arange(1, truth["frame_count"] + 1))
+    ours = rigid_rmse(refined.world_from_cv_cam[:, :3, 3], refined.frames)
+    assert ours < 0.9 * phone  # metric, and better than the phone alone
+    # points moved with the cameras: they still reproject onto their observations
+    cam_from_world = np.linalg.inv(refined.world_from_cv_cam)
+    obs = refined.observations
+    i = np.searchsorted(refined.frames, obs[:, 1].astype(int))
+    x = np.einsum("nij,nj->ni", cam_from_world[i, :3, :3], refined.points_xyz[obs[:, 0].astype(int)]) + cam_from_world[i, :3, 3]
+    uv = x[:, :2] / x[:, 2:3] * refined.intrinsics.fx + [refined.intrinsics.cx, refined.intrinsics.cy]
+    assert np.median(np.linalg.norm(uv - obs[:, 2:4], axis=1)) < 0.5
