@@ -153,9 +153,9 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
     gravity, scale_hint = _sidecar_hints(result, rec)
     orientation = orient_scene(rec.points_xyz, list(detection), rec.world_from_cv_cam, scale=scale_hint,
                                gravity=gravity)
+    rec = rec.transformed(orientation.new_from_old)
+    planes = relabel_planes([transform_plane(p, orientation.new_from_old) for p in detection])
     world_from_recon = orientation.new_from_old @ phone_from_tracked
-    rec = rec.transformed(world_from_recon)
-    planes = relabel_planes([transform_plane(p, world_from_recon) for p in detection])
     # detection guesses up from the planes alone; orientation's own up (cameras, gravity) supersedes it
     warnings = [w for w in detection.warnings if not w.startswith("up guessed")] + list(orientation.warnings)
     report = orientation.to_report()

@@ -123,8 +123,10 @@ def test_phone_capture_folder_gives_gravity_and_metric_scale(cli, tmp_path):
     assert cli("process", DATA / "sidecars" / "orbit_320" / "stray", "--out", out) == 0
     report = json.loads((out / "report.json").read_text())
     assert report["sidecar"]["alignment"]["fraction_matched"] == 1.0
+    assert report["sidecar"]["phone_priors"]["prior_frames"] == 40  # the phone's poses entered the adjustment
     assert report["up"]["source"] == "gravity" and report["scale"]["source"] == "sidecar_poses"
-    planes = {p["label"]: p for p in report["planes"] if p["label"] in ("floor", "table")}
+    planes = {label: max((p for p in report["planes"] if p["label"] == label), key=lambda p: p["inliers"])
+              for label in ("floor", "table")}  # the best supported: sparse strays can form a thin "table"
     x, y, _ = np.mean(planes["table"]["polygon"], axis=0)  # compare both planes under the table's centre
 
     def height(p):
