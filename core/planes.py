@@ -302,7 +302,10 @@ def detect_planes(points_xyz, options: PlaneOptions | None = None, up=None,
             found.append(plane)
             queue.insert(0, region)
 
-    if np.mean(owner >= 0) < 0.5:  # region growing failed on most of the cloud: a sparse, noisy one
+    if np.mean(owner >= 0) < 0.5 or len(sub) < 20_000:
+        # Region growing failed on most of the cloud (a sparse, noisy one), or the cloud is sparse
+        # enough that a smaller surface (a table top among the floor's and walls' points) has normals
+        # too noisy to grow: search what no plane owns.
         progress(0.6, "searching the remaining points")
         found += _msac_planes(sub, owner, knn, found, threshold / 3.0, rng, opts, sub_support, should_cancel)
     progress(0.7, "merging planes")
