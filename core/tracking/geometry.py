@@ -26,14 +26,24 @@ def two_view(xy0: np.ndarray, xy1: np.ndarray, K: np.ndarray, threshold_px: floa
     E, mask = cv2.findEssentialMat(xy0, xy1, K, method=cv2.USAC_MAGSAC, prob=0.9999, threshold=threshold_px)
     if E is None or E.shape != (3, 3) or mask is None:
         return None
-    inl = mask.ravel().astype(bool)
-    n, R, t, pose_mask = cv2.recoverPose(E, xy0[inl], xy1[inl], K)
-    if n < 15:
+    inl = np.flatnonzero(mask.ravel())
+    if len(inl) < 15:
+        return None
+    # the cheirality vote needs a couple of hundred points, not all of them
+    vote = inl[:: max(1, len(inl) // 200)]
+    n, R, t, _ = cv2.recoverPose(E, xy0[vote], xy1[vote], K)
+    if n < min(15, len(vote)):
+        return None
+    t = t.ravel() / np.linalg.norm(t)
+    X = triangulate(K, np.eye(3), np.zeros(3), R, t, xy0[inl], xy1[inl])
+    depth0, depth1 = X[:, 2], (X @ R.T + t)[:, 2]
+    # in front of both cameras and nearer than 50 baselines (recoverPose's own test)
+    front = np.isfinite(depth0) & (depth0 > 0) & (depth1 > 0) & (depth0 < 50.0)
+    if front.sum() < 15:
         return None
     good = np.zeros(len(xy0), bool)
-    good[np.flatnonzero(inl)[pose_mask.ravel() > 0]] = True
-    t = t.ravel() / np.linalg.norm(t)
-    X = triangulate(K, np.eye(3), np.zeros(3), R, t, xy0[good], xy1[good])
+    good[inl[front]] = True
+    X = X[front]
     angles = triangulation_angle_deg(np.zeros(3), -R.T @ t, X)
     # share of the pose inliers a homography explains (a pure rotation with a wrong focal still
     # fits an essential matrix with apparent parallax, but always fits a homography); measured
