@@ -121,7 +121,7 @@ def write_report(rows: list[dict]) -> None:
             rot = (f"{_fmt(r.get('rotation_median_deg'))} / {_fmt(r.get('rotation_max_deg'))}"
                    if r.get("rotation_median_deg") is not None else "–")
             note = (r.get("error") or "")[:120].replace("|", "/") or (f"mode {r['mode']}" if r.get("mode") else "")
-            lines.append(f"| {r['system']} | {_fmt(r.get('frames_registered_pct'), 1)} | {_fmt(r.get('ate_pct'))} | "
+            lines.append(f"| {r['system']} | {_fmt(r.get('frames_registered_pct'), 1)} | {_fmt(r.get('ate_pct'), 3)} | "
                          f"{_fmt(r.get('reprojection_px'))} | {_fmt(r.get('focal_error_pct'), 1)} | "
                          f"{_fmt(r.get('wall_s'), 1)} | {_fmt(r.get('fps'))} | {_fmt(r.get('peak_mb'))} | "
                          f"{_fmt(r.get('drift_px'))} | {_fmt(r.get('jitter_px'))} | {rot} | {note} |")
