@@ -19,6 +19,7 @@ class SupportPlane:
     offset: float  # normal · x + offset = 0
     tolerance: float  # points closer than this belong to the plane (scene units)
     label: str = ""
+    footprint: tuple[np.ndarray, np.ndarray] | None = None  # bounding box (lo, hi) of its inliers
 
     def height(self, points: np.ndarray) -> np.ndarray:
         return points @ self.normal + self.offset
@@ -60,8 +61,12 @@ def prepare_planes(points: np.ndarray, planes: list, up: np.ndarray, metric: boo
         n, d = n / norm, float(p.offset) / norm
         if n @ up < 0:
             n, d = -n, -d
-        sp = SupportPlane(n, d, _plane_tolerance(points, n, d, getattr(p, "inlier_indices", None), metric),
-                          str(getattr(p, "label", "")))
+        inliers = getattr(p, "inlier_indices", None)
+        footprint = None
+        if inliers is not None and len(inliers):
+            footprint = (points[inliers].min(axis=0), points[inliers].max(axis=0))
+        sp = SupportPlane(n, d, _plane_tolerance(points, n, d, inliers, metric), str(getattr(p, "label", "")),
+                          footprint)
         all_planes.append(sp)
         if n @ up >= np.cos(np.radians(max_tilt_deg)):
             horizontal.append(sp)
@@ -69,13 +74,19 @@ def prepare_planes(points: np.ndarray, planes: list, up: np.ndarray, metric: boo
 
 
 def object_candidates(points: np.ndarray, planes: list, all_planes: list[SupportPlane]) -> np.ndarray:
-    """Indices of points that are no plane's inliers and not on (or just under) any plane."""
+    """Indices of points that are no plane's inliers and not on any plane where the plane is (within its
+    inliers' bounding box grown by its band: a small plane, such as a table's side, does not cut a slab
+    through the objects beyond its edge)."""
     keep = np.ones(len(points), dtype=bool)
     for p, sp in zip(planes, all_planes):
         idx = np.asarray(getattr(p, "inlier_indices", None) if getattr(p, "inlier_indices", None) is not None else [],
                          dtype=np.int64)
         keep[idx] = False
-        keep &= np.abs(sp.height(points)) > sp.tolerance
+        on = np.abs(sp.height(points)) <= sp.tolerance
+        if len(idx):
+            lo, hi = points[idx].min(axis=0) - sp.tolerance, points[idx].max(axis=0) + sp.tolerance
+            on &= np.all((points >= lo) & (points <= hi), axis=1)
+        keep &= ~on
     return np.flatnonzero(keep)
 
 
@@ -127,4 +138,36 @@ def find_clusters(points: np.ndarray, planes: list, up: np.ndarray, metric: bool
         cand = cand[lowest.height(points[cand]) > 0]
     sub = points[cand]
     radius = cluster_radius(sub, metric)
-    return [Cluster(cand[g], find_support(sub[g], horizontal)) for g in euclidean_clusters(sub, radius, min_points)]
+    clusters = []
+    for g in euclidean_clusters(sub, radius, min_points):
+        support = find_support(sub[g], horizontal)
+        if support is None:
+            clusters += _split_by_support(cand[g], points, horizontal, radius, min_points)
+        else:
+            clusters.append(Cluster(cand[g], support))
+    return clusters
+
+
+def _split_by_support(indices: np.ndarray, points: np.ndarray, horizontal: list[SupportPlane], radius: float,
+                      min_points: int) -> list[Cluster]:
+    """A cluster resting on no plane may be objects on a table joined to the table's own edge and legs
+    below its top: the points above each plane's footprint are clustered again on their own, highest
+    plane first; what is left stays one unsupported cluster."""
+    out, left = [], indices
+    for sp in sorted(horizontal, key=lambda p: p.offset):  # highest first (normal up: offset = −height)
+        if sp.footprint is None or not len(left):
+            continue
+        lo, hi = sp.footprint
+        p = points[left]
+        inside = np.all((p[:, :2] >= lo[:2] - radius) & (p[:, :2] <= hi[:2] + radius), axis=1)
+        above = np.flatnonzero((sp.height(p) > sp.tolerance) & inside)
+        taken = np.zeros(len(left), bool)
+        for g in euclidean_clusters(p[above], radius, min_points):
+            members = above[g]
+            if find_support(p[members], [sp]) is sp:
+                out.append(Cluster(left[members], sp))
+                taken[members] = True
+        left = left[~taken]
+    if len(left) >= min_points:
+        out.append(Cluster(left, None))
+    return out
