@@ -96,7 +96,7 @@ def apply_to_scene(scene: bpy.types.Scene, result: pipeline.CoreResult) -> Appli
     if result.stages.get("orient") and result.stages["orient"].status != "skipped":
         scene_writer.ensure_lighting(scene)
         applied.passive_bodies = rigid_bodies.build_passive_proxies(scene, result.planes, result.objects,
-                                                                    result.gallery)
+                                                                    result.gallery, result.occluders)
         compositing.setup_render(scene)
         compositing.setup_compositor(scene, clip, distorted=_is_distorted(result))
     return applied

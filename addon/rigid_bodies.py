@@ -49,8 +49,12 @@ def _proxy_parts(gallery, entry) -> list[np.ndarray]:
             for p in entry.paths("proxy")]
 
 
-def build_passive_proxies(scene: bpy.types.Scene, planes: list, objects: list, gallery) -> list[physics.Body]:
-    """Passive proxies in the "AR Physics" collection (hidden in renders); returns them as core bodies."""
+def build_passive_proxies(scene: bpy.types.Scene, planes: list, objects: list, gallery,
+                          occluders: list = ()) -> list[physics.Body]:
+    """Passive proxies in the "AR Physics" collection (hidden in renders); returns them as core bodies.
+
+    Support planes become slabs, fitted objects their gallery entry's convex parts, and unknown objects
+    (`occluders` of kind "unknown") their closed occluder mesh, so virtual things land on them too."""
     coll = scene_writer.generated_collection(scene, "physics")
     scene_writer.clear_generated(coll)
     ensure_world(scene)
@@ -77,6 +81,14 @@ def build_passive_proxies(scene: bpy.types.Scene, planes: list, objects: list, g
             _add_rigid_body(obj, "PASSIVE", "CONVEX_HULL")
         bodies.append(physics.Body(f"AR Physics {entry.name}", "passive", "convex_parts",
                                    np.asarray(fit.world_from_object, dtype=np.float64), parts=parts))
+    for occ in occluders:
+        if occ.kind != "unknown":
+            continue
+        obj = scene_writer.new_object(f"AR Physics {occ.name}",
+                                       scene_writer.mesh_from_arrays(f"AR Physics {occ.name}", occ.vertices,
+                                                                     occ.faces), coll)
+        _add_rigid_body(obj, "PASSIVE", "MESH")
+        bodies.append(physics.Body(obj.name, "passive", "mesh", np.eye(4), occ.vertices, occ.faces))
     for obj in coll.objects:
         obj.hide_render = True
         obj.display_type = "WIRE"

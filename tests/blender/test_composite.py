@@ -85,3 +85,31 @@ def test_preview_composites_over_the_footage(processed):
     _, first = src.read()
     # with nothing in the Virtual collection the composite is the footage (up to video coding)
     assert np.abs(frames[0].astype(int) - first.astype(int)).mean() < 6
+
+
+def test_a_virtual_ball_lands_on_an_unknown_object(processed):
+    """Unknown objects (no gallery entry) are passive bodies too: their closed occluder mesh."""
+    bpy, report, _ = processed
+    occluders = import_module(f"{PKG}.core.occluders")
+    virtual = import_module(f"{PKG}.addon.virtual")
+    rigid = import_module(f"{PKG}.addon.rigid_bodies")
+    pipeline = import_module(f"{PKG}.core.pipeline")
+    scene = bpy.context.scene
+    core = pipeline.run_core(str(ORBIT), pipeline.ProcessOptions())
+    table = next(p for p in core.planes if p.label == "table")
+    centre = np.mean(table.polygon, axis=0)
+    up = table.normal / np.linalg.norm(table.normal)
+    up = up if up[2] > 0 else -up
+    corners = np.array([[x, y, 0.0] for x in (-0.05, 0.05) for y in (-0.05, 0.05)])
+    box_points = np.concatenate([centre + corners, centre + corners + 0.1 * up])  # a 10 cm cube on the table
+    v, f = occluders.convex_hull_mesh(box_points)
+    unknown = occluders.OccluderMesh("box", "unknown", v, f)
+    monkey, ball = virtual.add_demo_samples(scene, centre + [0.3, 0, 0], centre)
+    bpy.data.objects.remove(monkey)
+    passive = rigid.build_passive_proxies(scene, core.planes, [], None, [unknown])
+    assert any(b.name.endswith("box") for b in passive)
+    assert rigid.simulate(scene, passive) == "pybullet"
+    scene.frame_set(scene.frame_end)
+    radius = ball.dimensions[2] / 2
+    height = float(up @ (np.array(ball.matrix_world.translation) - centre)) - radius
+    assert abs(height - 0.1) < 0.005  # resting on the box's top, not on the table under it
