@@ -302,19 +302,12 @@ def test_background_job_runs_reports_progress_and_cancels(bpy):
     background = import_module(f"{PKG}.addon.background")
     errors = import_module(f"{PKG}.core.errors")
 
-    def work(progress, should_cancel):
-        for i in range(200):
-            progress(i / 200, f"step {i}")
-            if should_cancel():
-                raise errors.Cancelled("cancelled by the user")
-            time.sleep(0.005)
-        return "done"
-
+    work = _slow_job(errors)
     job = background.BackgroundJob(work)
     assert job.wait(10) and job.result() == "done" and job.fraction > 0.9
     job = background.BackgroundJob(work)
     time.sleep(0.05)
-    assert not job.done and 0 < job.fraction < 1 and job.message.startswith("step")
+    assert not job.done and 0 < job.fraction < 1 and job.message.startswith("Step")
     job.cancel()
     assert job.wait(10)
     with pytest.raises(errors.Cancelled):
