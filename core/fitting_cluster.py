@@ -83,9 +83,9 @@ def object_candidates(points: np.ndarray, planes: list, all_planes: list[Support
                          dtype=np.int64)
         keep[idx] = False
         on = np.abs(sp.height(points)) <= sp.tolerance
-        if len(idx):
-            lo, hi = points[idx].min(axis=0) - sp.tolerance, points[idx].max(axis=0) + sp.tolerance
-            on &= np.all((points >= lo) & (points <= hi), axis=1)
+        if sp.footprint is not None:
+            lo, hi = sp.footprint
+            on &= np.all((points >= lo - sp.tolerance) & (points <= hi + sp.tolerance), axis=1)
         keep &= ~on
     return np.flatnonzero(keep)
 

@@ -8,6 +8,8 @@ Targets inside the solid or within the margin of its surface are skipped: noisy 
 from __future__ import annotations
 
 import numpy as np
+
+from .camera import invert_rigid, project
 from .gallery import GalleryModel
 
 
@@ -73,12 +75,10 @@ def moving_frames(corners_world: np.ndarray, cameras: list, moving_observations:
         if not 1 <= f <= len(cameras) or cameras[f - 1] is None:
             continue
         world_from_cam, intr = cameras[f - 1]
-        cam_from_world = np.linalg.inv(np.asarray(world_from_cam, dtype=np.float64))
-        x = corners_world @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
-        if np.any(x[:, 2] <= 0):
+        uv = project(intr, invert_rigid(world_from_cam), corners_world)
+        if np.isnan(uv).any():
             continue  # partly behind the camera: no usable footprint
-        u = intr.fx * x[:, 0] / x[:, 2] + intr.cx
-        v = intr.fy * x[:, 1] / x[:, 2] + intr.cy
+        u, v = uv[:, 0], uv[:, 1]
         sel = mov[mov[:, 1] == f]
         inside = (sel[:, 2] >= u.min()) & (sel[:, 2] <= u.max()) & (sel[:, 3] >= v.min()) & (sel[:, 3] <= v.max())
         if inside.sum() >= min_tracks:

@@ -27,7 +27,7 @@ from .occluders import gallery_occluder, plane_occluder, unknown_object_occluder
 from .orient import ScaleHint, orient_scene, relabel_planes, transform_plane
 from .planes import detect_planes
 from .sidecar_align import align_to_frames, align_track, angular_speed_from_gyro
-from .sidecar_use import gravity_from_imu, phone_from_tracker, refine_with_phone_priors, scale_hint_centres
+from .sidecar_use import gravity_from_imu, refine_with_phone_priors, scale_hint_centres
 from .sidecars import ImuLog, PhoneTrack, is_capture_folder, load_capture, load_sidecar
 from .tracking import TrackOptions, track
 
@@ -146,11 +146,12 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
     applied about the origin (which lies on the floor, so the floor stays at z = 0).
     """
     t0 = time.perf_counter()
-    rec, phone_from_tracked = _refine_with_phone(result, result.tracked)
+    alignment = _sidecar_alignment(result, result.tracked)
+    rec, phone_from_tracked = _refine_with_phone(result, result.tracked, alignment)
     check_cancel(should_cancel)
     progress(0.0, "Detecting planes")
     detection = detect_planes(rec.points_xyz, progress=sub_progress(progress, 0.0, 0.3), should_cancel=should_cancel)
-    gravity, scale_hint = _sidecar_hints(result, rec)
+    gravity, scale_hint = _sidecar_hints(result, rec, alignment)
     orientation = orient_scene(rec.points_xyz, list(detection), rec.world_from_cv_cam, scale=scale_hint,
                                gravity=gravity)
     rec = rec.transformed(orientation.new_from_old)
@@ -201,34 +202,37 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
     progress(1.0, "Oriented")
 
 
-def _refine_with_phone(result: CoreResult, rec: Reconstruction) -> tuple[Reconstruction, np.ndarray]:
+def _sidecar_alignment(result: CoreResult, rec: Reconstruction):
+    """How the phone's logs map onto the footage's frames (None without sidecars). Frame-based, so it holds
+    for the track in any world, before and after the phone-prior refinement."""
+    if result.phone_track is not None:
+        return align_track(result.phone_track, result.footage.timestamps_s, rec=rec, imu=result.imu)
+    if result.imu is not None:
+        return align_to_frames(result.imu.timestamps_s, result.footage.timestamps_s, rec=rec,
+                               sidecar_angular_speed=angular_speed_from_gyro(result.imu))
+    return None
+
+
+def _refine_with_phone(result: CoreResult, rec: Reconstruction, alignment) -> tuple[Reconstruction, np.ndarray]:
     """With phone poses: the track bundle-adjusted with them as priors, in the phone's metric world, and the
     similarity that took the tracker's world there (identity without phone poses, or for a tripod solve)."""
     if result.phone_track is None or rec.mode != "full":
         return rec, np.eye(4)
-    alignment = align_track(result.phone_track, result.footage.timestamps_s, rec=rec, imu=result.imu)
-    refined, report = refine_with_phone_priors(result.phone_track, rec, alignment)
+    refined, phone_from_tracked, report = refine_with_phone_priors(result.phone_track, rec, alignment)
     result.sidecar = {**(result.sidecar or {}), "phone_priors": report}
-    phone_from_tracked, _, _ = phone_from_tracker(result.phone_track, rec, alignment)
     return refined, phone_from_tracked
 
 
-def _sidecar_hints(result: CoreResult, rec: Reconstruction):
+def _sidecar_hints(result: CoreResult, rec: Reconstruction, alignment):
     """Gravity (tracker world, pointing down) and a metric-scale hint from the phone's own data."""
-    if result.phone_track is None and result.imu is None:
+    if alignment is None:
         return None, None
     report: dict = dict(result.sidecar or {})
+    report["alignment"] = alignment.to_report()
     gravity = scale_hint = None
     if result.phone_track is not None:
-        alignment = align_track(result.phone_track, result.footage.timestamps_s, rec=rec, imu=result.imu)
-        report["alignment"] = alignment.to_report()
         scale_hint = ScaleHint(sidecar_cam_centres_m=scale_hint_centres(result.phone_track, rec, alignment))
-        if result.imu is not None:
-            gravity = gravity_from_imu(result.imu, alignment, rec=rec)
-    elif result.imu is not None:
-        alignment = align_to_frames(result.imu.timestamps_s, result.footage.timestamps_s, rec=rec,
-                                    sidecar_angular_speed=angular_speed_from_gyro(result.imu))
-        report["alignment"] = alignment.to_report()
+    if result.imu is not None:
         gravity = gravity_from_imu(result.imu, alignment, rec=rec)
     report["gravity_used"] = gravity is not None
     report["scale_used"] = scale_hint is not None

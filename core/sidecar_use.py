@@ -208,12 +208,14 @@ def _unit(v) -> np.ndarray:
 def refine_with_phone_priors(track, rec, alignment: Alignment | None = None, min_std_m: float = 0.005):
     """The camera track bundle-adjusted with the phone's camera centres as weighted priors.
 
-    Returns (Reconstruction in the phone's metric world, report dict). The track is first moved onto the
+    Returns (Reconstruction in the phone's metric world, phone_world_from_tracker_world similarity, report dict).
+    The track is first moved onto the
     phone's centres by the similarity `phone_from_tracker` fits, so the result keeps the phone's metric
     scale and world; each prior then weighs with σ = 3 × that fit's RMS residual (at least min_std_m): the
     phone's drift and jitter are what the residual measures, and the images, which see them as
     reprojection error, correct them as far as a prior of that weight lets them.
     """
+    from .camera import invert_rigid
     from .reconstruction import Reconstruction
     from .tracking.bundle import CameraModel, bundle_adjust_with_position_priors
 
@@ -227,20 +229,18 @@ def refine_with_phone_priors(track, rec, alignment: Alignment | None = None, min
     intr = moved.intrinsics
     k1 = float(intr.distortion_params[0]) if intr.distortion_params else 0.0
     cam = CameraModel(intr.fx, intr.cx, intr.cy, k1, intr.width, intr.height)
-    cam_from_world = np.linalg.inv(moved.world_from_cv_cam)
+    cam_from_world = invert_rigid(moved.world_from_cv_cam)
     obs = moved.observations
     frame_index = np.searchsorted(moved.frames, obs[:, 1].astype(np.int64))
     std = max(3.0 * residual, min_std_m)
     _, R, t, X = bundle_adjust_with_position_priors(
         cam, cam_from_world[:, :3, :3], cam_from_world[:, :3, 3], moved.points_xyz, frame_index,
         obs[:, 0].astype(np.int64), obs[:, 2:4], prior, std)
-    world_from_cam = np.tile(np.eye(4), (len(R), 1, 1))
-    world_from_cam[:, :3, :3] = np.transpose(R, (0, 2, 1))
-    world_from_cam[:, :3, 3] = -np.einsum("nji,nj->ni", R, t)
-    refined = Reconstruction(moved.intrinsics, moved.frames, world_from_cam, moved.frame_error_px,
+    cam_from_world[:, :3, :3], cam_from_world[:, :3, 3] = R, t
+    refined = Reconstruction(moved.intrinsics, moved.frames, invert_rigid(cam_from_world), moved.frame_error_px,
                              moved.frame_track_count, X, moved.points_rgb, moved.points_error_px, moved.observations,
                              moved.mode, dict(moved.quality), moved.moving_observations)
     report = {"prior_std_m": round(std, 4), "prior_frames": int(np.isfinite(prior[:, 0]).sum()),
               "phone_fit_residual_m": round(residual, 4), "phone_fit_frames": used}
     refined.quality["phone_priors"] = report
-    return refined, report
+    return refined, m, report
