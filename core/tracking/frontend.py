@@ -1,10 +1,12 @@
-"""2D front end: pyramidal KLT with anchor re-alignment and a forward-backward check, grid re-detection and descriptor
-re-finding of lost tracks. Streams frames; keeps a short ring of recent frames and one remembered view.
+"""2D front end: pyramidal KLT from frame to frame, each track then aligned against its reference patch
+(affine, gain/bias invariant), a forward-backward check where the two disagree, grid re-detection and
+descriptor re-finding of lost tracks. Streams frames; keeps one remembered view.
 
 Frame-to-frame KLT accumulates its per-frame error as a random walk (about 0.1 px per frame on
-rendered or sensor-noisy footage, i.e. 0.5 px after 20 frames, enough to bias rotations by a few
-per cent). Each track is therefore re-aligned against its anchor: the frame where it started or was
-last re-anchored, at most `anchor_frames` back, so its error stays that of one KLT step per anchor.
+rendered or sensor-noisy footage, 0.5 px after 20 frames, enough to bias rotations by a few per
+cent), and a translation-only match against an older view drifts with the patch's perspective
+distortion (bench/track_drift.py). Each track therefore keeps the patch where it started and is
+aligned to it with an affine warp (core.tracking.patch_align), so its error stays that of one match.
 """
 from __future__ import annotations
 
@@ -13,15 +15,11 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from . import relocalize
+from . import patch_align, relocalize
 from .tracks import TrackTable
 
 _LK = dict(winSize=(21, 21), maxLevel=3,
            criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
-# anchored refinement starts at the frame-to-frame result: one pyramid level, tighter convergence (the
-# window is chosen per clip, see FrontEnd.anchor_window)
-_LK_ANCHOR = dict(maxLevel=1, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
-                  criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.003))
 
 
 @dataclass
@@ -36,17 +34,18 @@ class FrontEndResult:
 class FrontEnd:
     """Feeds frames one at a time; `finish()` returns the track table."""
 
-    #: Anchor windows (px): the small one unless the footage is noisy. The anchor view is up to anchor_frames
-    #: away, and a translation-only match of a large patch across that much change of viewpoint drifts with
-    #: the patch's perspective distortion (bench/track_drift.py: 21 px windows drift about twice as far over
-    #: 20-40 frames as 11 px ones); under heavy sensor noise a small window averages too few pixels.
-    ANCHOR_WINDOWS = (11, 21)
-    #: Median KLT residual (mean absolute grey-level difference per pixel) above which footage is noisy.
-    NOISY_RESIDUAL = 4.0
+    #: A track is kept on its reference patch only while the aligned patch still correlates this well
+    #: with it (zero-normalised cross-correlation); below it the appearance changed and the track
+    #: restarts its patch where it is.
+    MIN_ZNCC = 0.8
+    #: Largest change of scale of a reference patch (its affine warp's singular values) before restarting it.
+    MAX_PATCH_SCALE = 1.6
+    #: Sensor noise (grey levels) above which footage gets the large reference patch whatever its size.
+    NOISY_SIGMA = 2.0
 
     def __init__(self, width: int, height: int, max_tracks: int = 900, cells_long_side: int = 20,
-                 fb_max_px: float = 0.7, relocalize_frames: int = 30, anchor_frames: int = 10,
-                 anchor_agree_px: float = 1.0, described_views: int = 4, anchor_window: int | None = None) -> None:
+                 fb_max_px: float = 0.7, relocalize_frames: int = 30, agree_px: float = 1.0,
+                 described_views: int = 4, patch_radius: int | None = None, patch_step: int | None = None) -> None:
         self.size = (width, height)
         self.cell = max(width, height) / cells_long_side
         self.grid = (int(np.ceil(width / self.cell)), int(np.ceil(height / self.cell)))
@@ -64,21 +63,23 @@ class FrontEnd:
         self.pts = np.zeros((0, 2), np.float32)
         self.ids = np.zeros(0, np.int64)
         self.prev_count = 0
-        self.anchor_frames = anchor_frames
-        self.anchor_agree_px = anchor_agree_px
-        self.ring: dict[int, np.ndarray] = {}  # frame -> gray, the last anchor_frames frames
-        self.anchor = np.zeros(0, np.int64)  # per live track: its anchor frame ...
-        self.anchor_xy = np.zeros((0, 2), np.float32)  # ... and its position there
+        self.agree_px = agree_px
+        self._patch_shape = (patch_radius, patch_step)  # chosen on the first frame where not given
+        self.patch_radius: int | None = None
+        self.patch_grid: np.ndarray | None = None
+        self.patches: patch_align.Patches | None = None  # per live track: its reference patch
+        self.gray_f: np.ndarray | None = None  # the current frame as float32 (patch sampling)
         self.remembered: relocalize.View | None = None  # last good view while tracking is broken
         self.described: list[relocalize.View] = []  # the last few frames described for re-finding
         self.described_views = described_views
-        self.anchor_window = anchor_window or self.ANCHOR_WINDOWS[0]
-        # anchor residuals until the window is decided (None: decided, or fixed by the caller)
-        self._residuals: list[np.ndarray] | None = [] if anchor_window is None else None
 
     def add_frame(self, frame: int, bgr: np.ndarray) -> None:
         gray = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY) if bgr.ndim == 3 else bgr
         self.result.frames.append(frame)
+        # a slight blur: patches are sampled every other pixel, and it averages sensor noise
+        self.gray_f = cv2.GaussianBlur(gray.astype(np.float32), (0, 0), 0.8)
+        if self.patch_grid is None:
+            self._choose_patch(gray)
         if self.prev_gray is not None and len(self.pts):
             self._flow(frame, gray)
         broken = self.prev_count >= 40 and len(self.pts) < 0.4 * self.prev_count
@@ -91,9 +92,6 @@ class FrontEnd:
             self.result.textureless_frames.append(frame)
         self.table.add(frame, self.ids, self.pts)
         self.prev_gray, self.prev_frame, self.prev_count = gray, frame, len(self.pts)
-        self.ring[frame] = gray
-        for old in [f for f in self.ring if f <= frame - self.anchor_frames]:
-            del self.ring[old]
 
     def finish(self) -> FrontEndResult:
         if self.remembered is not None:  # broken to the end (a cut, or blur until the clip ends)
@@ -103,11 +101,12 @@ class FrontEnd:
 
     # -- steps ---------------------------------------------------------------------------------
     def _flow(self, frame: int, gray: np.ndarray) -> None:
-        """Frame-to-frame KLT, anchor re-alignment, and a forward-backward check where needed.
+        """Frame-to-frame KLT, alignment against the reference patches, and a forward-backward check
+        where needed.
 
-        A track whose anchor re-alignment agrees with its frame-to-frame position has been
-        measured twice, from two frames, and kept; only the others (anchored on the previous
-        frame, or disagreeing) pay for the backward KLT pass, which drops the inconsistent ones.
+        A track whose aligned reference patch agrees with its frame-to-frame position has been
+        measured twice and is kept at the aligned position; only the others pay for the backward
+        KLT pass, which drops the inconsistent ones, and the survivors restart their patch here.
         """
         p1, st, _ = cv2.calcOpticalFlowPyrLK(self.prev_gray, gray, self.pts.reshape(-1, 1, 2), None, **_LK)
         p1 = p1.reshape(-1, 2)
@@ -115,56 +114,50 @@ class FrontEnd:
         ok = (st.ravel() == 1) & (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= h - 1)
         p0 = self.pts[ok]
         self.pts, self.ids = p1[ok].astype(np.float32), self.ids[ok]
-        self.anchor, self.anchor_xy = self.anchor[ok], self.anchor_xy[ok]
-        confirmed, disagreed = self._refine_from_anchors(gray)
+        self.patches = self.patches.take(ok)
+        confirmed = self._align_patches()
         check = np.flatnonzero(~confirmed)
         keep = np.ones(len(self.pts), bool)
         if len(check):
             back, st2, _ = cv2.calcOpticalFlowPyrLK(gray, self.prev_gray, self.pts[check].reshape(-1, 1, 2), None, **_LK)
             fb = np.linalg.norm(back.reshape(-1, 2) - p0[check], axis=1)
             keep[check] = (st2.ravel() == 1) & (fb < self.fb_max_px)
-        self.anchor[disagreed] = frame  # appearance changed: continue from here
-        self.anchor_xy[disagreed] = self.pts[disagreed]
+            restart = check[keep[check]]
+            if len(restart):  # appearance changed: continue from here with a new reference patch
+                fresh = patch_align.make(self.gray_f, self.pts[restart], self.patch_grid)
+                for name in ("template", "steepest", "h_inv", "linear"):
+                    getattr(self.patches, name)[restart] = getattr(fresh, name)
         self.pts, self.ids = self.pts[keep], self.ids[keep]
-        self.anchor, self.anchor_xy = self.anchor[keep], self.anchor_xy[keep]
-        stale = self.anchor <= frame - self.anchor_frames + 1
-        self.anchor[stale] = frame
-        self.anchor_xy[stale] = self.pts[stale]
+        self.patches = self.patches.take(keep)
 
-    def _refine_from_anchors(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Re-align tracks against their anchor frame: masks of tracks that agree with their
-        frame-to-frame position (moved onto the anchored one) and of tracks that disagree."""
-        confirmed = np.zeros(len(self.pts), bool)
-        disagreed = np.zeros(len(self.pts), bool)
-        for a in np.unique(self.anchor).tolist():
-            if a == self.prev_frame or a not in self.ring:
-                continue
-            sel = np.flatnonzero(self.anchor == a)
-            guess = self.pts[sel].reshape(-1, 1, 2).copy()
-            p, st, err = cv2.calcOpticalFlowPyrLK(self.ring[a], gray, self.anchor_xy[sel].reshape(-1, 1, 2),
-                                                  guess, winSize=(self.anchor_window,) * 2, **_LK_ANCHOR)
-            p = p.reshape(-1, 2)
-            if self._residuals is not None:
-                self._residuals.append(err.ravel()[st.ravel() == 1])
-            agree = (st.ravel() == 1) & (np.linalg.norm(p - self.pts[sel], axis=1) < self.anchor_agree_px)
-            self.pts[sel[agree]] = p[agree]
-            confirmed[sel[agree]] = True
-            disagreed[sel[~agree]] = True
-        self._choose_anchor_window()
-        return confirmed, disagreed
+    def _align_patches(self) -> np.ndarray:
+        """Align every live track's reference patch, starting from its frame-to-frame position: the
+        mask of tracks that agree with it (moved onto the aligned position)."""
+        if not len(self.pts):
+            return np.zeros(0, bool)
+        xy, linear, zncc = patch_align.align(self.gray_f, self.patches, self.pts, self.patch_grid)
+        scale = np.linalg.svd(linear, compute_uv=False)
+        w, h = self.size
+        agree = ((zncc >= self.MIN_ZNCC) & (np.linalg.norm(xy - self.pts, axis=1) < self.agree_px)
+                 & (scale.max(axis=1) < self.MAX_PATCH_SCALE) & (scale.min(axis=1) > 1 / self.MAX_PATCH_SCALE)
+                 & (xy[:, 0] >= 0) & (xy[:, 0] <= w - 1) & (xy[:, 1] >= 0) & (xy[:, 1] <= h - 1))
+        self.pts[agree] = xy[agree]
+        self.patches.linear[agree] = linear[agree]
+        return agree
 
-    def _choose_anchor_window(self, samples: int = 300) -> None:
-        """Once enough tracks were re-aligned, keep the small window or, on noisy footage, switch to the
-        large one for the rest of the clip (one choice per clip: a track switching between the two would
-        jump between their different errors)."""
-        if self._residuals is None:
-            return
-        res = np.concatenate(self._residuals) if self._residuals else np.zeros(0)
-        if len(res) < samples:
-            return
-        if np.median(res) > self.NOISY_RESIDUAL:
-            self.anchor_window = self.ANCHOR_WINDOWS[1]
-        self._residuals = None
+    def _choose_patch(self, gray: np.ndarray) -> None:
+        """Reference patches 21 px wide at 960 px (sampled every other pixel) and in proportion on smaller
+        frames, unless the footage is noisy: a large patch averages noise away, a small one straddles
+        fewer depth edges and stays closer to affine (bench/track_drift.py)."""
+        radius, step = self._patch_shape
+        if radius is None:
+            radius = int(np.clip(round(10 * max(self.size) / 960), 3, 10))
+            if noise_sigma(gray) > self.NOISY_SIGMA:
+                radius = 10
+        step = step or (2 if radius >= 8 else 1)
+        self.patch_radius = radius
+        self.patch_grid = patch_align.offsets(radius, step)
+        self.patches = patch_align.empty(self.patch_grid)
 
     def _refind(self, frame: int, bgr: np.ndarray, cur: relocalize.View, broken: bool) -> None:
         """Continue lost tracks by SIFT matching against the previous frame or a remembered view,
@@ -213,7 +206,7 @@ class FrontEnd:
             self.table.add(view.frame, new_ids, view.xy[ia[fresh]])
         keep = np.array([i not in live for i in old_ids.tolist()], bool)
         if keep.any():
-            self._append(frame, cur.xy[ib[keep]], old_ids[keep])
+            self._append(cur.xy[ib[keep]], old_ids[keep])
         cur.track_ids[ib] = old_ids
 
     def _detect(self, gray: np.ndarray, bgr: np.ndarray) -> None:
@@ -245,15 +238,22 @@ class FrontEnd:
         room = self.per_cell - counts.ravel()[cell]
         corners = corners[rank < room]
         if len(corners):
-            self._append(self.result.frames[-1], corners, self.table.new_tracks(_sample_rgb(bgr, corners)))
+            self._append(corners, self.table.new_tracks(_sample_rgb(bgr, corners)))
 
-    def _append(self, frame: int, xy: np.ndarray, ids: np.ndarray) -> None:
-        """Start tracking points of this frame (new or re-found tracks), anchored here."""
+    def _append(self, xy: np.ndarray, ids: np.ndarray) -> None:
+        """Start tracking points of the current frame (new or re-found tracks), their reference patches here."""
         xy = np.asarray(xy, np.float32).reshape(-1, 2)
         self.pts = np.vstack([self.pts, xy])
         self.ids = np.concatenate([self.ids, ids])
-        self.anchor = np.concatenate([self.anchor, np.full(len(ids), frame, np.int64)])
-        self.anchor_xy = np.vstack([self.anchor_xy, xy])
+        self.patches = self.patches.extend(patch_align.make(self.gray_f, xy, self.patch_grid))
+
+
+def noise_sigma(gray: np.ndarray) -> float:
+    """Sensor noise (grey levels) of an image from the median response of a filter that cancels
+    smooth image content (Immerkær 1996, with a median for robustness to texture)."""
+    kernel = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
+    response = cv2.filter2D(gray.astype(np.float32), -1, kernel)[1:-1, 1:-1]
+    return float(1.4826 * np.median(np.abs(response)) / 6.0)
 
 
 def _sample_rgb(bgr: np.ndarray, xy: np.ndarray) -> np.ndarray:

@@ -1,44 +1,90 @@
-"""KLT front end on an exactly known image motion: sub-pixel shifts of a texture under sensor noise."""
+"""KLT front end and affine patch alignment on exactly known image motions under sensor noise."""
 from __future__ import annotations
 
 import cv2
 import numpy as np
+import pytest
 
+from core.tracking import patch_align
 from core.tracking.frontend import FrontEnd
 from tests.core.test_tracking_end_to_end import _texture
 
 
-def _track_shifted_texture(anchor_frames: int, n_frames: int = 30, noise: float = 12.0):
-    """Median and 90th-percentile error (px) in the last frame of tracks started in the first."""
+def _track_warped_texture(image_from_texture, n_frames: int = 30, noise: float = 12.0, at: int | None = None):
+    """Median and 90th-percentile error (px) in frame `at` (default: the last) of tracks started in the
+    first, and their count; image_from_texture(i) is the 2×3 affine map of frame i (0-based)."""
     tex = _texture(np.random.default_rng(0), 640)
     rng = np.random.default_rng(1)
-    fe = FrontEnd(320, 180, 300, 10, anchor_frames=anchor_frames)
-    shifts = np.array([[40 + 0.73 * i, 30 + 0.41 * i] for i in range(n_frames)])
-    for i, s in enumerate(shifts):
-        img = cv2.warpAffine(tex, np.float32([[1, 0, -s[0]], [0, 1, -s[1]]]), (320, 180), flags=cv2.INTER_CUBIC)
+    fe = FrontEnd(320, 180, 300, 10)
+    for i in range(n_frames):
+        img = cv2.warpAffine(tex, image_from_texture(i), (320, 180), flags=cv2.INTER_CUBIC)
         fe.add_frame(i + 1, np.clip(img + rng.normal(0, noise, img.shape), 0, 255).astype(np.uint8))
     ids, frames, xy = fe.table.arrays()
+    at = at or n_frames
+    first, last = image_from_texture(0), image_from_texture(at - 1)
+    last_from_first = np.vstack([last, [0, 0, 1]]) @ np.linalg.inv(np.vstack([first, [0, 0, 1]]))
     start = {int(t): p for t, p in zip(ids[frames == 1], xy[frames == 1])}
-    last = frames == n_frames
-    err = [np.linalg.norm(p - (start[int(t)] - (shifts[-1] - shifts[0])))
-           for t, p in zip(ids[last], xy[last]) if int(t) in start]
+    sel = frames == at
+    err = [np.linalg.norm(p - (last_from_first[:2, :2] @ start[int(t)] + last_from_first[:2, 2]))
+           for t, p in zip(ids[sel], xy[sel]) if int(t) in start]
     return float(np.median(err)), float(np.percentile(err, 90)), len(err)
 
 
-def test_anchored_tracks_do_not_random_walk():
-    # frame-to-frame KLT accumulates its per-frame error (0.20 px median after 29 noisy frames);
-    # re-aligning against the anchor frame bounds it (0.13 px)
-    median, p90, n = _track_shifted_texture(anchor_frames=10)
+def _shift(i):
+    return np.float32([[1, 0, -40 - 0.73 * i], [0, 1, -30 - 0.41 * i]])
+
+
+def test_tracks_do_not_random_walk_under_noise():
+    # frame-to-frame KLT alone accumulates its per-frame error (0.20 px median after 29 noisy frames,
+    # growing with the square root of the track's age); aligned to its first patch, a track's error stays put
+    median, p90, n = _track_warped_texture(_shift)
+    early, _, _ = _track_warped_texture(_shift, at=5)
     assert n > 150
-    assert median < 0.16 and p90 < 0.32
+    assert median < 0.17 and p90 < 0.4
+    assert median < 1.15 * early
 
 
-def test_anchor_window_is_small_on_clean_footage_and_large_on_noisy():
-    tex = _texture(np.random.default_rng(0), 640)
-    for noise, window in ((1.0, FrontEnd.ANCHOR_WINDOWS[0]), (12.0, FrontEnd.ANCHOR_WINDOWS[1])):
-        rng = np.random.default_rng(2)
-        fe = FrontEnd(320, 180, 300, 10)
-        for i in range(8):
-            img = cv2.warpAffine(tex, np.float32([[1, 0, -40 - 0.7 * i], [0, 1, -30]]), (320, 180), flags=cv2.INTER_CUBIC)
-            fe.add_frame(i + 1, np.clip(img + rng.normal(0, noise, img.shape), 0, 255).astype(np.uint8))
-        assert fe.anchor_window == window, noise
+def test_tracks_follow_zoom_and_rotation_without_drift():
+    # 12 % zoom and 6° of roll over the clip: a translation-only match against an older view drifts
+    def warp(i):
+        a, s = np.radians(0.2 * i), 1.0 + 0.004 * i
+        c, d = s * np.cos(a), s * np.sin(a)
+        return np.float32([[c, -d, -150 + 1.1 * i], [d, c, -120 + 0.3 * i]])
+    median, p90, n = _track_warped_texture(warp, noise=4.0)
+    assert n > 100
+    assert median < 0.06 and p90 < 0.35  # without the affine warp: 0.19 / 0.36
+
+
+def test_patch_alignment_recovers_affine_warp_and_gain():
+    rng = np.random.default_rng(3)
+    img = cv2.GaussianBlur(rng.uniform(0, 255, (240, 320)).astype(np.float32), (0, 0), 2.0)
+    xy = np.c_[rng.uniform(30, 290, 200), rng.uniform(30, 210, 200)].astype(np.float32)
+    warp = np.float32([[1.05, 0.04, 3.3], [-0.03, 0.97, -2.1]])
+    moved = cv2.warpAffine(img, warp, (320, 240), flags=cv2.INTER_CUBIC) * 1.3 + 12.0  # brighter, more contrast
+    grid = patch_align.offsets(10, 2)
+    true = xy @ warp[:, :2].T + warp[:, 2]
+    guess = true + rng.normal(0, 0.7, true.shape).astype(np.float32)
+    found, linear, zncc = patch_align.align(moved, patch_align.make(img, xy, grid), guess, grid, iterations=10)
+    inside = (true > 15).all(axis=1) & (true[:, 0] < 305) & (true[:, 1] < 225)
+    assert np.median(np.linalg.norm(found - true, axis=1)[inside]) < 0.03
+    assert np.median(np.abs(linear[inside] - warp[:, :2]), axis=0).max() < 0.01
+    assert np.nanmedian(zncc[inside]) > 0.99
+
+
+def test_patch_alignment_reports_a_mismatch():
+    rng = np.random.default_rng(4)
+    img = cv2.GaussianBlur(rng.uniform(0, 255, (120, 160)).astype(np.float32), (0, 0), 2.0)
+    other = cv2.GaussianBlur(rng.uniform(0, 255, (120, 160)).astype(np.float32), (0, 0), 2.0)
+    grid = patch_align.offsets(10, 2)
+    xy = np.float32([[60, 60], [100, 50]])
+    _, _, zncc = patch_align.align(other, patch_align.make(img, xy, grid), xy, grid)
+    assert not np.any(zncc >= FrontEnd.MIN_ZNCC)
+
+
+@pytest.mark.parametrize("radius,step", [(10, 2), (5, 1)])
+def test_patch_shapes(radius, step):
+    grid = patch_align.offsets(radius, step)
+    assert len(grid) == (2 * radius // step + 1) ** 2
+    patches = patch_align.make(np.zeros((50, 50), np.float32), np.float32([[25, 25], [20, 30]]), grid)
+    assert patches.template.shape == (2, len(grid)) and patches.steepest.shape == (2, 6, len(grid))
+    assert len(patches.take(np.array([True, False])).extend(patch_align.empty(grid))) == 1

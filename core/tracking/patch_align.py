@@ -1,0 +1,129 @@
+"""Affine patch alignment of many tracks at once against each track's reference view.
+
+Frame-to-frame KLT errors add up along a track, and a translation-only match against an older view
+drifts with the patch's perspective distortion. Aligning each track's reference patch (taken where
+the track started) with a full affine warp and a gain/bias normalisation keeps a track's error that
+of one match, however old the track is. Inverse compositional Gauss-Newton (Baker & Matthews): the
+Jacobian and Hessian live on the fixed reference patch, so an iteration costs one image lookup.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass
+class Patches:
+    """Reference patches of N tracks: normalised grey levels (N, P), steepest-descent images
+    (N, 6, P) and inverse Hessians (N, 6, 6) of the affine parameters, and each track's current
+    2×2 linear part of the reference-patch → image warp."""
+
+    template: np.ndarray
+    steepest: np.ndarray
+    h_inv: np.ndarray
+    linear: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.template)
+
+    def take(self, index) -> "Patches":
+        return Patches(self.template[index], self.steepest[index], self.h_inv[index], self.linear[index])
+
+    def extend(self, other: "Patches") -> "Patches":
+        return Patches(*(np.concatenate([a, b]) for a, b in
+                         ((self.template, other.template), (self.steepest, other.steepest),
+                          (self.h_inv, other.h_inv), (self.linear, other.linear))))
+
+
+def offsets(radius: int, step: int) -> np.ndarray:
+    """Sample offsets (P, 2) of a (2·radius+1)² px patch, every step-th pixel in x and y: a sparse
+    grid keeps a large patch's support (robust to noise and blur) at a small patch's cost."""
+    r = np.arange(-radius, radius + 1, step, dtype=np.float32)
+    gy, gx = np.meshgrid(r, r, indexing="ij")
+    return np.stack([gx.ravel(), gy.ravel()], axis=1)
+
+
+def empty(grid: np.ndarray) -> Patches:
+    p = len(grid)
+    return Patches(np.zeros((0, p), np.float32), np.zeros((0, 6, p), np.float32),
+                   np.zeros((0, 6, 6), np.float32), np.zeros((0, 2, 2), np.float32))
+
+
+def _sample(gray: np.ndarray, map_x: np.ndarray, map_y: np.ndarray) -> np.ndarray:
+    return cv2.remap(gray, map_x.astype(np.float32), map_y.astype(np.float32), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE)
+
+
+def _normalise(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Zero mean, unit spread per row (gain and bias invariance); returns the values and the spreads."""
+    centred = values - values.mean(axis=1, keepdims=True)
+    spread = np.sqrt((centred ** 2).mean(axis=1, keepdims=True)) + 1e-3
+    return centred / spread, spread
+
+
+def make(gray: np.ndarray, xy: np.ndarray, grid: np.ndarray, damping: float = 1e-3) -> Patches:
+    """Reference patches centred at xy (N, 2) in a float32 grey image, sampled at the grid offsets.
+
+    The affine part of the Hessian is damped (relative to the translation part) so that patches
+    with one dominant gradient direction keep a well-posed solve."""
+    xy = np.asarray(xy, np.float32).reshape(-1, 2)
+    x, y = grid[:, 0], grid[:, 1]
+    # grey levels and central differences at the grid offsets
+    probe = np.array([[0, 0], [1, 0], [-1, 0], [0, 1], [0, -1]], np.float32)
+    px = xy[:, None, 0:1] + x[None, None, :] + probe[None, :, 0:1]
+    py = xy[:, None, 1:2] + y[None, None, :] + probe[None, :, 1:2]
+    vals = _sample(gray, px.reshape(len(xy), -1), py.reshape(len(xy), -1)).reshape(len(xy), 5, -1)
+    template, spread = _normalise(vals[:, 0])
+    tx = 0.5 * (vals[:, 1] - vals[:, 2]) / spread
+    ty = 0.5 * (vals[:, 3] - vals[:, 4]) / spread
+    steepest = np.stack([tx * x, tx * y, ty * x, ty * y, tx, ty], axis=1).astype(np.float32)
+    steepest -= steepest.mean(axis=2, keepdims=True)  # the bias is normalised away
+    hessian = steepest @ steepest.transpose(0, 2, 1)
+    trans = 0.5 * (hessian[:, 4, 4] + hessian[:, 5, 5])
+    reach = float((grid ** 2).sum(axis=1).max())
+    for i in range(4):
+        hessian[:, i, i] += damping * trans * reach
+    h_inv = np.linalg.inv(hessian.astype(np.float64) + 1e-9 * np.eye(6)).astype(np.float32)
+    linear = np.repeat(np.eye(2, dtype=np.float32)[None], len(xy), axis=0)
+    return Patches(template.astype(np.float32), steepest, h_inv, linear)
+
+
+def align(gray: np.ndarray, patches: Patches, xy: np.ndarray, grid: np.ndarray, iterations: int = 6,
+          stop_px: float = 0.01, converged_px: float = 0.05) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Align every reference patch to the image starting at xy (N, 2) and the patches' current
+    linear parts. Returns the aligned centres (N, 2), linear parts (N, 2, 2) and the zero-normalised
+    cross-correlation of each aligned patch with its reference (1 is a perfect match; NaN where the
+    last step still moved more than converged_px)."""
+    n = len(patches)
+    x, y = grid[:, 0], grid[:, 1]
+    linear = patches.linear.astype(np.float32).copy()
+    centre = np.asarray(xy, np.float32).reshape(-1, 2).copy()
+    error = np.zeros((n, len(x)), np.float32)
+    last_move = np.zeros(n, np.float32)
+    pool, sub = np.arange(n), patches  # tracks still iterating (re-gathered when half of them are done)
+    for _ in range(iterations):
+        lin, t = linear[pool], centre[pool]
+        map_x = lin[:, 0, 0:1] * x + lin[:, 0, 1:2] * y + t[:, 0:1]
+        map_y = lin[:, 1, 0:1] * x + lin[:, 1, 1:2] * y + t[:, 1:2]
+        warped, _ = _normalise(_sample(gray, map_x, map_y))
+        e = warped - sub.template
+        error[pool] = e
+        step = (sub.h_inv @ (sub.steepest @ e[:, :, None]))[:, :, 0]
+        # compose with the inverse of the increment: W <- W o D^-1, D = [[1+p0, p1, p4], [p2, 1+p3, p5]]
+        a, b, c, d = 1 + step[:, 0], step[:, 1], step[:, 2], 1 + step[:, 3]
+        det = a * d - b * c
+        d_inv = np.stack([np.stack([d, -b], 1), np.stack([-c, a], 1)], 1) / det[:, None, None]
+        move = -(lin @ (d_inv @ step[:, 4:6, None]))[:, :, 0]
+        linear[pool] = lin @ d_inv
+        centre[pool] = t + move
+        last_move[pool] = np.linalg.norm(move, axis=1)
+        going = last_move[pool] >= stop_px
+        if not going.any():
+            break
+        if going.mean() < 0.5:
+            pool, sub = pool[going], sub.take(going)
+    zncc = 1.0 - 0.5 * (error ** 2).mean(axis=1)
+    zncc[last_move > converged_px] = np.nan
+    return centre, linear, zncc
