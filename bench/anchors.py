@@ -90,6 +90,8 @@ def track_blender(video: Path, focal_guess_mm: float, tripod: bool = False, rede
     import bpy
 
     bpy.ops.wm.read_homefile(app_template="")
+    if video.is_dir():  # an image folder: Blender loads the sequence from its first image
+        video = min(p for p in video.iterdir() if p.suffix.lower() in (".png", ".jpg"))
     clip = bpy.data.movieclips.load(str(video))
     width, height = clip.size
     frames = clip.frame_duration

@@ -8,7 +8,8 @@ every system is given as its initial guess. Systems: ours (`core.tracking.track`
 Metrics (bench/metrics.py): frames registered, ATE as % of path after Sim(3) alignment, mean reprojection
 error (as each system reports it), focal error, AR sliding drift/jitter of virtual points pinned to the table
 top, and for tripod clips the rotation error relative to the first frame.
-Run: `python bench/tracking.py [--quick] [--systems ours,blender,colmap] [--clips NAME,...]`.
+Photo sets (every n-th frame of a clip as PNG images) check that large motion between images registers.
+Run: `python bench/tracking.py [--quick | --photos] [--systems ours,blender,colmap] [--clips NAME,...]`.
 """
 from __future__ import annotations
 
@@ -51,6 +52,12 @@ QUICK_CLIPS = {
     "quick_pan_640": dict(width=640, height=360, frames=40, motion="pan", focal_mm=26.0, seed=22, samples=6),
 }
 COMMON = dict(objects="3", distractors=2, fps=30, fixed_noise=False)
+#: Photo sets: every n-th frame of a rendered clip as a folder of PNG images (large motion between images).
+PHOTO_SETS = {
+    "photos_orbit_960": dict(parent="orbit_960", every=5),  # 12 photos, 4° apart
+    "photos_orbit_960_wide": dict(parent="orbit_960", every=10),  # 6 photos, 8° apart
+    "photos_walk_960": dict(parent="walk_960", every=6),  # 10 photos
+}
 
 
 def ensure_clip(name: str, recipe: dict) -> Path:
@@ -71,6 +78,31 @@ def ensure_clip(name: str, recipe: dict) -> Path:
             cmd += [flag, str(value)]
     print(f"[tracking] rendering {name} ...", flush=True)
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    return out
+
+
+def ensure_photo_set(name: str, parent: str, every: int) -> Path:
+    """Every n-th frame of a rendered clip as a PNG folder with its ground truth renumbered 1, 2, ..."""
+    out = CLIPS_DIR / name
+    gt_path = out / "ground_truth.json"
+    if gt_path.exists() and json.loads(gt_path.read_text()).get("photo_set") == {"parent": parent, "every": every}:
+        return out
+    import cv2
+
+    from core.footage import iter_frames, open_footage
+
+    source = ensure_clip(parent, FULL_CLIPS[parent])
+    gt = json.loads((source / "ground_truth.json").read_text())
+    images = out / "images"
+    images.mkdir(parents=True, exist_ok=True)
+    kept = list(range(1, gt["frame_count"] + 1, every))
+    for number, img in iter_frames(open_footage(source / "clip.mp4"), iter(kept)):
+        cv2.imwrite(str(images / f"photo_{kept.index(number) + 1:04d}.png"), img)
+    by_frame = {f["frame"]: f for f in gt["frames"]}
+    gt["frames"] = [{**by_frame[f], "frame": i + 1} for i, f in enumerate(kept)]
+    gt["frame_count"] = len(kept)
+    gt["photo_set"] = {"parent": parent, "every": every}
+    write_json(gt_path, gt)
     return out
 
 
@@ -136,33 +168,44 @@ def _previous_rows() -> list[dict]:
     path = RESULTS / "tracking.json"
     if not path.exists():
         return []
-    known = {**FULL_CLIPS, **QUICK_CLIPS}
+    known = {**FULL_CLIPS, **QUICK_CLIPS, **PHOTO_SETS}
     return [r for r in json.loads(path.read_text()).get("rows", []) if r["clip"] in known]
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="two small clips (smoke run)")
+    ap.add_argument("--photos", action="store_true", help="only the photo sets")
     ap.add_argument("--systems", default=",".join(SYSTEMS))
     ap.add_argument("--clips", default="", help="comma-separated subset of clip names")
     args = ap.parse_args(argv)
-    clips = QUICK_CLIPS if args.quick else FULL_CLIPS
+    clips = QUICK_CLIPS if args.quick else PHOTO_SETS if args.photos else {**FULL_CLIPS, **PHOTO_SETS}
     if args.clips:
         wanted = args.clips.split(",")
-        clips = {k: v for k, v in {**FULL_CLIPS, **QUICK_CLIPS}.items() if k in wanted}
+        clips = {k: v for k, v in {**FULL_CLIPS, **QUICK_CLIPS, **PHOTO_SETS}.items() if k in wanted}
     systems = [s for s in args.systems.split(",") if s]
     rows = _previous_rows()
-    order = list({**QUICK_CLIPS, **FULL_CLIPS})
+    order = list({**QUICK_CLIPS, **FULL_CLIPS, **PHOTO_SETS})
     for name, recipe in clips.items():
-        clip_dir = ensure_clip(name, recipe)
-        gt = json.loads((clip_dir / "ground_truth.json").read_text())
+        if name in PHOTO_SETS:
+            clip_dir = ensure_photo_set(name, **recipe)
+            footage = clip_dir / "images"
+            parent = FULL_CLIPS[recipe["parent"]]
+            gt = json.loads((clip_dir / "ground_truth.json").read_text())
+            desc = (f"photo set: every {recipe['every']}th frame of {recipe['parent']}, {gt['frame_count']} PNG images, "
+                    f"true focal {parent['focal_mm']} mm")
+            recipe = parent
+        else:
+            clip_dir = ensure_clip(name, recipe)
+            footage = clip_dir / "clip.mp4"
+            gt = json.loads((clip_dir / "ground_truth.json").read_text())
+            desc = (f"{recipe['motion']}, {recipe['width']}×{recipe['height']}, {recipe['frames']} frames, "
+                    f"true focal {recipe['focal_mm']} mm" + (", motion blur" if recipe.get("motion_blur") else "")
+                    + (f", noise σ {recipe['noise']}" if recipe.get("noise") else ""))
         tripod = recipe["motion"] in TRIPOD_MOTIONS
-        desc = (f"{recipe['motion']}, {recipe['width']}×{recipe['height']}, {recipe['frames']} frames, "
-                f"true focal {recipe['focal_mm']} mm" + (", motion blur" if recipe.get("motion_blur") else "")
-                + (f", noise σ {recipe['noise']}" if recipe.get("noise") else ""))
         for system in systems:
             print(f"[tracking] {name}: {system} ...", flush=True)
-            run = run_system(system, clip_dir / "clip.mp4", PHONE_FOCAL_MM, tripod=tripod)
+            run = run_system(system, footage, PHONE_FOCAL_MM, tripod=tripod)
             row = {"clip": name, "description": desc, **score(run, gt, tripod)}
             print(f"[tracking]   {json.dumps({k: row.get(k) for k in ('frames_registered_pct', 'ate_pct', 'rotation_median_deg', 'focal_error_pct', 'drift_px', 'wall_s', 'error')})}",
                   flush=True)
