@@ -41,12 +41,22 @@ class Cluster:
     support: SupportPlane | None
 
 
-def _plane_tolerance(points: np.ndarray, normal: np.ndarray, offset: float, inliers, metric: bool) -> float:
-    """Three robust sigmas of the plane's inlier distances (clamped to 2 mm–1.5 cm on metric clouds)."""
+def _plane_tolerance(points: np.ndarray, normal: np.ndarray, offset: float, inliers, footprint,
+                     metric: bool) -> float:
+    """Three robust sigmas of the distances of the points on the plane (clamped to 2 mm–1.5 cm on metric clouds).
+
+    The plane's inliers give a first band; the points near the plane within its footprint then give the band
+    again, so that points added after the plane was found (densified, noisier than long sparse tracks) that lie
+    on the surface are counted on it rather than left as a slab of object points."""
     idx = np.asarray(inliers if inliers is not None else [], dtype=np.int64)
     if len(idx) >= 10:
-        d = np.abs(points[idx] @ normal + offset)
-        tol = 3.0 * 1.4826 * float(np.median(d))
+        tol = 3.0 * 1.4826 * float(np.median(np.abs(points[idx] @ normal + offset)))
+        if footprint is not None:
+            lo, hi = footprint
+            d = np.abs(points @ normal + offset)
+            near = (d <= 3.0 * tol) & np.all((points >= lo - tol) & (points <= hi + tol), axis=1)
+            if near.sum() > len(idx):
+                tol = max(tol, 3.0 * 1.4826 * float(np.median(d[near])))
     else:
         tol = 0.003 if metric else 0.0
     return float(np.clip(tol, 0.002, 0.015)) if metric else tol
@@ -65,8 +75,8 @@ def prepare_planes(points: np.ndarray, planes: list, up: np.ndarray, metric: boo
         footprint = None
         if inliers is not None and len(inliers):
             footprint = (points[inliers].min(axis=0), points[inliers].max(axis=0))
-        sp = SupportPlane(n, d, _plane_tolerance(points, n, d, inliers, metric), str(getattr(p, "label", "")),
-                          footprint)
+        sp = SupportPlane(n, d, _plane_tolerance(points, n, d, inliers, footprint, metric),
+                          str(getattr(p, "label", "")), footprint)
         all_planes.append(sp)
         if n @ up >= np.cos(np.radians(max_tilt_deg)):
             horizontal.append(sp)
