@@ -97,21 +97,15 @@ def _angle_deg(a, b) -> float:
     return float(np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1.0, 1.0))))
 
 
-def _tracker(clip: Path, out: Path):
-    """Our tracker's Reconstruction of the clip (cached beside the sidecars), or None with the reason."""
+def _tracker(clip: Path):
+    """Our tracker's Reconstruction of the clip (tracked afresh: it is the code under test), or None with the reason."""
     from core.footage import open_footage
-    from core.reconstruction import Reconstruction
     from core.tracking import track
 
-    cache = out / "rec.npz"
-    if cache.is_file():
-        return Reconstruction.load_npz(cache), None
     try:
-        rec = track(open_footage(clip / "clip.mp4"))
+        return track(open_footage(clip / "clip.mp4")), None
     except Exception as exc:  # the benchmark reports any tracker failure instead of stopping
         return None, f"{type(exc).__name__}: {exc}"
-    rec.save_npz(cache)
-    return rec, None
 
 
 def bench_clip(name: str, seed: int = 0) -> dict:
@@ -139,7 +133,7 @@ def bench_clip(name: str, seed: int = 0) -> dict:
     res["phone_ate_m"] = ate(cap.track.world_from_cam, clip_cv)["rmse_m"]
     res["down_phone_err_deg"] = _angle_deg(gravity_from_imu(cap.imu, al), truth["down_phone_world"])
 
-    rec, failure = _tracker(clip, out)
+    rec, failure = _tracker(clip)
     res["tracker"] = failure or f"{len(rec.frames)} frames, mode {rec.mode}"
     if rec is not None:
         clip_from_rec = bench_umeyama(rec.world_from_cv_cam[:, :3, 3], clip_cv[rec.frames - 1, :3, 3])

@@ -23,12 +23,13 @@ from .report import STAGE_NAMES, StageStatus
 from .densify import boxes_above_supports, densify_regions, with_dense_points
 from .fitting import fit_gallery, scene_scale_m_per_unit
 from .gallery import Gallery
-from .occluders import gallery_occluder, plane_occluder, unknown_object_occluder
+from .depth_occluders import depth_cameras, fused_object_occluder
+from .occluders import dilate, gallery_occluder, plane_occluder, unknown_object_occluder
 from .orient import ScaleHint, orient_scene, relabel_planes, transform_plane
 from .planes import detect_planes
-from .sidecar_align import align_to_frames, align_track, angular_speed_from_gyro
-from .sidecar_use import gravity_from_imu, refine_with_phone_priors, scale_hint_centres
-from .sidecars import ImuLog, PhoneTrack, is_capture_folder, load_capture, load_sidecar
+from .sidecar_align import Alignment, align_to_frames, align_track, angular_speed_from_gyro
+from .sidecar_use import gravity_from_imu, metric_scale_from_phone, refine_with_phone_priors, scale_hint_centres
+from .sidecars import DepthFrames, ImuLog, PhoneTrack, is_capture_folder, load_capture, load_sidecar
 from .tracking import TrackOptions, track
 
 
@@ -65,6 +66,8 @@ class CoreResult:
     occluders: list = field(default_factory=list)
     phone_track: PhoneTrack | None = None  # from a capture folder or --sidecar
     imu: ImuLog | None = None
+    depth: DepthFrames | None = None  # a LiDAR capture's depth maps
+    alignment: Alignment | None = None  # how the sidecars' clock maps onto the video frames
     sidecar: dict | None = None  # report.json's sidecar section
 
     def planes_report(self) -> list[dict]:
@@ -146,7 +149,7 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
     applied about the origin (which lies on the floor, so the floor stays at z = 0).
     """
     t0 = time.perf_counter()
-    alignment = _sidecar_alignment(result, result.tracked)
+    alignment = result.alignment = _sidecar_alignment(result, result.tracked)
     rec, phone_from_tracked = _refine_with_phone(result, result.tracked, alignment)
     check_cancel(should_cancel)
     progress(0.0, "Detecting planes")
@@ -246,7 +249,8 @@ SUPPORT_HOLDOUT_GAP_M = 0.002
 
 def run_occluders(result: CoreResult, options: ProcessOptions) -> None:
     """Closed holdout meshes: fitted objects (their gallery occluder), walls and other non-support
-    planes (slabs), and unknown objects (a height field over their support plane, or a hull)."""
+    planes (slabs), and unknown objects (fused from the capture's depth maps where it has them, else a
+    height field over their support plane, or a hull)."""
     t0 = time.perf_counter()
     dilation_m = options.dilation_mm / 1000.0
     occluders, reasons = [], []
@@ -259,6 +263,7 @@ def run_occluders(result: CoreResult, options: ProcessOptions) -> None:
                                             name=f"Plane {i} ({plane.label}) holdout"))
     supports = {p.label: p for p in result.planes if p.label in ("floor", "table")}
     points = result.reconstruction.points_xyz
+    depth = _depth_for_occluders(result, reasons)
     for i, obj in enumerate(result.objects):
         if obj.gallery_id is not None:
             entry = result.gallery.get(obj.gallery_id)
@@ -266,14 +271,39 @@ def run_occluders(result: CoreResult, options: ProcessOptions) -> None:
             occluders.append(gallery_occluder(mesh.vertices, mesh.faces, obj.world_from_object, dilation_m,
                                               name=entry.name, gallery_id=entry.id))
         else:
-            occ = unknown_object_occluder(points[obj.point_indices], supports.get(obj.support_plane), (0.0, 0.0, 1.0),
-                                          dilation_m, name=f"Unknown {i}", reasons=reasons)
+            support = supports.get(obj.support_plane)
+            occ = None
+            if depth is not None and obj.bbox_world is not None:
+                cameras, m_per_unit = depth
+                occ = fused_object_occluder(result.depth, cameras, obj.bbox_world,
+                                            None if support is None else (support.normal, support.offset),
+                                            m_per_unit, f"Unknown {i}", reasons)
+                if occ is not None:
+                    occ = dilate(occ, dilation_m)
+            if occ is None:
+                occ = unknown_object_occluder(points[obj.point_indices], support, (0.0, 0.0, 1.0),
+                                              dilation_m, name=f"Unknown {i}", reasons=reasons)
             if occ is not None:
                 occluders.append(occ)
     result.occluders = occluders
     status = "done" if occluders else "degraded"
     reason = "; ".join(reasons) if reasons else ("" if occluders else "nothing to occlude: no walls or objects found")
     result.stages["occluders"] = StageStatus(status, reason, time.perf_counter() - t0)
+
+
+def _depth_for_occluders(result: CoreResult, reasons: list[str]):
+    """(camera per depth frame, phone metres per world unit) when the capture's depth can be fused, else None."""
+    if result.depth is None or result.alignment is None or result.phone_track is None:
+        return None
+    if result.reconstruction.mode != "full":
+        reasons.append("depth maps not fused: the track has no metric translation (tripod or static camera)")
+        return None
+    m_per_unit, _ = metric_scale_from_phone(result.phone_track, result.reconstruction, result.alignment)
+    cameras = depth_cameras(result.depth, result.alignment, result.reconstruction)
+    if not any(c is not None for c in cameras):
+        reasons.append("depth maps not fused: none of them falls on a registered video frame")
+        return None
+    return cameras, m_per_unit
 
 
 def apply_similarity(result: CoreResult, new_from_old: np.ndarray) -> None:
@@ -309,7 +339,7 @@ def prepare(footage_path: str | Path, options: ProcessOptions) -> CoreResult:
     source = "user_focal_mm" if options.focal_mm else "phone_default"
     result = CoreResult(info, intrinsics, source, frame_range)
     if capture is not None:
-        result.phone_track, result.imu = capture.track, capture.imu
+        result.phone_track, result.imu, result.depth = capture.track, capture.imu, capture.depth
         result.sidecar = {"source": f"capture folder {capture.folder}", "warnings": list(capture.warnings)}
     if options.sidecar:
         loaded = load_sidecar(options.sidecar)

@@ -1,0 +1,120 @@
+"""Unknown-object occluders fused from depth maps: exact depth of a box on a table, seen by known cameras."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import trimesh
+
+from bench.sidecars import occupancy
+from core.camera import Intrinsics
+from core.depth_occluders import depth_cameras, fused_object_occluder
+from core.reconstruction import Reconstruction
+from core.sidecar_align import Alignment
+from core.sidecars import DepthFrames
+
+BOX_LO, BOX_HI = np.array([-0.05, -0.04, 0.0]), np.array([0.05, 0.04, 0.12])  # metres, on the plane z = 0
+INTR = Intrinsics(180.0, 180.0, 127.5, 95.5, 256, 192)
+
+
+def _look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
+    z = (target - eye) / np.linalg.norm(target - eye)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    pose = np.eye(4)
+    pose[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
+    pose[:3, 3] = eye
+    return pose
+
+
+def _depth(world_from_cam: np.ndarray) -> np.ndarray:
+    """Planar depth (m) of the box and the z = 0 plane, by ray casting every pixel."""
+    u, v = np.meshgrid(np.arange(INTR.width), np.arange(INTR.height))
+    rays_cam = np.stack([(u - INTR.cx) / INTR.fx, (v - INTR.cy) / INTR.fy, np.ones_like(u, float)], axis=-1)
+    rays = rays_cam @ world_from_cam[:3, :3].T
+    origin = world_from_cam[:3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t0 = (BOX_LO - origin) / rays
+        t1 = (BOX_HI - origin) / rays
+        near = np.minimum(t0, t1).max(axis=-1)
+        far = np.maximum(t0, t1).min(axis=-1)
+        t_box = np.where((near <= far) & (near > 0), near, np.inf)
+        t_plane = np.where(rays[..., 2] < 0, -origin[2] / rays[..., 2], np.inf)
+    return np.minimum(t_box, t_plane)  # ray parameter = planar depth: rays_cam has z = 1
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("depth")
+    angles = np.radians(np.linspace(-60, 60, 13))
+    poses = np.array([_look_at(np.array([0.6 * np.sin(a), -0.6 * np.cos(a), 0.35]), np.array([0.0, 0.0, 0.05]))
+                      for a in angles])
+    paths = []
+    for i, pose in enumerate(poses):
+        mm = np.where(np.isfinite(d := _depth(pose)), np.round(d * 1000.0), 0).astype(np.uint16)
+        paths.append(str(folder / f"{i:06d}.png"))
+        cv2.imwrite(paths[-1], mm)
+    fps, offset = 30.0, 100.0
+    frame_times = np.arange(len(poses)) / fps
+    depth = DepthFrames(paths, frame_times + offset, INTR)  # the phone clock runs 100 s ahead of the video's
+    alignment = Alignment(np.arange(1, len(poses) + 1), frame_times, offset, "given",
+                          np.arange(len(poses), dtype=float), np.zeros(len(poses)))
+    return depth, alignment, poses
+
+
+def _reconstruction(poses: np.ndarray, units_per_m: float) -> Reconstruction:
+    scaled = poses.copy()
+    scaled[:, :3, 3] *= units_per_m
+    n = len(poses)
+    return Reconstruction(INTR, np.arange(1, n + 1), scaled, np.zeros(n), np.zeros(n), np.zeros((0, 3)),
+                          np.zeros((0, 3), np.uint8), np.zeros(0), np.zeros((0, 4)))
+
+
+def _occupancy_vs_box(mesh: trimesh.Trimesh) -> tuple[float, np.ndarray]:
+    """(fraction of the box's 4 mm voxels inside the mesh, y of the mesh's voxels outside the box)."""
+    lo, hi, pitch = BOX_LO - 0.032, BOX_HI + 0.032, 0.004  # voxel centres off the faces
+    inside = occupancy(mesh.vertices, mesh.faces, lo, hi, pitch)
+    centres = np.stack(np.meshgrid(*[lo[k] + pitch * (np.arange(inside.shape[k]) + 0.5) for k in range(3)],
+                                   indexing="ij"), axis=-1)
+    in_box = np.all((centres >= BOX_LO) & (centres <= BOX_HI), axis=-1)
+    return float(inside[in_box].mean()), centres[inside & ~in_box][:, 1]
+
+
+@pytest.mark.parametrize("units_per_m", [1.0, 2.5])
+def test_box_fused_from_depth_in_any_world_scale(capture, units_per_m):
+    depth, alignment, poses = capture
+    cameras = depth_cameras(depth, alignment, _reconstruction(poses, units_per_m))
+    assert all(c is not None for c in cameras)
+    # the sparse cluster reached only part of the box: the fused box grows beyond it
+    cluster_box = (np.array([-0.03, -0.02, 0.01]) * units_per_m, np.array([0.04, 0.03, 0.1]) * units_per_m)
+    occ = fused_object_occluder(depth, cameras, cluster_box, (np.array([0.0, 0.0, 1.0]), 0.0),
+                                1.0 / units_per_m, "Unknown 0")
+    assert occ is not None and occ.is_closed()
+    assert occ.source["method"] == "depth_fusion"
+    metric = trimesh.Trimesh(occ.vertices / units_per_m, occ.faces)
+    recall, outside_y = _occupancy_vs_box(metric)
+    assert recall > 0.97
+    # beyond the box only where no camera looked: behind its far side (y > 0.04), within a voxel elsewhere
+    assert np.mean(outside_y > BOX_HI[1] - 0.005) > 0.9
+    assert metric.bounds[0][2] == pytest.approx(0.0, abs=0.004)  # closed on the table, not below it
+
+
+def test_depth_frames_without_a_registered_video_frame_are_skipped(capture):
+    depth, alignment, poses = capture
+    rec = _reconstruction(poses, 1.0)
+    keep = np.arange(len(poses)) % 2 == 0
+    rec.frames, rec.world_from_cv_cam = rec.frames[keep], rec.world_from_cv_cam[keep]
+    cameras = depth_cameras(depth, alignment, rec)
+    assert [c is not None for c in cameras] == keep.tolist()
+    late = DepthFrames(depth.paths, depth.timestamps_s + 5.0, INTR)  # from another part of the recording
+    assert all(c is None for c in depth_cameras(late, alignment, rec))
+
+
+def test_empty_box_gives_a_reason_not_a_mesh(capture):
+    depth, alignment, poses = capture
+    cameras = depth_cameras(depth, alignment, _reconstruction(poses, 1.0))
+    reasons = []
+    far_box = (np.array([0.5, 0.5, 0.02]), np.array([0.6, 0.6, 0.1]))  # nothing stands there
+    assert fused_object_occluder(depth, cameras, far_box, (np.array([0.0, 0.0, 1.0]), 0.0), 1.0, "Unknown 3",
+                                 reasons) is None
+    assert reasons and "Unknown 3" in reasons[0]
