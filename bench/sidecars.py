@@ -6,7 +6,7 @@ have exact ground truth. Measured: time offsets recovered (rotation-speed correl
 up direction from IMU gravity (phone world and tracker world), metric scale from the phone poses against
 the tracker, and occluders fused from depth (voxel IoU against the ground-truth object meshes, with the
 phone's poses and with exact ones). Mesh occupancy is by ray parity (no rtree/embree needed).
-Run: `python bench/sidecars.py [--clips orbit_320,walk_320]` (clips must exist under bench/work/clips with depth).
+Run: `python bench/sidecars.py [--clips orbit_320,walk_320,orbit_960d]` (clips must exist under bench/work/clips with depth).
 """
 from __future__ import annotations
 
@@ -193,7 +193,41 @@ def bench_clip(name: str, seed: int = 0) -> dict:
             row[f"fuse_s_{label}"] = time.perf_counter() - t0
         objects.append(row)
     res["objects"] = objects
+    res["product"] = _product_occluders(out / "stray", gt, clip_cv, clip)
     return res
+
+
+def _product_occluders(capture: Path, gt: dict, clip_cv: np.ndarray, clip: Path) -> list[dict]:
+    """`process CAPTURE --gallery` end to end (the sample gallery, so most objects stay unknown): for each
+    true object, the union of the object occluders the product built (after a Sim(3) of the camera centres
+    onto the truth) against the true mesh, by voxel IoU within the object's box grown by 2 cm — one cluster
+    may hold two objects standing close, so occluders are not matched one to one."""
+    import trimesh
+
+    from bench.metrics import umeyama as bench_umeyama
+    from core.pipeline import ProcessOptions, run_core
+
+    result = run_core(capture, ProcessOptions(gallery_dir=str(REPO / "blend_assets" / "gallery")))
+    rec = result.reconstruction
+    gt_from_est = bench_umeyama(rec.world_from_cv_cam[:, :3, 3], clip_cv[rec.frames - 1, :3, 3])
+    built = [(occ, occ.vertices @ gt_from_est[:3, :3].T + gt_from_est[:3, 3]) for occ in result.occluders
+             if occ.kind != "plane"]
+    rows = []
+    for obj in gt["objects"]:
+        mesh = trimesh.load(clip / obj["mesh_world"], process=False)
+        lo, hi = mesh.bounds[0] - 0.02, mesh.bounds[1] + 0.02
+        pitch = 0.004
+        covering = [(occ, v) for occ, v in built if np.all(v.min(axis=0) < hi) and np.all(v.max(axis=0) > lo)]
+        truth = occupancy(mesh.vertices, mesh.faces, lo, hi, pitch)
+        ours = np.zeros_like(truth)
+        for occ, v in covering:
+            ours |= occupancy(v, occ.faces, lo, hi, pitch)
+        union = (ours | truth).sum()
+        rows.append({"name": obj["name"],
+                     "kind": ", ".join(sorted({o.kind if o.kind != "unknown" else o.source.get("method", "unknown")
+                                               for o, _ in covering})) or "none",
+                     "iou": float((ours & truth).sum() / union) if union else None})
+    return rows
 
 
 def write_markdown(results: list[dict], path: Path) -> None:
@@ -226,6 +260,17 @@ def write_markdown(results: list[dict], path: Path) -> None:
             f"{1000 * r['image_only_ate_m']:.2f}" if "image_only_ate_m" in r else "-",
             f"{1000 * r['refined_ate_m']:.2f} ({r['refined_ate_m'] / r['phone_ate_m']:.2f})" if "refined_ate_m" in r else "-",
             f"{1000 * r['refined_metric_rmse_m']:.2f}" if "refined_metric_rmse_m" in r else "-"]) + " |")
+    lines += ["", "## The product: `process CAPTURE --gallery` (sample gallery: most objects stay unknown)", "",
+              "Each true object's occluder as `process` builds it from the capture (unknown objects fused from the "
+              "depth maps with the refined cameras; gallery fits; the height field where depth gives no closed "
+              "surface), after a Sim(3) of the camera centres onto the truth; voxel IoU (4 mm) of all object "
+              "occluders against the true mesh inside the object's box + 2 cm. 'none': no occluder reaches the "
+              "object's box (no cluster was found there).", "",
+              "| clip | object | occluder | IoU |", "|---|---|---|---|"]
+    for r in results:
+        for o in r.get("product", []):
+            lines.append(f"| {r['clip']} | {o['name']} | {o['kind']} | "
+                         f"{'-' if o['iou'] is None else format(o['iou'], '.3f')} |")
     lines += ["", "## Occluders fused from LiDAR depth (1 cm voxels, 3 cm truncation, crop = object box + 1 cm, closed on the support plane)", "",
               "| clip | object | support | size m | frames visible | IoU phone poses | IoU exact poses | "
               "watertight | fuse s |", "|" + "---|" * 9]
@@ -242,7 +287,7 @@ def write_markdown(results: list[dict], path: Path) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--clips", default="orbit_320,walk_320")
+    ap.add_argument("--clips", default="orbit_320,walk_320,orbit_960d")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     results = []

@@ -23,8 +23,12 @@ from .sidecars import DepthFrames
 #: The fused box is the object's box grown by this much (metres) on every side but the bottom: a sparse
 #: cluster rarely reaches the object's outline.
 BOX_MARGIN_M = 0.03
+#: Voxel size for hand-sized objects (metres); larger boxes (furniture) get larger voxels, at most this many.
 VOXEL_M = 0.005
-TRUNC_M = 0.015
+MAX_BOX_VOXELS = 500_000
+#: Depth frames fused per object, evenly spread over those with a camera: neighbouring frames of a clip see
+#: the same surface, so more frames add time, not coverage.
+MAX_FRAMES = 24
 
 
 def depth_cameras(depth: DepthFrames, alignment: Alignment, rec: Reconstruction) -> list[np.ndarray | None]:
@@ -54,24 +58,27 @@ def fused_object_occluder(depth: DepthFrames, cameras: list, bbox_world, support
         offset = float(support_plane[1]) * m_per_unit
         plane = (normal, offset)
         lo[2] = min(lo[2], -offset / normal[2] - 0.02) if abs(normal[2]) > 0.9 else lo[2]
+    have = [i for i, c in enumerate(cameras) if c is not None]
+    chosen = {have[int(round(k))] for k in np.linspace(0, len(have) - 1, min(MAX_FRAMES, len(have)))} if have else set()
     scaled = []
-    for cam in cameras:
-        if cam is None:
+    for i, cam in enumerate(cameras):
+        if i not in chosen:
             scaled.append(None)
             continue
         cam = np.array(cam, float)
         cam[:3, 3] *= m_per_unit
         scaled.append(cam)
+    voxel_m = max(VOXEL_M, float(np.cbrt(np.prod(hi - lo) / MAX_BOX_VOXELS)))
     try:
-        vertices, faces = fuse_depth(depth, scaled, bounds=(lo, hi), voxel_m=VOXEL_M, trunc_m=TRUNC_M,
+        vertices, faces = fuse_depth(depth, scaled, bounds=(lo, hi), voxel_m=voxel_m, trunc_m=3.0 * voxel_m,
                                      support_plane=plane)
     except SidecarError as exc:
         if reasons is not None:
             reasons.append(f"{name}: depth fusion failed ({exc})")
         return None
     occ = OccluderMesh(name, "unknown", vertices / m_per_unit, faces,
-                       {"method": "depth_fusion", "depth_frames": int(sum(c is not None for c in cameras)),
-                        "voxel_m": VOXEL_M})
+                       {"method": "depth_fusion", "depth_frames": len(chosen),
+                        "voxel_m": voxel_m})
     if not len(faces) or not occ.is_closed():
         if reasons is not None:
             reasons.append(f"{name}: the depth maps hold no closed surface in the object's box")

@@ -20,6 +20,7 @@ class SupportPlane:
     tolerance: float  # points closer than this belong to the plane (scene units)
     label: str = ""
     footprint: tuple[np.ndarray, np.ndarray] | None = None  # bounding box (lo, hi) of its inliers
+    object_face: bool = False  # a flat face of an object (its points stay object points)
 
     def height(self, points: np.ndarray) -> np.ndarray:
         return points @ self.normal + self.offset
@@ -42,21 +43,22 @@ class Cluster:
 
 
 def _plane_tolerance(points: np.ndarray, normal: np.ndarray, offset: float, inliers, footprint,
-                     metric: bool) -> float:
+                     metric: bool, remeasure: bool) -> float:
     """Three robust sigmas of the distances of the points on the plane (clamped to 2 mm–1.5 cm on metric clouds).
 
-    The plane's inliers give a first band; the points near the plane within its footprint then give the band
-    again, so that points added after the plane was found (densified, noisier than long sparse tracks) that lie
-    on the surface are counted on it rather than left as a slab of object points."""
+    The plane's inliers give the band. With `remeasure` (support planes: densified points are added above
+    them after detection, and are noisier than long sparse tracks) the points near the plane within its
+    footprint give it again, up to twice as wide, so that densified points on the surface count on it
+    rather than forming a slab of object points."""
     idx = np.asarray(inliers if inliers is not None else [], dtype=np.int64)
     if len(idx) >= 10:
         tol = 3.0 * 1.4826 * float(np.median(np.abs(points[idx] @ normal + offset)))
-        if footprint is not None:
+        if remeasure and footprint is not None:
             lo, hi = footprint
             d = np.abs(points @ normal + offset)
-            near = (d <= 3.0 * tol) & np.all((points >= lo - tol) & (points <= hi + tol), axis=1)
+            near = (d <= 2.0 * tol) & np.all((points >= lo - tol) & (points <= hi + tol), axis=1)
             if near.sum() > len(idx):
-                tol = max(tol, 3.0 * 1.4826 * float(np.median(d[near])))
+                tol = float(np.clip(3.0 * 1.4826 * np.median(d[near]), tol, 2.0 * tol))
     else:
         tol = 0.003 if metric else 0.0
     return float(np.clip(tol, 0.002, 0.015)) if metric else tol
@@ -75,12 +77,54 @@ def prepare_planes(points: np.ndarray, planes: list, up: np.ndarray, metric: boo
         footprint = None
         if inliers is not None and len(inliers):
             footprint = (points[inliers].min(axis=0), points[inliers].max(axis=0))
-        sp = SupportPlane(n, d, _plane_tolerance(points, n, d, inliers, footprint, metric),
+        flat = bool(n @ up >= np.cos(np.radians(max_tilt_deg)))
+        sp = SupportPlane(n, d, _plane_tolerance(points, n, d, inliers, footprint, metric, remeasure=flat),
                           str(getattr(p, "label", "")), footprint)
         all_planes.append(sp)
-        if n @ up >= np.cos(np.radians(max_tilt_deg)):
+    is_horizontal = [sp.normal @ up >= np.cos(np.radians(max_tilt_deg)) for sp in all_planes]
+    faces = object_faces(all_planes, is_horizontal, up)
+    for sp, flat, face in zip(all_planes, is_horizontal, faces):
+        sp.object_face = face
+        if flat and not face:
             horizontal.append(sp)
     return all_planes, horizontal
+
+
+def object_faces(planes: list[SupportPlane], is_horizontal: list[bool], up: np.ndarray,
+                 max_size: float = 0.35) -> list[bool]:
+    """Which planes are a flat face of an object standing on a support (a box's top or side) rather than a
+    surface of the room: the plane lies over a horizontal support's footprint, above it, and is object-sized —
+    its width and its top's height above the support under `max_size` of the support's width; a horizontal
+    face also stands higher above the support than it is wide (a table top over the floor is wider than it is
+    high; a box top is not). Ratios only, so it holds before the scene has a metric scale."""
+    up = np.asarray(up, float)
+    horiz_axes = np.linalg.svd(np.eye(3) - np.outer(up, up))[0][:, :2]
+
+    def width(sp) -> float:
+        lo, hi = sp.footprint
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        return float(np.ptp(corners @ horiz_axes, axis=0).max())
+
+    faces = []
+    for j, p in enumerate(planes):
+        face = False
+        for k, s in enumerate(planes):
+            if k == j or not is_horizontal[k] or p.footprint is None or s.footprint is None:
+                continue
+            w_s, w_p = width(s), width(p)
+            margin = 0.05 * w_s
+            inside = np.all(p.footprint[0][:2] >= s.footprint[0][:2] - margin) and \
+                np.all(p.footprint[1][:2] <= s.footprint[1][:2] + margin)
+            corners = np.array([p.footprint[0], p.footprint[1]])
+            low, top = float(s.height(corners).min()), float(s.height(corners).max())
+            if not inside or low < -3.0 * s.tolerance or w_p > max_size * w_s or top > max_size * w_s:
+                continue
+            if is_horizontal[j] and top <= w_p:
+                continue
+            face = True
+            break
+        faces.append(face)
+    return faces
 
 
 def object_candidates(points: np.ndarray, planes: list, all_planes: list[SupportPlane]) -> np.ndarray:
@@ -89,6 +133,8 @@ def object_candidates(points: np.ndarray, planes: list, all_planes: list[Support
     through the objects beyond its edge)."""
     keep = np.ones(len(points), dtype=bool)
     for p, sp in zip(planes, all_planes):
+        if sp.object_face:
+            continue
         idx = np.asarray(getattr(p, "inlier_indices", None) if getattr(p, "inlier_indices", None) is not None else [],
                          dtype=np.int64)
         keep[idx] = False
@@ -151,18 +197,36 @@ def find_clusters(points: np.ndarray, planes: list, up: np.ndarray, metric: bool
     clusters = []
     for g in euclidean_clusters(sub, radius, min_points):
         support = find_support(sub[g], horizontal)
-        if support is None:
-            clusters += _split_by_support(cand[g], points, horizontal, radius, min_points)
+        if support is None or _cuts_through(sub[g], support, horizontal):
+            clusters += _split_by_support(cand[g], points, horizontal, radius, min_points, support)
         else:
             clusters.append(Cluster(cand[g], support))
     return clusters
 
 
+def _cuts_through(cluster_points: np.ndarray, support: SupportPlane, horizontal: list[SupportPlane]) -> bool:
+    """Whether another horizontal plane lies inside the cluster, above its support and below its top, within
+    the plane's footprint: a table standing on the floor with objects on its top is one cluster until the
+    table top separates them."""
+    top = float(np.percentile(support.height(cluster_points), 97))
+    for sp in horizontal:
+        if sp is support or sp.footprint is None:
+            continue
+        lift = float(sp.offset - support.offset) * -1.0  # height of sp above the support (normals up)
+        if not 0.0 < lift < top:
+            continue
+        lo, hi = sp.footprint
+        inside = np.all((cluster_points[:, :2] >= lo[:2]) & (cluster_points[:, :2] <= hi[:2]), axis=1)
+        if np.sum(inside & (sp.height(cluster_points) > sp.tolerance)) >= 10:
+            return True
+    return False
+
+
 def _split_by_support(indices: np.ndarray, points: np.ndarray, horizontal: list[SupportPlane], radius: float,
-                      min_points: int) -> list[Cluster]:
-    """A cluster resting on no plane may be objects on a table joined to the table's own edge and legs
-    below its top: the points above each plane's footprint are clustered again on their own, highest
-    plane first; what is left stays one unsupported cluster."""
+                      min_points: int, rest_support: SupportPlane | None = None) -> list[Cluster]:
+    """A cluster may be objects on a table joined to the table's own edge and legs below its top: the points
+    above each plane's footprint are clustered again on their own, highest plane first; what is left stays one
+    cluster (on `rest_support`, the plane the whole cluster rested on, if any)."""
     out, left = [], indices
     for sp in sorted(horizontal, key=lambda p: p.offset):  # highest first (normal up: offset = −height)
         if sp.footprint is None or not len(left):
@@ -179,5 +243,5 @@ def _split_by_support(indices: np.ndarray, points: np.ndarray, horizontal: list[
                 taken[members] = True
         left = left[~taken]
     if len(left) >= min_points:
-        out.append(Cluster(left, None))
+        out.append(Cluster(left, rest_support))
     return out
