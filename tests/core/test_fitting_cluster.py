@@ -53,3 +53,49 @@ def test_a_small_plane_cuts_no_slab_beyond_its_edges():
     clusters = find_clusters(points, planes, np.array([0, 0, 1.0]), metric=True, min_points=20)
     kept = np.concatenate([c.indices for c in clusters])
     assert np.isin(np.arange(len(points) - 60, len(points)), kept).mean() > 0.9
+
+
+def _legs(rng):
+    """The table's four legs (points on them link the floor-standing table body to what is on its top)."""
+    legs = [np.column_stack([np.full(80, x) + rng.normal(0, 0.01, 80), np.full(80, y) + rng.normal(0, 0.01, 80),
+                             rng.uniform(0.02, 0.74, 80)]) for x in (-0.45, 0.45) for y in (-0.25, 0.25)]
+    return np.concatenate(legs)
+
+
+def test_objects_on_a_table_are_split_from_the_table_standing_on_the_floor():
+    rng = np.random.default_rng(2)
+    points, planes, box = _scene(rng)
+    # a post joining the box to the legs: without the split, one floor-standing cluster holds table and box
+    post = np.column_stack([np.full(120, -0.1), np.full(120, -0.25), np.linspace(0.02, 0.8, 120)])
+    points = np.concatenate([points, _legs(rng), post])
+    clusters = find_clusters(points, planes, np.array([0, 0, 1.0]), metric=True, min_points=20)
+    on_table = [c for c in clusters if c.support is not None and c.support.label == "table"]
+    assert len(on_table) == 1 and np.isin(box, on_table[0].indices).mean() > 0.9
+    rest = [c for c in clusters if c.support is not None and c.support.label == "floor"]
+    assert rest and not np.isin(box, np.concatenate([c.indices for c in rest])).any()
+
+
+def test_a_box_top_found_as_a_plane_stays_part_of_the_box():
+    """The detector may report a box's flat top as a small horizontal plane: it is an object face, so its
+    points stay with the box and nothing is clustered as resting on it."""
+    rng = np.random.default_rng(3)
+    points, planes, box = _scene(rng)
+    lid = np.column_stack([rng.uniform(-0.1, 0.1, 120), rng.uniform(-0.29, -0.15, 120), 0.86 + rng.normal(0, 0.001, 120)])
+    start = len(points)
+    points = np.concatenate([points, lid])
+    planes = planes + [_Plane(np.array([0, 0, 1.0]), -0.86, np.arange(start, len(points)), "table")]
+    clusters = find_clusters(points, planes, np.array([0, 0, 1.0]), metric=True, min_points=20)
+    got = [c for c in clusters if np.isin(box, c.indices).mean() > 0.9]
+    assert len(got) == 1 and got[0].support.label == "table" and got[0].support.offset == -0.75
+    assert np.isin(np.arange(start, len(points)), got[0].indices).mean() > 0.9
+
+
+def test_a_table_top_over_the_floor_is_no_object_face():
+    from core.fitting_cluster import prepare_planes
+
+    points, planes, _ = _scene(np.random.default_rng(4))
+    all_planes, horizontal = prepare_planes(points, planes, np.array([0, 0, 1.0]), metric=True)
+    # the table top is wider than it is high above the floor: a support; the 5 cm × 0.9 m cabinet side
+    # standing on the floor is object-sized: a face of the cabinet
+    assert [sp.object_face for sp in all_planes] == [False, False, True]
+    assert [sp.label for sp in horizontal] == ["floor", "table"]
