@@ -47,18 +47,19 @@ def _plane_tolerance(points: np.ndarray, normal: np.ndarray, offset: float, inli
     """Three robust sigmas of the distances of the points on the plane (clamped to 2 mm–1.5 cm on metric clouds).
 
     The plane's inliers give the band. With `remeasure` (support planes: densified points are added above
-    them after detection, and are noisier than long sparse tracks) the points near the plane within its
-    footprint give it again, up to twice as wide, so that densified points on the surface count on it
-    rather than forming a slab of object points."""
+    them after detection, and are noisier than long sparse tracks) the points just below the plane within its
+    footprint give it again, up to twice as wide, so that densified points on the surface count on it rather
+    than forming a slab of object points. Only the side below a support measures it: nothing stands there,
+    while the bottoms of the objects on it would widen the band from above."""
     idx = np.asarray(inliers if inliers is not None else [], dtype=np.int64)
     if len(idx) >= 10:
         tol = 3.0 * 1.4826 * float(np.median(np.abs(points[idx] @ normal + offset)))
         if remeasure and footprint is not None:
             lo, hi = footprint
-            d = np.abs(points @ normal + offset)
-            near = (d <= 2.0 * tol) & np.all((points >= lo - tol) & (points <= hi + tol), axis=1)
-            if near.sum() > len(idx):
-                tol = float(np.clip(3.0 * 1.4826 * np.median(d[near]), tol, 2.0 * tol))
+            d = points @ normal + offset
+            below = (d < 0) & (d >= -2.0 * tol) & np.all((points >= lo - tol) & (points <= hi + tol), axis=1)
+            if below.sum() > len(idx) // 2:
+                tol = float(np.clip(3.0 * 1.4826 * np.median(-d[below]), tol, 2.0 * tol))
     else:
         tol = 0.003 if metric else 0.0
     return float(np.clip(tol, 0.002, 0.015)) if metric else tol
