@@ -707,7 +707,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--preview-frames", type=int, default=None)
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args(argv)
-    clips = args.clip or ([CLIPS / "orbit_320"] if args.quick else [CLIPS / "demo_480", CLIPS / "orbit_320"])
+    clips = args.clip or ([CLIPS / "orbit_320"] if args.quick else [CLIPS / "demo_480", CLIPS / "orbit_320", CLIPS / "orbit_960d"])
     args.frame_step = args.frame_step or (4 if args.quick else 2)
     preview_frames = args.preview_frames if args.preview_frames is not None else (10 if args.quick else 90)
     for c in clips:

@@ -81,7 +81,7 @@ class FrontEnd:
         if self.patch_grid is None:
             self._choose_patch(gray)
         if self.prev_gray is not None and len(self.pts):
-            self._flow(frame, gray)
+            self._flow(gray)
         broken = self.prev_count >= 40 and len(self.pts) < 0.4 * self.prev_count
         cur_view = None
         if broken or self.remembered is not None:
@@ -100,7 +100,7 @@ class FrontEnd:
         return self.result
 
     # -- steps ---------------------------------------------------------------------------------
-    def _flow(self, frame: int, gray: np.ndarray) -> None:
+    def _flow(self, gray: np.ndarray) -> None:
         """Frame-to-frame KLT, alignment against the reference patches, and a forward-backward check
         where needed.
 
@@ -124,9 +124,7 @@ class FrontEnd:
             keep[check] = (st2.ravel() == 1) & (fb < self.fb_max_px)
             restart = check[keep[check]]
             if len(restart):  # appearance changed: continue from here with a new reference patch
-                fresh = patch_align.make(self.gray_f, self.pts[restart], self.patch_grid)
-                for name in ("template", "steepest", "h_inv", "linear"):
-                    getattr(self.patches, name)[restart] = getattr(fresh, name)
+                self.patches.put(restart, patch_align.make(self.gray_f, self.pts[restart], self.patch_grid))
         self.pts, self.ids = self.pts[keep], self.ids[keep]
         self.patches = self.patches.take(keep)
 

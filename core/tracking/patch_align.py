@@ -31,6 +31,12 @@ class Patches:
     def take(self, index) -> "Patches":
         return Patches(self.template[index], self.steepest[index], self.h_inv[index], self.linear[index])
 
+    def put(self, index, other: "Patches") -> None:
+        """Replace the patches at `index` by `other`'s (in place)."""
+        for mine, theirs in ((self.template, other.template), (self.steepest, other.steepest),
+                             (self.h_inv, other.h_inv), (self.linear, other.linear)):
+            mine[index] = theirs
+
     def extend(self, other: "Patches") -> "Patches":
         return Patches(*(np.concatenate([a, b]) for a, b in
                          ((self.template, other.template), (self.steepest, other.steepest),

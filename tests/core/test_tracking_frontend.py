@@ -88,3 +88,17 @@ def test_patch_shapes(radius, step):
     patches = patch_align.make(np.zeros((50, 50), np.float32), np.float32([[25, 25], [20, 30]]), grid)
     assert patches.template.shape == (2, len(grid)) and patches.steepest.shape == (2, 6, len(grid))
     assert len(patches.take(np.array([True, False])).extend(patch_align.empty(grid))) == 1
+
+
+def test_noise_is_measured_on_textured_images_and_picks_the_large_patch():
+    from core.tracking.frontend import noise_sigma
+
+    tex = cv2.cvtColor(_texture(np.random.default_rng(5), 320), cv2.COLOR_BGR2GRAY).astype(np.float64)
+    smooth = cv2.GaussianBlur(tex, (0, 0), 2.0)
+    rng = np.random.default_rng(6)
+    for sigma in (3.0, 8.0):  # on smooth content the estimate is the noise itself
+        assert noise_sigma(smooth + rng.normal(0, sigma, tex.shape)) == pytest.approx(sigma, rel=0.15)
+    clean, noisy = FrontEnd(320, 180), FrontEnd(320, 180)
+    clean.add_frame(1, smooth[:180].astype(np.uint8))
+    noisy.add_frame(1, np.clip(smooth[:180] + rng.normal(0, 8.0, (180, 320)), 0, 255).astype(np.uint8))
+    assert clean.patch_radius == 3 and noisy.patch_radius == 10
