@@ -627,6 +627,9 @@ def label_planes(planes, up, threshold: float = 0.0, angle_deg: float = 10.0) ->
     """Label planes from an up vector: floor = lowest large horizontal, table = horizontal above it,
     wall = vertical, other = the rest. Horizontal normals are turned to point up; the others
     towards the middle of the horizontal planes (into the room).
+
+    Large means a fifth of the biggest horizontal plane's area and of its inlier count: a few stray
+    points under the floor, spread wide, span a big outline but are no floor.
     """
     up = np.asarray(up, dtype=np.float64)
     up = up / np.linalg.norm(up)
@@ -636,7 +639,9 @@ def label_planes(planes, up, threshold: float = 0.0, angle_deg: float = 10.0) ->
     labels = ["wall" if abs(p.normal @ up) < sin_tol else "other" for p in out]
     if horizontal:
         biggest = max(out[i].area_m2 for i in horizontal)
-        large = [i for i in horizontal if out[i].area_m2 >= 0.2 * biggest]
+        most = max(len(out[i].inlier_indices) for i in horizontal)
+        large = [i for i in horizontal if out[i].area_m2 >= 0.2 * biggest
+                 and len(out[i].inlier_indices) >= 0.2 * most] or horizontal
         floor = min(large, key=lambda i: plane_height(out[i], up))
         floor_h = plane_height(out[floor], up)
         for i in horizontal:

@@ -167,3 +167,22 @@ def test_planes_to_json_guesses_up_and_is_json_ready(tmp_path):
     assert np.degrees(np.arccos(np.dot(report["up"], rotation @ UP))) < 0.5
     floor = next(p for p in report["planes"] if p["label"] == "floor")
     assert floor["inliers"] > 7000 and len(floor["polygon"]) >= 4
+
+
+def test_stray_points_spread_under_the_floor_are_no_floor():
+    """A few points scattered widely just below the floor (mis-triangulated ones, reflections) can form a
+    plane with a large outline; the floor is the lowest horizontal plane that is large in area and support."""
+    from dataclasses import replace
+
+    from core.planes import label_planes
+
+    rng = np.random.default_rng(7)
+    pts, _ = room(rng)
+    planes = detect_planes(pts, up=UP)
+    floor = next(p for p in planes if p.label == "floor")
+    stray_pts = rectangle(rng, 60, [0.2, 0.2, -0.06], [3.6, 0, 0], [0, 3.6, 0], 0.001)
+    stray = replace(floor, offset=0.06, inlier_indices=np.arange(60), polygon=stray_pts[[0, 1, 2]],
+                    area_m2=13.0, label="other")
+    labels = [p.label for p in label_planes(list(planes) + [stray], UP)]
+    assert labels.count("floor") == 1 and labels[planes.index(floor)] == "floor"
+    assert labels[-1] != "floor"
