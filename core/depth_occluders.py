@@ -23,6 +23,9 @@ from .sidecars import DepthFrames
 #: The fused box is the object's box grown by this much (metres) on every side but the bottom: a sparse
 #: cluster rarely reaches the object's outline.
 BOX_MARGIN_M = 0.03
+#: Larger boxes (metres, largest side, before growing) are a scatter of stray points rather than an object: the
+#: fused volume would take in whole walls and furniture, so they keep the sparse occluder.
+MAX_OBJECT_M = 1.5
 #: Voxel size for hand-sized objects (metres); larger boxes (furniture) get larger voxels, at most this many.
 VOXEL_M = 0.005
 MAX_BOX_VOXELS = 500_000
@@ -51,6 +54,11 @@ def fused_object_occluder(depth: DepthFrames, cameras: list, bbox_world, support
 
     support_plane: (normal, offset) in world units, normal pointing up out of the plane, or None."""
     lo, hi = (np.asarray(b, float) * m_per_unit for b in bbox_world)
+    if float(np.max(hi - lo)) > MAX_OBJECT_M:
+        if reasons is not None:
+            reasons.append(f"{name}: not fused from depth: its points span {float(np.max(hi - lo)):.1f} m, more than "
+                           f"an object ({MAX_OBJECT_M} m)")
+        return None
     lo, hi = lo - BOX_MARGIN_M, hi + BOX_MARGIN_M
     plane = None
     if support_plane is not None:

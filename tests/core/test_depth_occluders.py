@@ -118,3 +118,8 @@ def test_empty_box_gives_a_reason_not_a_mesh(capture):
     assert fused_object_occluder(depth, cameras, far_box, (np.array([0.0, 0.0, 1.0]), 0.0), 1.0, "Unknown 3",
                                  reasons) is None
     assert reasons and "Unknown 3" in reasons[0]
+    reasons = []
+    room_box = (np.array([-2.0, -1.0, 0.0]), np.array([1.0, 1.0, 0.5]))  # stray points spread over the room
+    assert fused_object_occluder(depth, cameras, room_box, (np.array([0.0, 0.0, 1.0]), 0.0), 1.0, "Unknown 4",
+                                 reasons) is None
+    assert "span 3.0 m" in reasons[0]
