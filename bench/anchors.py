@@ -89,9 +89,11 @@ def track_blender(video: Path, focal_guess_mm: float, tripod: bool = False, rede
     """Track and solve like a batch script would: detect, track forward, re-detect, clean, solve (+ focal)."""
     import bpy
 
+    from core.footage import IMAGE_EXTENSIONS
+
     bpy.ops.wm.read_homefile(app_template="")
     if video.is_dir():  # an image folder: Blender loads the sequence from its first image
-        video = min(p for p in video.iterdir() if p.suffix.lower() in (".png", ".jpg"))
+        video = min(p for p in video.iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS)
     clip = bpy.data.movieclips.load(str(video))
     width, height = clip.size
     frames = clip.frame_duration

@@ -96,8 +96,9 @@ def ensure_photo_set(name: str, parent: str, every: int) -> Path:
     images = out / "images"
     images.mkdir(parents=True, exist_ok=True)
     kept = list(range(1, gt["frame_count"] + 1, every))
+    photo_of = {frame: i + 1 for i, frame in enumerate(kept)}
     for number, img in iter_frames(open_footage(source / "clip.mp4"), iter(kept)):
-        cv2.imwrite(str(images / f"photo_{kept.index(number) + 1:04d}.png"), img)
+        cv2.imwrite(str(images / f"photo_{photo_of[number]:04d}.png"), img)
     by_frame = {f["frame"]: f for f in gt["frames"]}
     gt["frames"] = [{**by_frame[f], "frame": i + 1} for i, f in enumerate(kept)]
     gt["frame_count"] = len(kept)

@@ -48,6 +48,12 @@ def depth_cameras(depth: DepthFrames, alignment: Alignment, rec: Reconstruction)
     return cameras
 
 
+def _metric_camera(world_from_cam: np.ndarray, m_per_unit: float) -> np.ndarray:
+    cam = np.array(world_from_cam, float)
+    cam[:3, 3] *= m_per_unit
+    return cam
+
+
 def fused_object_occluder(depth: DepthFrames, cameras: list, bbox_world, support_plane, m_per_unit: float,
                           name: str, reasons: list[str] | None = None) -> OccluderMesh | None:
     """Closed occluder fused from depth inside the object's grown box, or None (the reason appended).
@@ -63,19 +69,12 @@ def fused_object_occluder(depth: DepthFrames, cameras: list, bbox_world, support
     plane = None
     if support_plane is not None:
         normal = np.asarray(support_plane[0], float)
-        offset = float(support_plane[1]) * m_per_unit
-        plane = (normal, offset)
-        lo[2] = min(lo[2], -offset / normal[2] - 0.02) if abs(normal[2]) > 0.9 else lo[2]
+        plane = (normal, float(support_plane[1]) * m_per_unit)
+        if abs(normal[2]) > 0.9:  # the box reaches 2 cm below the plane the object stands on (world z up)
+            lo[2] = min(lo[2], -plane[1] / normal[2] - 0.02)
     have = [i for i, c in enumerate(cameras) if c is not None]
     chosen = {have[int(round(k))] for k in np.linspace(0, len(have) - 1, min(MAX_FRAMES, len(have)))} if have else set()
-    scaled = []
-    for i, cam in enumerate(cameras):
-        if i not in chosen:
-            scaled.append(None)
-            continue
-        cam = np.array(cam, float)
-        cam[:3, 3] *= m_per_unit
-        scaled.append(cam)
+    scaled = [_metric_camera(cam, m_per_unit) if i in chosen else None for i, cam in enumerate(cameras)]
     voxel_m = max(VOXEL_M, float(np.cbrt(np.prod(hi - lo) / MAX_BOX_VOXELS)))
     try:
         vertices, faces = fuse_depth(depth, scaled, bounds=(lo, hi), voxel_m=voxel_m, trunc_m=3.0 * voxel_m,
@@ -85,8 +84,7 @@ def fused_object_occluder(depth: DepthFrames, cameras: list, bbox_world, support
             reasons.append(f"{name}: depth fusion failed ({exc})")
         return None
     occ = OccluderMesh(name, "unknown", vertices / m_per_unit, faces,
-                       {"method": "depth_fusion", "depth_frames": len(chosen),
-                        "voxel_m": voxel_m})
+                       {"method": "depth_fusion", "depth_frames": len(chosen), "voxel_m": voxel_m})
     if not len(faces) or not occ.is_closed():
         if reasons is not None:
             reasons.append(f"{name}: the depth maps hold no closed surface in the object's box")

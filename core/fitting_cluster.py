@@ -67,7 +67,7 @@ def _plane_tolerance(points: np.ndarray, normal: np.ndarray, offset: float, inli
 
 def prepare_planes(points: np.ndarray, planes: list, up: np.ndarray, metric: bool, max_tilt_deg: float = 25.0):
     """(all planes as SupportPlane, the horizontal ones) with normals turned upwards."""
-    all_planes, horizontal = [], []
+    all_planes, horizontal, is_horizontal = [], [], []
     for p in planes:
         n = np.asarray(p.normal, dtype=np.float64)
         norm = np.linalg.norm(n)
@@ -82,7 +82,7 @@ def prepare_planes(points: np.ndarray, planes: list, up: np.ndarray, metric: boo
         sp = SupportPlane(n, d, _plane_tolerance(points, n, d, inliers, footprint, metric, remeasure=flat),
                           str(getattr(p, "label", "")), footprint)
         all_planes.append(sp)
-    is_horizontal = [sp.normal @ up >= np.cos(np.radians(max_tilt_deg)) for sp in all_planes]
+        is_horizontal.append(flat)
     faces = object_faces(all_planes, is_horizontal, up)
     for sp, flat, face in zip(all_planes, is_horizontal, faces):
         sp.object_face = face
@@ -102,17 +102,20 @@ def object_faces(planes: list[SupportPlane], is_horizontal: list[bool], up: np.n
     horiz_axes = np.linalg.svd(np.eye(3) - np.outer(up, up))[0][:, :2]
 
     def width(sp) -> float:
+        if sp.footprint is None:
+            return float("nan")
         lo, hi = sp.footprint
         corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
         return float(np.ptp(corners @ horiz_axes, axis=0).max())
 
+    widths = [width(sp) for sp in planes]
     faces = []
     for j, p in enumerate(planes):
         face = False
         for k, s in enumerate(planes):
             if k == j or not is_horizontal[k] or p.footprint is None or s.footprint is None:
                 continue
-            w_s, w_p = width(s), width(p)
+            w_s, w_p = widths[k], widths[j]
             margin = 0.05 * w_s
             inside = np.all(p.footprint[0][:2] >= s.footprint[0][:2] - margin) and \
                 np.all(p.footprint[1][:2] <= s.footprint[1][:2] + margin)
@@ -213,7 +216,7 @@ def _cuts_through(cluster_points: np.ndarray, support: SupportPlane, horizontal:
     for sp in horizontal:
         if sp is support or sp.footprint is None:
             continue
-        lift = float(sp.offset - support.offset) * -1.0  # height of sp above the support (normals up)
+        lift = support.offset - sp.offset  # height of sp above the support (normals up)
         if not 0.0 < lift < top:
             continue
         lo, hi = sp.footprint

@@ -11,8 +11,9 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation, Slerp
 
-from .camera import umeyama
+from .camera import invert_rigid, umeyama
 from .errors import SidecarError
+from .reconstruction import Reconstruction
 from .sidecar_align import Alignment, interpolate_poses
 from .sidecar_table import STANDARD_GRAVITY_M_S2
 
@@ -209,15 +210,12 @@ def refine_with_phone_priors(track, rec, alignment: Alignment | None = None, min
     """The camera track bundle-adjusted with the phone's camera centres as weighted priors.
 
     Returns (Reconstruction in the phone's metric world, phone_world_from_tracker_world similarity, report dict).
-    The track is first moved onto the
-    phone's centres by the similarity `phone_from_tracker` fits, so the result keeps the phone's metric
-    scale and world; each prior then weighs with σ = 3 × that fit's RMS residual (at least min_std_m): the
+    The track is first moved onto the phone's centres by the similarity `phone_from_tracker` fits, so the
+    result keeps the phone's metric scale and world; each prior then weighs with σ = 3 × that fit's RMS residual (at least min_std_m): the
     phone's drift and jitter are what the residual measures, and the images, which see them as
     reprojection error, correct them as far as a prior of that weight lets them.
     """
-    from .camera import invert_rigid
-    from .reconstruction import Reconstruction
-    from .tracking.bundle import CameraModel, bundle_adjust_with_position_priors
+    from .tracking.bundle import CameraModel, bundle_adjust_with_position_priors  # pycolmap: only when refining
 
     m, residual, used = phone_from_tracker(track, rec, alignment)
     moved = rec.transformed(m)

@@ -114,7 +114,8 @@ class FrontEnd:
         ok = (st.ravel() == 1) & (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= h - 1)
         p0 = self.pts[ok]
         self.pts, self.ids = p1[ok].astype(np.float32), self.ids[ok]
-        self.patches = self.patches.take(ok)
+        if not ok.all():
+            self.patches = self.patches.take(ok)
         confirmed = self._align_patches()
         check = np.flatnonzero(~confirmed)
         keep = np.ones(len(self.pts), bool)
@@ -125,8 +126,9 @@ class FrontEnd:
             restart = check[keep[check]]
             if len(restart):  # appearance changed: continue from here with a new reference patch
                 self.patches.put(restart, patch_align.make(self.gray_f, self.pts[restart], self.patch_grid))
-        self.pts, self.ids = self.pts[keep], self.ids[keep]
-        self.patches = self.patches.take(keep)
+        if not keep.all():
+            self.pts, self.ids = self.pts[keep], self.ids[keep]
+            self.patches = self.patches.take(keep)
 
     def _align_patches(self) -> np.ndarray:
         """Align every live track's reference patch, starting from its frame-to-frame position: the

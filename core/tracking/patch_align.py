@@ -28,19 +28,19 @@ class Patches:
     def __len__(self) -> int:
         return len(self.template)
 
+    def _arrays(self) -> tuple[np.ndarray, ...]:
+        return self.template, self.steepest, self.h_inv, self.linear
+
     def take(self, index) -> "Patches":
-        return Patches(self.template[index], self.steepest[index], self.h_inv[index], self.linear[index])
+        return Patches(*(a[index] for a in self._arrays()))
 
     def put(self, index, other: "Patches") -> None:
         """Replace the patches at `index` by `other`'s (in place)."""
-        for mine, theirs in ((self.template, other.template), (self.steepest, other.steepest),
-                             (self.h_inv, other.h_inv), (self.linear, other.linear)):
+        for mine, theirs in zip(self._arrays(), other._arrays()):
             mine[index] = theirs
 
     def extend(self, other: "Patches") -> "Patches":
-        return Patches(*(np.concatenate([a, b]) for a, b in
-                         ((self.template, other.template), (self.steepest, other.steepest),
-                          (self.h_inv, other.h_inv), (self.linear, other.linear))))
+        return Patches(*(np.concatenate([a, b]) for a, b in zip(self._arrays(), other._arrays())))
 
 
 def offsets(radius: int, step: int) -> np.ndarray:
