@@ -3,7 +3,9 @@
 Pipeline: points off the planes → Euclidean clusters above their support plane → for every gallery entry a
 search over its stable rest poses × yaw (× scale) with robust ICP on the plane (`fitting_search`) → the best entry
 is accepted only if it explains enough of the cluster, clearly beats the other entries, and does not block
-sight lines the cameras had (`fitting_verify`). Anything else stays an *unknown* object with a bounding box.
+sight lines the cameras had (`fitting_verify`). Anything else stays an *unknown* object with a bounding box,
+unless it is a piece of a sparsely seen object: unfitted neighbours and nearby leftover points are fitted as one
+(`fitting_regroup`).
 
 Scale: with `scale_known=False` each cluster is first fitted with a free scale; every cluster's plausible
 entries vote for the scale they imply and the scene's scale is the one most clusters agree on (wrong entries
@@ -24,7 +26,8 @@ import numpy as np
 
 from .camera import invert_rigid
 from .errors import GalleryError, PointCloudError
-from .fitting_cluster import Cluster, find_clusters
+from .fitting_cluster import Cluster, cluster_radius, find_clusters, object_points
+from .fitting_regroup import Regrouping
 from .fitting_search import PlaneFit, evaluate_fit, fit_on_plane, icp_on_plane, truncated_score, turned_alternatives
 from .fitting_verify import free_space_violations, moving_frames
 from .gallery import Gallery, GalleryModel
@@ -258,20 +261,30 @@ def fit_gallery(points_xyz, planes: list, gallery: Gallery, cameras: list | None
         i: _unknown(points, c.indices, c, ["rests on no detected plane: fitted only as an unknown object"])
         for i, c in enumerate(clusters) if c.support is None}
 
-    def run(scale, prog, skip=()) -> dict[int, tuple[_View, list[_Candidate], FittedObject]]:
+    candidates = object_points(points, planes, up, scale_known)[0]
+    link = cluster_radius(points[candidates], scale_known)
+
+    def run(on: list, scale, prog, skip=(), regroup: bool = True) -> dict[int, tuple]:
+        """(view, candidates, FittedObject) per cluster of `on` (except `skip`) fitted at `scale`; with
+        `regroup`, failures that are pieces of one object are then merged (editing `on`)."""
+        def fit(cluster: Cluster):
+            view, found = fitter.candidates(cluster, scale, should_cancel)
+            return view, found, fitter.decide(cluster, view, found, scale is None)
+
         out = {}
-        todo = [(i, c) for i, c in enumerate(clusters) if c.support is not None and i not in skip]
+        todo = [(i, c) for i, c in enumerate(on) if c is not None and c.support is not None and i not in skip]
         for n, (i, c) in enumerate(todo):
             prog(n / max(len(todo), 1), f"fitting cluster {n + 1} of {len(todo)}")
-            view, found = fitter.candidates(c, scale, should_cancel)
-            out[i] = (view, found, fitter.decide(c, view, found, scale is None))
+            out[i] = fit(c)
+        if regroup:
+            Regrouping(points, candidates, on, link, scale_known).merge_fragments(out, fit, should_cancel)
         return out
 
     if scale_known or not supported:
-        for i, (_, _, obj) in run(1.0, sub_progress(progress, 0.05, 1.0)).items():
+        for i, (_, _, obj) in run(clusters, 1.0, sub_progress(progress, 0.05, 1.0)).items():
             results[i] = obj
     else:
-        first = run(None, sub_progress(progress, 0.05, 0.5))
+        first = run(clusters, None, sub_progress(progress, 0.05, 0.5))
         scales = _consensus_scales([found for _, found, _ in first.values()], opts)
         if not scales:
             for i, (_, _, obj) in first.items():
@@ -287,7 +300,10 @@ def fit_gallery(points_xyz, planes: list, gallery: Gallery, cameras: list | None
             for n, scale in enumerate(scales):
                 agreed = {i for i, (_, found, obj) in first.items()
                           if obj.gallery_id is not None and abs(np.log(found[0].fit.scale / scale)) < 0.01}
-                second = run(scale, sub_progress(progress, 0.5 + n * share, 0.5 + (n + 1) * share), skip=agreed)
+                # No regrouping here: a union must already fit with its own free scale (at a scale imposed by
+                # other objects, a stray-grown cluster of a look-alike can pass).
+                second = run(clusters, scale, sub_progress(progress, 0.5 + n * share, 0.5 + (n + 1) * share),
+                             skip=agreed, regroup=False)
                 second.update({i: first[i] for i in agreed})
                 total = sum(_rank_at(found[0].fit, scales[0], opts.inlier_m)
                             for _, found, obj in second.values() if obj.gallery_id is not None)

@@ -187,15 +187,21 @@ def find_support(cluster_points: np.ndarray, horizontal: list[SupportPlane]) -> 
     return best
 
 
-def find_clusters(points: np.ndarray, planes: list, up: np.ndarray, metric: bool, min_points: int) -> list[Cluster]:
+def object_points(points: np.ndarray, planes: list, up: np.ndarray, metric: bool):
+    """(indices of the points that may belong to objects, all planes, the horizontal ones)."""
     all_planes, horizontal = prepare_planes(points, planes, up, metric)
     cand = object_candidates(points, planes, all_planes)
-    if len(cand) == 0:
-        return []
     # Points under the lowest horizontal plane are noise (or the other side of the floor).
-    if horizontal:
+    if horizontal and len(cand):
         lowest = min(horizontal, key=lambda sp: -sp.offset)
         cand = cand[lowest.height(points[cand]) > 0]
+    return cand, all_planes, horizontal
+
+
+def find_clusters(points: np.ndarray, planes: list, up: np.ndarray, metric: bool, min_points: int) -> list[Cluster]:
+    cand, _, horizontal = object_points(points, planes, up, metric)
+    if len(cand) == 0:
+        return []
     sub = points[cand]
     radius = cluster_radius(sub, metric)
     clusters = []

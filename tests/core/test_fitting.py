@@ -10,6 +10,7 @@ import trimesh
 from core.camera import Intrinsics
 from core.errors import Cancelled
 from core.fitting import FitOptions, fit_gallery, scene_scale_m_per_unit
+from core.fitting_cluster import cluster_radius, find_clusters, object_points
 from core.fitting_search import plane_from_object, surface_coverage
 from core.fitting_verify import free_space_violations
 from core.gallery import Gallery
@@ -98,6 +99,29 @@ def test_known_scale_fits_exact_poses_with_noise_and_outliers(gallery):
     report = by_id["ycbpowerdrill"].to_report()
     assert set(report) >= {"gallery_id", "world_from_object", "score", "inlier_ratio", "residual_m", "points", "bbox"}
     assert np.array(report["world_from_object"]).shape == (4, 4) and report["bbox"] is None
+
+
+def test_an_object_split_into_two_clusters_is_fitted_whole(gallery):
+    """A sparsely seen object falls apart into neighbouring clusters that fit nothing on their own: their union
+    is fitted, and reported as one object."""
+    rng = np.random.default_rng(4)
+    drill = gallery.load_model("ycbpowerdrill")
+    t_drill = _pose(drill, 0, 20.0, (0.1, 0.0))
+    points, planes = _scene([(drill.points, t_drill, 160)], rng)
+    cand = object_points(points, planes, np.array([0.0, 0.0, 1.0]), True)[0]
+    link = cluster_radius(points[cand], metric=True)
+    # Cut a slab a little wider than the linking distance across the drill's longest side.
+    axis = t_drill[:3, :3] @ np.eye(3)[np.argmax(drill.extents)]
+    centre = trimesh.transform_points(drill.center[None], t_drill)[0]
+    along = (points - centre) @ axis
+    keep = (np.abs(along) > 0.6 * link) | (np.arange(len(points)) < 800)  # floor points stay
+    points = points[keep]
+    parts = find_clusters(points, planes, np.array([0.0, 0.0, 1.0]), True, 20)
+    assert len(parts) == 2  # the cut really splits it
+    fits = fit_gallery(points, planes, gallery, scale_known=True)
+    assert [f.gallery_id for f in fits] == ["ycbpowerdrill"]
+    _assert_pose(drill, fits[0], t_drill)
+    assert len(fits[0].point_indices) > 0.8 * 160 * 0.9
 
 
 def test_unknown_scale_recovers_the_scene_scale(gallery):
