@@ -97,9 +97,10 @@ def surface_coverage(model: GalleryModel, rest_from_mesh: np.ndarray, inliers_me
 
     With `cams_plane` ((cam_from_plane 4×4, Intrinsics) per camera, plane frame) and the pose `p_from_o`, only the
     samples some camera faces and frames count: sides no camera saw cannot carry points. The search radius adapts
-    to how densely the inliers could cover that surface, so sparse clouds are not penalised, and never drops below
-    `min_radius_m` (pass the noise tolerance: points scattered by σ leave gaps of about σ on the surface); a wrong
-    model explains only the patches where its surface happens to cross the real one.
+    to how densely the inliers could cover that surface, so sparse clouds are not penalised (up to 4.5 cm: a
+    cereal box seen by 30 tracks), and never drops below `min_radius_m` (pass the noise tolerance: points scattered
+    by σ leave gaps of about σ on the surface); a wrong model explains only the patches where its surface happens
+    to cross the real one.
     """
     if len(inliers_mesh) < 3:
         return 0.0
@@ -117,7 +118,7 @@ def surface_coverage(model: GalleryModel, rest_from_mesh: np.ndarray, inliers_me
     if exposed.sum() < 10:
         return 0.0
     area = model.area_m2 * exposed.sum() / len(pts)
-    radius = float(np.clip(np.sqrt(area / len(inliers_mesh)), min_radius_m, max(0.03, min_radius_m)))
+    radius = float(np.clip(np.sqrt(area / len(inliers_mesh)), min_radius_m, max(0.045, min_radius_m)))
     d, _ = cKDTree(inliers_mesh).query(pts[exposed], distance_upper_bound=radius)
     return float(np.mean(np.isfinite(d)))
 
