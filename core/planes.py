@@ -549,7 +549,10 @@ def _is_planar(points: np.ndarray, normal: np.ndarray, offset: float, threshold:
 
 
 def _merge(sub, found, spacing, opts: PlaneOptions):
-    """Join planes that are one surface: parallel, within the wider band of the two, and touching."""
+    """Join planes that are one surface: parallel, touching, and either both inside the band of the plane fitted
+    to the two, or less than 1.5 bands apart (a tracked floor bends by about a band, and the points just beyond
+    one piece's band form a second, parallel 'plane' next to it; a mat a few bands over the floor stays a plane
+    of its own)."""
     cos_merge = np.cos(np.radians(opts.merge_angle_deg))
     found = list(found)
     merged = True
@@ -557,15 +560,16 @@ def _merge(sub, found, spacing, opts: PlaneOptions):
         merged = False
         for a in range(len(found)):
             for b in range(a + 1, len(found)):
-                na, _, ia, band_a = found[a]
-                nb, _, ib, band_b = found[b]
+                na, oa, ia, band_a = found[a]
+                nb, ob, ib, band_b = found[b]
                 if abs(na @ nb) < cos_merge:
                     continue
                 band = max(band_a, band_b)
                 normal, offset = fit_plane(sub[np.concatenate([ia, ib])])
-                # each part must lie in the joint band (a mat 1 cm over the floor does not)
-                if min(np.mean(np.abs(sub[ia] @ normal + offset) < band),
-                       np.mean(np.abs(sub[ib] @ normal + offset) < band)) < 0.9:
+                separation = max(abs(np.median(sub[ib] @ na + oa)), abs(np.median(sub[ia] @ nb + ob)))
+                # pieces further apart must each lie in the joint band (a mat 1 cm over the floor does not)
+                if separation > 1.5 * band and min(np.mean(np.abs(sub[ia] @ normal + offset) < band),
+                                                   np.mean(np.abs(sub[ib] @ normal + offset) < band)) < 0.9:
                     continue
                 gap, _ = cKDTree(sub[ia]).query(sub[ib], k=1, distance_upper_bound=4.0 * spacing)
                 if not np.isfinite(gap).any():

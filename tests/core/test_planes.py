@@ -186,3 +186,20 @@ def test_stray_points_spread_under_the_floor_are_no_floor():
     labels = [p.label for p in label_planes(list(planes) + [stray], UP)]
     assert labels.count("floor") == 1 and labels[planes.index(floor)] == "floor"
     assert labels[-1] != "floor"
+
+
+def test_a_floor_bent_by_less_than_the_band_is_one_plane():
+    """A tracked floor bends by about the detection band: the points beyond one piece's band then form a
+    parallel 'plane' right next to it. Pieces closer than the band are one surface (a mat several bands high is
+    not: see test_near_parallel_planes_stay_apart)."""
+    rng = np.random.default_rng(11)
+    flat = rectangle(rng, 6000, [0, 0, 0], [3, 0, 0], [0, 3, 0], 0.003)
+    band = detect_planes(flat, up=UP).distance_threshold
+    step = 0.9 * band
+    left = rectangle(rng, 3000, [0, 0, 0], [1.5, 0, 0], [0, 3, 0], 0.003)
+    right = rectangle(rng, 3000, [1.5, 0, step], [1.5, 0, 0], [0, 3, 0], 0.003)
+    result = detect_planes(np.concatenate([left, right]), up=UP)
+    assert len(result) == 1 and result[0].label == "floor"
+    assert len(result[0].inlier_indices) > 0.8 * 6000
+    n, d = result[0].normal, result[0].offset
+    assert abs(-(n[:2] @ [1.5, 1.5] + d) / n[2] - step / 2) < 0.25 * band  # through the middle of the step
