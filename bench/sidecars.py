@@ -23,6 +23,8 @@ for _p in (str(REPO), str(REPO / "tools")):
     if _p not in sys.path:
         sys.path.insert(0, _p)
 
+from core.depth_occluders import VOXEL_M  # noqa: E402  (the product's fusion voxel, used here too)
+
 CLIPS_DIR = REPO / "bench" / "work" / "clips"
 WORK = REPO / "bench" / "work" / "sidecars"
 RESULTS = REPO / "bench" / "results"
@@ -185,7 +187,7 @@ def bench_clip(name: str, seed: int = 0) -> dict:
             continue
         for label, poses in (("phone", phone_poses), ("exact", exact_poses)):
             t0 = time.perf_counter()
-            v, f = fuse_depth(cap.depth, poses, bounds=(lo, hi), voxel_m=0.01, trunc_m=0.03,
+            v, f = fuse_depth(cap.depth, poses, bounds=(lo, hi), voxel_m=VOXEL_M, trunc_m=3.0 * VOXEL_M,
                               support_plane=([0.0, 0.0, 1.0], -support_z))
             fused = trimesh.Trimesh(v, f, process=False)
             row[f"iou_{label}"] = voxel_iou((v, f), (mesh.vertices, mesh.faces), lo, hi, 0.004) if len(f) else 0.0
@@ -271,7 +273,8 @@ def write_markdown(results: list[dict], path: Path) -> None:
         for o in r.get("product", []):
             lines.append(f"| {r['clip']} | {o['name']} | {o['kind']} | "
                          f"{'-' if o['iou'] is None else format(o['iou'], '.3f')} |")
-    lines += ["", "## Occluders fused from LiDAR depth (1 cm voxels, 3 cm truncation, crop = object box + 1 cm, closed on the support plane)", "",
+    lines += ["", f"## Occluders fused from LiDAR depth (the product's {VOXEL_M * 1000:.0f} mm voxels, "
+              f"{3 * VOXEL_M * 100:.1f} cm truncation, crop = object box + 1 cm, closed on the support plane)", "",
               "| clip | object | support | size m | frames visible | IoU phone poses | IoU exact poses | "
               "watertight | fuse s |", "|" + "---|" * 9]
     for r in results:
