@@ -662,7 +662,10 @@ def label_planes(planes, up, threshold: float = 0.0, angle_deg: float = 10.0) ->
 
 def up_from_planes(planes, points_xyz) -> tuple[np.ndarray | None, list[str]]:
     """Guess up with nothing but the planes: the normal of the plane family (parallel planes) with
-    the largest area, signed so that the bulk of the cloud lies above that family's lowest plane.
+    the most inliers, signed so that the bulk of the cloud lies above that family's lowest plane.
+
+    Inliers, not outline areas: a sparse tracked plane's outline grows with its stray points, and the floor
+    with the table tops on it carries the most measured surface in a room.
     """
     if not planes:
         return None, []
@@ -675,7 +678,7 @@ def up_from_planes(planes, points_xyz) -> tuple[np.ndarray | None, list[str]]:
                 break
         else:
             families.append([int(i)])
-    best = max(families, key=lambda fam: (sum(planes[i].area_m2 for i in fam), len(fam)))
+    best = max(families, key=lambda fam: (sum(len(planes[i].inlier_indices) for i in fam), len(fam)))
     ref = planes[best[0]].normal
     weights = np.array([planes[i].area_m2 for i in best])
     signed = np.array([planes[i].normal * np.sign(planes[i].normal @ ref) for i in best])

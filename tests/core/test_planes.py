@@ -203,3 +203,15 @@ def test_a_floor_bent_by_less_than_the_band_is_one_plane():
     assert len(result[0].inlier_indices) > 0.8 * 6000
     n, d = result[0].normal, result[0].offset
     assert abs(-(n[:2] @ [1.5, 1.5] + d) / n[2] - step / 2) < 0.25 * band  # through the middle of the step
+
+
+def test_up_guess_follows_measured_surface_not_outline_area():
+    """Without an up vector, up is the normal of the plane family with the most inliers: a sparsely tracked
+    wall spans a larger outline than the floor but carries fewer points."""
+    rng = np.random.default_rng(12)
+    floor = rectangle(rng, 3000, [0, 0, 0], [4, 0, 0], [0, 4, 0], 0.002)
+    table = rectangle(rng, 600, [1.5, 1.5, 0.72], [1.2, 0, 0], [0, 0.8, 0], 0.002)
+    wall = rectangle(rng, 1500, [0, 0, 0], [0, 6, 0], [0, 0, 3.5], 0.002)  # 21 m² of outline, half the points
+    result = detect_planes(np.concatenate([floor, table, wall]))
+    assert result.up is not None and abs(result.up @ UP) > 0.999
+    assert sorted(p.label for p in result) == ["floor", "table", "wall"]
