@@ -34,6 +34,12 @@ from .tracking import TrackOptions, track
 
 
 
+#: Scale sources measured in the scene (not a default): gallery fits that disagree with one by more than
+#: SCALE_AGREEMENT are refitted at it rather than rescaling the scene.
+MEASURED_SCALES = ("user_distance", "plane_size", "sidecar_poses")
+SCALE_AGREEMENT = 0.1
+
+
 @dataclass
 class ProcessOptions:
     frames: tuple[int, int] | None = None  # inclusive, 1-based; None = the whole clip
@@ -178,10 +184,20 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
         cameras = [None] * result.footage.frame_count
         for frame, pose in zip(rec.frames, rec.world_from_cv_cam):
             cameras[frame - 1] = (pose, rec.intrinsics)
-        objects = fit_gallery(rec.points_xyz, planes, gallery, cameras, rec.observations, scale_known=False,
-                              progress=sub_progress(progress, 0.35, 1.0), should_cancel=should_cancel,
-                              moving_observations=rec.moving_observations)
+        def fit(scale_known: bool, prog):
+            return fit_gallery(rec.points_xyz, planes, gallery, cameras, rec.observations, scale_known=scale_known,
+                               progress=prog, should_cancel=should_cancel, moving_observations=rec.moving_observations)
+
+        objects = fit(False, sub_progress(progress, 0.35, 0.9))
         factor = scene_scale_m_per_unit(objects)
+        note = ""
+        if factor and orientation.scale_source in MEASURED_SCALES and abs(np.log(factor)) > np.log(1 + SCALE_AGREEMENT):
+            # A measured scale (the phone's metric poses) is off by a percent or two; fits that imply a very
+            # different one are wrong fits (a few points taken for a small object), so they do not rescale the
+            # scene: the gallery is fitted again at the measured scale.
+            note = (f"; the gallery fits implied {factor:.3g}× the {orientation.scale_source} scale, so they were "
+                    f"refitted at that scale")
+            objects, factor = fit(True, sub_progress(progress, 0.9, 1.0)), None
         if factor:
             rescale = np.diag([factor, factor, factor, 1.0])
             rec = rec.transformed(rescale)
@@ -193,7 +209,7 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
             world_from_recon = rescale @ world_from_recon
             report["scale"] = {"value": float(orientation.scale_m_per_unit * factor), "source": "gallery_object"}
         fitted = sum(o.gallery_id is not None for o in objects)
-        result.stages["gallery_fit"] = StageStatus("done", f"{fitted} fitted, {len(objects) - fitted} unknown",
+        result.stages["gallery_fit"] = StageStatus("done", f"{fitted} fitted, {len(objects) - fitted} unknown{note}",
                                                    time.perf_counter() - t1)
     else:
         result.stages["gallery_fit"] = StageStatus("skipped", "no gallery given (--gallery DIR)")

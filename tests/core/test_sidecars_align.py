@@ -176,3 +176,18 @@ def test_phone_poses_as_bundle_adjustment_priors(capture, truth, frame_times):
     x = np.einsum("nij,nj->ni", cam_from_world[i, :3, :3], refined.points_xyz[obs[:, 0].astype(int)]) + cam_from_world[i, :3, 3]
     uv = x[:, :2] / x[:, 2:3] * refined.intrinsics.fx + [refined.intrinsics.cx, refined.intrinsics.cy]
     assert np.median(np.linalg.norm(uv - obs[:, 2:4], axis=1)) < 0.5
+
+
+def test_gallery_fits_that_contradict_the_phone_scale_do_not_rescale_the_scene():
+    """On this capture, fitting with a free scale takes 19 points for a mustard bottle 20 times too small; the
+    phone's metric poses say otherwise, so the scene keeps the phone's scale and the gallery is refitted at it."""
+    from core.pipeline import ProcessOptions, run_core
+
+    gallery = Path(__file__).resolve().parents[2] / "blend_assets" / "gallery"
+    result = run_core(FIXTURE / "stray", ProcessOptions(gallery_dir=str(gallery)))
+    assert result.orientation["scale"]["source"] == "sidecar_poses"
+    assert abs(result.orientation["scale"]["value"] - 1.0) < 1e-6  # the phone's metres
+    assert "refitted" in result.stages["gallery_fit"].reason
+    assert all(o.scale_m_per_unit is None for o in result.objects)  # fitted at the known scale
+    centres = result.reconstruction.world_from_cv_cam[:, :3, 3]
+    assert 0.2 < np.ptp(centres, axis=0).max() < 5.0  # a room-sized orbit in metres, not 20 times smaller
