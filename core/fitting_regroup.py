@@ -33,7 +33,7 @@ class Regrouping:
         self.clusters = clusters
         gap = self.merge_factor * float(link)
         self.max_gap = min(gap, 0.06) if metric else gap
-        clustered = np.concatenate([c.indices for c in clusters]) if clusters else np.zeros(0, np.int64)
+        clustered = np.concatenate([c.indices for c in clusters if c is not None] + [np.zeros(0, np.int64)])
         self.spare = np.setdiff1d(candidates, clustered)  # object points in no cluster
         self._spare_tree = cKDTree(points[self.spare]) if len(self.spare) else None
 
