@@ -612,6 +612,7 @@ def evaluate_clip(bpy, mods, folder: Path, args, side_by_side_path: Path | None,
         "clip": name, "frames": len(frames_all), "frames_scored": len(frames), "resolution": [truth.intrinsics.width,
                                                                                               truth.intrinsics.height],
         "process_s": process_s, "render_s": render_s, "ate_mm": ate_mm, "scale_gt_per_est": scale,
+        "scale_source": (result.orientation or {}).get("scale", {}).get("source"),
         "stages": {k: {"status": v.status, "reason": v.reason} for k, v in result.stages.items()},
         "objects": kinds, "occluders": [{"name": o.name, "kind": o.kind} for o in result.occluders],
         "planes": [p.label for p in result.planes], "skipped_probes": skipped,
@@ -667,7 +668,9 @@ def write_markdown(clips: list[dict], summary: dict, path: Path, args) -> None:
         fit = clip["stages"].get("gallery_fit", {})
         lines += [f"### {clip['clip']} ({clip['resolution'][0]}×{clip['resolution'][1]}, {clip['frames']} frames, "
                   f"{clip['frames_scored']} scored)", "",
-                  f"Camera ATE after Sim(3) {clip['ate_mm']:.1f} mm; gallery fit: {fit.get('reason', '')}; planes: "
+                  f"Camera ATE after Sim(3) {clip['ate_mm']:.1f} mm; metric scale from {clip['scale_source']}: a "
+                  f"scene metre is {clip['scale_gt_per_est']:.3f} true metres (the Sim(3)'s scale); "
+                  f"gallery fit: {fit.get('reason', '')}; planes: "
                   f"{', '.join(clip['planes'])}; occluders: {', '.join(o['name'] for o in clip['occluders'])}; "
                   f"objects: {', '.join(f'{k} → {v}' for k, v in clip['objects'].items())}. "
                   f"Process {clip['process_s']:.0f} s, metric renders {clip['render_s']:.0f} s."
