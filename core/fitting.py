@@ -26,7 +26,7 @@ import numpy as np
 
 from .camera import invert_rigid
 from .errors import GalleryError, PointCloudError
-from .fitting_cluster import Cluster, cluster_radius, find_clusters, object_points
+from .fitting_cluster import Cluster, find_clusters
 from .fitting_regroup import Regrouping
 from .fitting_search import PlaneFit, evaluate_fit, fit_on_plane, icp_on_plane, truncated_score, turned_alternatives
 from .fitting_verify import free_space_violations, moving_frames
@@ -261,30 +261,27 @@ def fit_gallery(points_xyz, planes: list, gallery: Gallery, cameras: list | None
         i: _unknown(points, c.indices, c, ["rests on no detected plane: fitted only as an unknown object"])
         for i, c in enumerate(clusters) if c.support is None}
 
-    candidates = object_points(points, planes, up, scale_known)[0]
-    link = cluster_radius(points[candidates], scale_known)
-
-    def run(on: list, scale, prog, skip=(), regroup: bool = True) -> dict[int, tuple]:
-        """(view, candidates, FittedObject) per cluster of `on` (except `skip`) fitted at `scale`; with
-        `regroup`, failures that are pieces of one object are then merged (editing `on`)."""
+    def run(scale, prog, skip=(), regroup: bool = True) -> dict[int, tuple]:
+        """(view, candidates, FittedObject) per cluster (except `skip`) fitted at `scale`; with `regroup`,
+        failures that are pieces of one object are then merged (editing `clusters`)."""
         def fit(cluster: Cluster):
             view, found = fitter.candidates(cluster, scale, should_cancel)
             return view, found, fitter.decide(cluster, view, found, scale is None)
 
         out = {}
-        todo = [(i, c) for i, c in enumerate(on) if c is not None and c.support is not None and i not in skip]
+        todo = [(i, c) for i, c in enumerate(clusters) if c is not None and c.support is not None and i not in skip]
         for n, (i, c) in enumerate(todo):
             prog(n / max(len(todo), 1), f"fitting cluster {n + 1} of {len(todo)}")
             out[i] = fit(c)
         if regroup:
-            Regrouping(points, candidates, on, link, scale_known).merge_fragments(out, fit, should_cancel)
+            Regrouping(points, clusters, scale_known).merge_fragments(out, fit, should_cancel)
         return out
 
     if scale_known or not supported:
-        for i, (_, _, obj) in run(clusters, 1.0, sub_progress(progress, 0.05, 1.0)).items():
+        for i, (_, _, obj) in run(1.0, sub_progress(progress, 0.05, 1.0)).items():
             results[i] = obj
     else:
-        first = run(clusters, None, sub_progress(progress, 0.05, 0.5))
+        first = run(None, sub_progress(progress, 0.05, 0.5))
         scales = _consensus_scales([found for _, found, _ in first.values()], opts)
         if not scales:
             for i, (_, _, obj) in first.items():
@@ -302,7 +299,7 @@ def fit_gallery(points_xyz, planes: list, gallery: Gallery, cameras: list | None
                           if obj.gallery_id is not None and abs(np.log(found[0].fit.scale / scale)) < 0.01}
                 # No regrouping here: a union must already fit with its own free scale (at a scale imposed by
                 # other objects, a stray-grown cluster of a look-alike can pass).
-                second = run(clusters, scale, sub_progress(progress, 0.5 + n * share, 0.5 + (n + 1) * share),
+                second = run(scale, sub_progress(progress, 0.5 + n * share, 0.5 + (n + 1) * share),
                              skip=agreed, regroup=False)
                 second.update({i: first[i] for i in agreed})
                 total = sum(_rank_at(found[0].fit, scales[0], opts.inlier_m)

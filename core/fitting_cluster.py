@@ -198,13 +198,23 @@ def object_points(points: np.ndarray, planes: list, up: np.ndarray, metric: bool
     return cand, all_planes, horizontal
 
 
-def find_clusters(points: np.ndarray, planes: list, up: np.ndarray, metric: bool, min_points: int) -> list[Cluster]:
+class ClusterList(list):
+    """The clusters (a plain list of `Cluster`) plus what they were cut from: `candidates`, the indices of every
+    point that may belong to an object (clustered or not), and `link`, the linking distance used."""
+
+    def __init__(self, clusters=(), candidates=None, link: float = 0.0):
+        super().__init__(clusters)
+        self.candidates = np.zeros(0, np.int64) if candidates is None else candidates
+        self.link = float(link)
+
+
+def find_clusters(points: np.ndarray, planes: list, up: np.ndarray, metric: bool, min_points: int) -> ClusterList:
     cand, _, horizontal = object_points(points, planes, up, metric)
     if len(cand) == 0:
-        return []
+        return ClusterList(candidates=cand)
     sub = points[cand]
     radius = cluster_radius(sub, metric)
-    clusters = []
+    clusters = ClusterList(candidates=cand, link=radius)
     for g in euclidean_clusters(sub, radius, min_points):
         support = find_support(sub[g], horizontal)
         if support is None or _cuts_through(sub[g], support, horizontal):

@@ -13,7 +13,7 @@ from collections.abc import Callable
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .fitting_cluster import Cluster
+from .fitting_cluster import Cluster, ClusterList
 from .progress import CancelFn, check_cancel
 
 #: fit(cluster) → (view, candidates, FittedObject): the fitter's search and decision for one cluster.
@@ -21,20 +21,18 @@ FitFn = Callable[[Cluster], tuple]
 
 
 class Regrouping:
-    """Merge repairs on `clusters` (a list the caller keeps; repairs edit it and the outcome in place).
-
-    candidates: indices of all object points (clustered or not); link: the clustering's linking distance.
-    """
+    """Merge repairs on `clusters` (`find_clusters`' list, which the caller keeps; repairs edit it and the
+    outcome in place)."""
 
     merge_factor = 1.5  # pieces of one object may lie this many linking distances apart (6 cm at most, metric)
 
-    def __init__(self, points: np.ndarray, candidates: np.ndarray, clusters: list, link: float, metric: bool):
+    def __init__(self, points: np.ndarray, clusters: ClusterList, metric: bool):
         self.points = points
         self.clusters = clusters
-        gap = self.merge_factor * float(link)
+        gap = self.merge_factor * clusters.link
         self.max_gap = min(gap, 0.06) if metric else gap
         clustered = np.concatenate([c.indices for c in clusters if c is not None] + [np.zeros(0, np.int64)])
-        self.spare = np.setdiff1d(candidates, clustered)  # object points in no cluster
+        self.spare = np.setdiff1d(clusters.candidates, clustered)  # object points in no cluster
         self._spare_tree = cKDTree(points[self.spare]) if len(self.spare) else None
 
     @staticmethod

@@ -211,9 +211,9 @@ def refine_with_phone_priors(track, rec, alignment: Alignment | None = None, min
 
     Returns (Reconstruction in the phone's metric world, phone_world_from_tracker_world similarity, report dict).
     The track is first moved onto the phone's centres by the similarity `phone_from_tracker` fits, so the
-    result keeps the phone's metric scale and world; each prior then weighs with σ = 3 × that fit's RMS residual (at least min_std_m): the
-    phone's drift and jitter are what the residual measures, and the images, which see them as
-    reprojection error, correct them as far as a prior of that weight lets them.
+    result keeps the phone's metric scale and world; each prior then weighs with σ = 3 × that fit's RMS
+    residual (at least min_std_m): the phone's drift and jitter are what the residual measures, and the
+    images, which see them as reprojection error, correct them as far as a prior of that weight lets them.
     """
     from .tracking.bundle import CameraModel, bundle_adjust_with_position_priors  # pycolmap: only when refining
 
