@@ -17,6 +17,7 @@ import numpy as np
 
 from ..core import pipeline
 from ..core.atomic import atomic_path, write_json
+from ..core.planes import interior_point
 from ..core.pointio import write_ply
 from ..core.progress import CancelFn, ProgressFn, check_cancel, never_cancel, no_progress, sub_progress
 from ..core.report import ReportInputs, StageStatus, build_report
@@ -109,10 +110,11 @@ def _is_distorted(result: pipeline.CoreResult) -> bool:
 
 def demo_sample_points(result: pipeline.CoreResult) -> tuple[np.ndarray, np.ndarray]:
     """Where the demo's virtual samples go: just behind the first real object as seen from the first
-    frame (so it is partly hidden), and above the table top's centre (so the ball falls onto it)."""
+    frame (so it is partly hidden), and above the table top's innermost point (so the ball lands on it
+    and stays there)."""
     rec = result.reconstruction
     supports = [p for p in result.planes if p.label == "table"] or [p for p in result.planes if p.label == "floor"]
-    drop = supports[0].polygon.mean(axis=0) if supports else np.zeros(3)
+    drop = interior_point(supports[0].polygon, supports[0].normal) if supports else np.zeros(3)
     real = [o for o in result.objects if o.gallery_id is not None] or list(result.objects)
     if not real:
         return drop + np.array([0.1, 0.0, 0.0]), drop

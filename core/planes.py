@@ -181,6 +181,21 @@ def plane_outline(points: np.ndarray, normal: np.ndarray, offset: float) -> tupl
     return centre + poly_uv @ basis, float(area)
 
 
+def interior_point(polygon: np.ndarray, normal: np.ndarray, cells: int = 64) -> np.ndarray:
+    """The point of a planar polygon (P, 3) farthest from its edges, to within 1/cells of its size.
+
+    Where a dropped object should land: an outline's vertex mean can lie near an edge (or outside
+    it) when the outline is concave or unevenly simplified.
+    """
+    basis = _plane_basis(np.asarray(normal, float))
+    origin = polygon[0]
+    uv = ((polygon - origin) @ basis.T).astype(np.float32)
+    lo, hi = uv.min(axis=0), uv.max(axis=0)
+    grid = np.stack(np.meshgrid(np.linspace(lo[0], hi[0], cells), np.linspace(lo[1], hi[1], cells)), -1).reshape(-1, 2)
+    depth = [cv2.pointPolygonTest(uv, (float(x), float(y)), True) for x, y in grid]
+    return origin + grid[int(np.argmax(depth))] @ basis
+
+
 def _signed_area(poly: np.ndarray) -> float:
     x, y = poly[:, 0], poly[:, 1]
     return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))

@@ -174,4 +174,5 @@ def _options(refine_focal, refine_k1, loss_scale_px, max_iterations, problem: _P
     options.ceres.solver_options.num_threads = 2
     options.ceres.min_num_residuals_for_cpu_multi_threading = 2000  # local windows are small but many
     options.ceres.solver_options.function_tolerance = 1e-6
+    options.ceres.max_num_images_direct_dense_cpu_solver = 120  # dense Schur beats sparse up to ~120 views
     return options

@@ -27,7 +27,9 @@ class MapperSettings:
     local_window: int = 6
     local_constant: int = 30  # nearest outside keyframes held constant in a local adjustment
     global_window: int = 40  # keyframes a "global" adjustment varies: bounds its memory on long clips
-    bundle_all_frames: bool = False
+    bundle_all_frames: bool = True
+    final_window: int = 120  # frames one final adjustment varies: bounds its memory on long clips
+    final_iterations: int = 10  # the final adjustment starts near its optimum: more changed no pose
 
 
 @dataclass
@@ -373,7 +375,27 @@ def solve_full(obs: Observations, cam: CameraModel, keyframes: list[int], init: 
     progress(0.85, "final bundle adjustment")
     check_cancel(should_cancel)
     if settings.bundle_all_frames:
-        m.adjust(frames, refine_intrinsics=True, max_iterations=40)
+        final_adjust(m, frames)
     elif len(m.X) > n_points:
         m.adjust([], frames, point_ids=np.arange(n_points, len(m.X)), max_iterations=10)
     return m
+
+
+def final_adjust(m: Map, frames: list[int]) -> None:
+    """Bundle-adjust every registered frame with every point (not just the keyframes).
+
+    Motion-only poses of the in-between frames and points seen from keyframes only leave the
+    cloud up to ~2x off on narrow orbits and photo sets (bench/results/tracking.md); adjusting all
+    observations together removes that. Long clips are adjusted in windows of final_window frames
+    overlapping by half, each holding the half-window before it constant (already adjusted: the
+    outlier filter may then judge its observations), so memory stays bounded; intrinsics are
+    refined only when one window holds the whole clip.
+    """
+    s = m.settings
+    if len(frames) <= s.final_window:
+        m.adjust(frames, refine_intrinsics=True, max_iterations=s.final_iterations)
+        return
+    stride = max(1, s.final_window // 2)
+    for start in range(0, len(frames) - stride, stride):
+        m.adjust(frames[start:start + s.final_window], frames[max(0, start - stride):start],
+                 max_iterations=s.final_iterations)

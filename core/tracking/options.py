@@ -29,4 +29,4 @@ class TrackOptions:
     static_motion_px: float = 1.5  # below this median track motion over the clip the camera is static
     tripod_max_error_px: float = 1.0
     relocalize_frames: int = 30  # how long a lost view is remembered for re-finding its tracks
-    bundle_all_frames: bool = False  # final BA over every frame (slower); else keyframes + motion-only
+    bundle_all_frames: bool = True  # final BA over every frame; False: keyframes + motion-only (faster)

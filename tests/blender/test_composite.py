@@ -46,7 +46,7 @@ def test_a_dropped_virtual_object_rests_on_the_table(processed):
     bpy, report, _ = processed
     table = next(p for p in report["planes"] if p["label"] == "table")
     normal, offset = np.array(table["normal"]), table["offset"]
-    centre = np.mean(np.array(table["polygon"]), axis=0)
+    centre = import_module(f"{PKG}.core.planes").interior_point(np.array(table["polygon"]), normal)
     virtual = import_module(f"{PKG}.addon.virtual")
     rigid = import_module(f"{PKG}.addon.rigid_bodies")
     scene = bpy.context.scene

@@ -266,7 +266,7 @@ def test_fit_another_entry_to_a_wrongly_fitted_object(bpy):
     gallery = import_module(f"{PKG}.core.gallery").Gallery.open(jobs.SAMPLE_GALLERY)
     model = gallery.load_model("ycbcrackerbox")
     rest_from_mesh = model.stable_transforms[int(np.argmax(model.stable_probs))]
-    centre = table.polygon.mean(axis=0)
+    centre = import_module(f"{PKG}.core.planes").interior_point(table.polygon, table.normal)
     height = -(table.offset + table.normal[0] * centre[0] + table.normal[1] * centre[1]) / table.normal[2]
     world_from_rest = np.eye(4)
     world_from_rest[:3, 3] = (centre[0], centre[1], height)

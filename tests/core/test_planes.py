@@ -8,7 +8,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from core.errors import Cancelled
-from core.planes import PlaneOptions, detect_planes, plane_outline, planes_to_json
+from core.planes import PlaneOptions, detect_planes, plane_outline, planes_to_json, interior_point
 from core.pointio import write_ply
 
 UP = np.array([0.0, 0.0, 1.0])
@@ -215,3 +215,23 @@ def test_up_guess_follows_measured_surface_not_outline_area():
     result = detect_planes(np.concatenate([floor, table, wall]))
     assert result.up is not None and abs(result.up @ UP) > 0.999
     assert sorted(p.label for p in result) == ["floor", "table", "wall"]
+
+
+def test_interior_point_of_an_l_shaped_tilted_outline_is_deep_inside():
+    # an L whose vertex mean lies in its notch (outside the shape), in a tilted plane
+    l_uv = np.array([[0, 0], [3, 0], [3, 0.6], [0.6, 0.6], [0.6, 3], [0, 3]], float)
+    normal = np.array([0.0, 0.6, 0.8])
+    u = np.cross([1.0, 0, 0], normal)
+    u /= np.linalg.norm(u)
+    v = np.cross(normal, u)
+    polygon = np.array([2.0, 1.0, -0.5]) + l_uv[:, :1] * u + l_uv[:, 1:] * v
+    point = interior_point(polygon, normal)
+    uv = np.array([(point - polygon[0]) @ u, (point - polygon[0]) @ v])
+    assert abs((point - polygon[0]) @ normal) < 1e-9
+    inside = (0 <= uv[0] <= 3 and 0 <= uv[1] <= 0.6) or (0 <= uv[0] <= 0.6 and 0 <= uv[1] <= 3)
+    a, b = l_uv, np.roll(l_uv, -1, axis=0)
+    along = np.clip(np.sum((uv - a) * (b - a), axis=1) / np.sum((b - a) ** 2, axis=1), 0, 1)
+    clearance = np.min(np.linalg.norm(a + along[:, None] * (b - a) - uv, axis=1))
+    assert inside and clearance > 0.3  # the largest circle in the L has a radius of 0.35
+    mean_uv = l_uv.mean(axis=0)
+    assert mean_uv[0] > 0.6 and mean_uv[1] > 0.6  # the naive centre is outside the L

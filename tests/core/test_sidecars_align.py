@@ -178,16 +178,28 @@ def test_phone_poses_as_bundle_adjustment_priors(capture, truth, frame_times):
     assert np.median(np.linalg.norm(uv - obs[:, 2:4], axis=1)) < 0.5
 
 
-def test_gallery_fits_that_contradict_the_phone_scale_do_not_rescale_the_scene():
-    """On this capture, fitting with a free scale takes 19 points for a mustard bottle 20 times too small; the
-    phone's metric poses say otherwise, so the scene keeps the phone's scale and the gallery is refitted at it."""
-    from core.pipeline import ProcessOptions, run_core
+def test_gallery_fits_that_contradict_the_phone_scale_do_not_rescale_the_scene(monkeypatch):
+    """A free-scale fit of a few points can take a real object for a gallery entry 20 times too small (this
+    capture once gave such a fit). The phone's metric poses say otherwise, so the scene keeps the phone's scale
+    and the gallery is refitted at it."""
+    import core.pipeline as pipeline
+    from core.fitting import FittedObject
 
+    calls = []
+
+    def fit_gallery(points, *args, scale_known, **kwargs):
+        calls.append(scale_known)
+        if scale_known:
+            return []
+        false_fit = FittedObject("mustard", np.eye(4), 0.6, 0.8, 0.001, np.arange(19), scale_m_per_unit=0.05)
+        return [false_fit]
+
+    monkeypatch.setattr(pipeline, "fit_gallery", fit_gallery)
     gallery = Path(__file__).resolve().parents[2] / "blend_assets" / "gallery"
-    result = run_core(FIXTURE / "stray", ProcessOptions(gallery_dir=str(gallery)))
+    result = pipeline.run_core(FIXTURE / "stray", pipeline.ProcessOptions(gallery_dir=str(gallery)))
+    assert calls == [False, True]
     assert result.orientation["scale"]["source"] == "sidecar_poses"
     assert abs(result.orientation["scale"]["value"] - 1.0) < 1e-6  # the phone's metres
     assert "refitted" in result.stages["gallery_fit"].reason
-    assert all(o.scale_m_per_unit is None for o in result.objects)  # fitted at the known scale
     centres = result.reconstruction.world_from_cv_cam[:, :3, 3]
     assert 0.2 < np.ptp(centres, axis=0).max() < 5.0  # a room-sized orbit in metres, not 20 times smaller

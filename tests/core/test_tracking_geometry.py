@@ -8,7 +8,7 @@ from scipy.spatial.transform import Rotation
 from core.tracking import geometry
 from core.tracking.bundle import CameraModel, bundle_adjust, reprojection_errors
 from core.tracking.keyframes import select_keyframes
-from core.tracking.mapper import Map, MapperSettings, find_init_pair
+from core.tracking.mapper import Map, MapperSettings, final_adjust, find_init_pair
 from core.tracking.observations import Observations
 from core.tracking.tripod import solve_tripod
 from core.progress import never_cancel, no_progress
@@ -114,6 +114,34 @@ def test_bundle_adjustment_reduces_error_and_recovers_focal():
     assert after < 0.5 < before
     assert abs(cam.f / 700.0 - 1) < 0.01
     assert abs(cam.k1 + 0.04) < 0.01
+
+
+@pytest.mark.parametrize("window", [120, 8])
+def test_final_adjustment_refines_every_frame_in_one_or_several_windows(window):
+    rng = np.random.default_rng(9)
+    n_frames = 24
+    X = _scene(rng, 1200)
+    R, t = _orbit(n_frames, step_deg=0.5)
+    oc, op, uv = _observe(CAM, R, t, X, rng, noise_px=0.3)
+    first = rng.integers(-5, n_frames, len(X))  # video tracks: each point followed for 6 frames
+    seen = (oc >= first[op]) & (oc < first[op] + 6)
+    oc, op, uv = oc[seen], op[seen], uv[seen]
+    m = Map(CAM, Observations(op, oc + 1, uv, len(X)), MapperSettings(final_window=window))
+    m.poses = {f + 1: (Rotation.from_rotvec(rng.normal(0, 0.002, 3)).as_matrix() @ R[f], t[f] + rng.normal(0, 0.01, 3))
+               for f in range(n_frames)}
+    m.add_points(np.arange(len(X)), X + rng.normal(0, 0.02, X.shape))
+
+    def frame_errors():
+        Rs = np.stack([m.poses[f + 1][0] for f in range(n_frames)])
+        ts = np.stack([m.poses[f + 1][1] for f in range(n_frames)])
+        err = reprojection_errors(m.cam, Rs, ts, m.X[m.point_of_track], oc, op, uv)
+        return np.array([np.median(err[oc == f]) for f in range(n_frames)])
+
+    before = frame_errors()
+    final_adjust(m, m.registered())
+    after = frame_errors()
+    assert before.min() > 1.0
+    assert after.max() < 0.45  # every frame, not just the first window, reaches the 0.3 px noise
 
 
 def test_pure_rotation_is_detected_and_solved_as_tripod():
