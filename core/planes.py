@@ -322,9 +322,14 @@ def detect_planes(points_xyz, options: PlaneOptions | None = None, up=None,
         # enough that a smaller surface (a table top among the floor's and walls' points) has normals
         # too noisy to grow: search what no plane owns.
         progress(0.6, "searching the remaining points")
-        found += _msac_planes(sub, owner, knn, found, threshold / 3.0, rng, opts, sub_support, should_cancel)
+        found += _msac_planes(sub, owner, knn, normals, found, threshold / 3.0, rng, opts, sub_support,
+                              should_cancel)
     progress(0.7, "merging planes")
     found = _merge(sub, found, spacing, opts)
+    if found:  # a slab grown by merging past what its search accepted
+        largest = max(found, key=lambda f: len(f[2]))[0]
+        found = [f for i, f in enumerate(found)
+                 if not _tilted_slab(normals[f[2]], f[0], [g[0] for j, g in enumerate(found) if j != i], largest)]
     check_cancel(should_cancel)
     progress(0.8, "assigning points")
     planes = _assign_all(points, sub_index, found, spacing, opts.min_support)
@@ -391,7 +396,7 @@ def _grow_plane(sub, normals, owner, members, threshold, src, dst, rng, opts: Pl
     return None
 
 
-def _msac_planes(sub, owner, knn, found, sigma0, rng, opts: PlaneOptions, min_points: int,
+def _msac_planes(sub, owner, knn, normals, found, sigma0, rng, opts: PlaneOptions, min_points: int,
                  should_cancel: CancelFn) -> list[tuple[np.ndarray, float, np.ndarray, float]]:
     """Planes the region growing cannot see: sequential MSAC over the points no plane owns.
 
@@ -400,12 +405,13 @@ def _msac_planes(sub, owner, knn, found, sigma0, rng, opts: PlaneOptions, min_po
     triples of k-NN neighbours, plus planes parallel and perpendicular to the planes
     already found (a table top parallel to the floor, walls upright on it). Each plane
     measures its own noise (`_adapt_scale`) and is kept only if it is a peak in point
-    density (`_accept`); a few rejected searches in a row end the search. `owner` is
-    updated in place.
+    density (`_accept`); a plane tilted to every family found so far must also agree with
+    its points' own normals (`_tilted_slab`); a few rejected searches in a row end the search.
+    `owner` is updated in place.
     """
     out: list[tuple[np.ndarray, float, np.ndarray, float]] = []
     seedable = owner < 0
-    failures = 0
+    failures = slabs = 0
     while len(found) + len(out) < opts.max_planes and failures < 3:
         check_cancel(should_cancel)
         free = np.flatnonzero(owner < 0)
@@ -416,8 +422,12 @@ def _msac_planes(sub, owner, knn, found, sigma0, rng, opts: PlaneOptions, min_po
         normal, offset = _msac_hypotheses(sub, free, seeds, knn, families, 3.0 * sigma0, rng)
         normal, offset, inliers, sigma = _adapt_scale(sub, free, normal, offset, sigma0)
         inliers = _accept(sub, free, inliers, normal, offset, sigma, min_points)
+        largest = max(found + out, key=lambda f: len(f[2]))[0] if families else None
+        slab = inliers is not None and _tilted_slab(normals[inliers], normal, families, largest)
+        if slab:  # clutter cut at a slant: not a failed search, the surfaces beside it are still there
+            inliers, slabs = None, slabs + 1
         if inliers is None:
-            failures += 1
+            failures += 0 if slab and slabs <= 10 else 1
             resid = np.abs(sub[seeds] @ normal + offset)
             seedable[seeds[resid < 3.0 * sigma]] = False  # do not seed that slab again
             continue
@@ -425,6 +435,21 @@ def _msac_planes(sub, owner, knn, found, sigma0, rng, opts: PlaneOptions, min_po
         owner[inliers] = len(found) + len(out)
         out.append((normal, offset, inliers, 3.0 * sigma))
     return out
+
+
+def _tilted_slab(point_normals: np.ndarray, normal: np.ndarray, families: list[np.ndarray], largest: np.ndarray,
+                 family_deg: float = 10.0, agree_deg: float = 30.0, min_agree: float = 0.75) -> bool:
+    """A plane parallel to no plane found and not perpendicular to the largest one (the floor or the main
+    wall), whose points' own k-NN normals mostly disagree with it: a slab cut through clutter (an object's
+    foot and the table round it), not a sloping surface. On the benchmark clips 0.83-0.99 of a real plane's
+    points agree with it within agree_deg, 0.06-0.63 of such a slab's."""
+    if not families:
+        return False
+    if np.any(np.abs(np.asarray(families) @ normal) > np.cos(np.radians(family_deg))):
+        return False
+    if abs(float(largest @ normal)) < np.sin(np.radians(family_deg)):
+        return False
+    return float(np.mean(np.abs(point_normals @ normal) > np.cos(np.radians(agree_deg)))) < min_agree
 
 
 def _msac_hypotheses(sub, free, seeds, knn, families, threshold, rng, count=600, max_score_points=4000):

@@ -8,7 +8,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from core.errors import Cancelled
-from core.planes import PlaneOptions, detect_planes, plane_outline, planes_to_json, interior_point
+from core.planes import PlaneOptions, _tilted_slab, detect_planes, interior_point, plane_outline, planes_to_json
 from core.pointio import write_ply
 
 UP = np.array([0.0, 0.0, 1.0])
@@ -235,3 +235,24 @@ def test_interior_point_of_an_l_shaped_tilted_outline_is_deep_inside():
     assert inside and clearance > 0.3  # the largest circle in the L has a radius of 0.35
     mean_uv = l_uv.mean(axis=0)
     assert mean_uv[0] > 0.6 and mean_uv[1] > 0.6  # the naive centre is outside the L
+
+
+def test_a_real_ramp_is_kept_but_a_slab_through_clutter_is_not():
+    rng = np.random.default_rng(12)
+    points, truth = room(rng, noise=0.003)
+    slope = np.radians(25.0)  # a ramp leaning on the wall: parallel to no plane, perpendicular to none
+    ramp = rectangle(rng, 900, [1.0, 2.6, 0.0], [0.0, 1.0, 0.0], [-0.8 * np.cos(slope), 0.0, 0.8 * np.sin(slope)], 0.003)
+    planes = detect_planes(np.vstack([points, ramp]))
+    ramp_normal = np.array([np.sin(slope), 0.0, np.cos(slope)])
+    assert match(planes, ramp_normal, ramp.mean(axis=0)) is not None
+    for normal, _, centre in truth:
+        assert match(planes, normal, centre) is not None
+
+    # A slab's own points face elsewhere (an object's foot: table points facing up, side points facing out).
+    tilted = np.array([0.0, np.sin(np.radians(50)), np.cos(np.radians(50))])
+    families = [np.array([0, 0, 1.0]), np.array([1.0, 0, 0])]
+    mixed = np.vstack([np.tile([0, 0, 1.0], (30, 1)), np.tile([0, 1.0, 0], (30, 1))])
+    assert _tilted_slab(mixed, tilted, families, families[0])
+    assert not _tilted_slab(np.tile(tilted, (60, 1)), tilted, families, families[0])  # a real slope
+    assert not _tilted_slab(mixed, np.array([0, 1.0, 0]), families, families[0])  # upright: perpendicular to the floor
+    assert not _tilted_slab(mixed, tilted, [families[0], tilted], families[0])  # parallel to a plane found
