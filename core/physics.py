@@ -23,6 +23,9 @@ from .occluders import convex_hull_mesh
 from .progress import CancelFn, ProgressFn, check_cancel, never_cancel, no_progress
 
 SHAPES = ("mesh", "convex_parts", "convex_hull", "sphere", "box")
+#: Physics steps per second by default. Bullet pushes bodies apart after they overlap: at 240 Hz a 6 cm cube
+#: dropped 15 cm sinks 9 mm into what it lands on for a frame, at 1 kHz under 1 mm (it costs nothing here).
+STEP_HZ = 1000.0
 
 
 class PhysicsError(ARSceneError):
@@ -226,20 +229,24 @@ def _validate(bodies: list[Body]) -> None:
             raise PhysicsError(f"active body '{b.name}' has mass {b.mass_kg} kg; give it a positive mass")
 
 
-def simulate(bodies: list[Body], gravity_world, fps: float, frame_start: int, frame_end: int, substeps: int = 8,
+def simulate(bodies: list[Body], gravity_world, fps: float, frame_start: int, frame_end: int, substeps: int | None = None,
              solver_iterations: int = 50, progress: ProgressFn = no_progress,
              should_cancel: CancelFn = never_cancel) -> dict[str, np.ndarray]:
     """Simulate from each body's `world_from_body` at `frame_start` to `frame_end` (inclusive).
 
     Returns name -> (frames, 4, 4) world_from_body per frame for every active body, in the same form as the
-    input (scale included), the first frame being the initial pose.
+    input (scale included), the first frame being the initial pose. substeps: physics steps per frame
+    (None: STEP_HZ / fps).
     """
     if not available():
         raise PhysicsError("pybullet is not installed for this platform; use Blender's rigid body bake instead")
     if frame_end < frame_start:
         raise PhysicsError(f"the frame range {frame_start}–{frame_end} is empty")
-    if not (fps > 0 and substeps >= 1):
-        raise PhysicsError("fps and substeps must be positive")
+    if not fps > 0:
+        raise PhysicsError("fps must be positive")
+    substeps = int(np.ceil(STEP_HZ / fps)) if substeps is None else int(substeps)
+    if substeps < 1:
+        raise PhysicsError("substeps must be positive")
     gravity = np.asarray(gravity_world, dtype=np.float64).reshape(3)
     _validate(bodies)
     p = _pybullet()

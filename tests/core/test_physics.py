@@ -141,7 +141,8 @@ def test_gravity_along_a_tilted_up_vector():
     # In free fall (the first 0.2 s) it falls straight along -up, not along world -z.
     fall = out["cube"][:7, :3, 3] - start[:3, 3]
     drop = fall @ up
-    steps, dt = np.arange(7) * 8, 1.0 / (FPS * 8)  # semi-implicit Euler, 8 substeps a frame
+    sub = int(np.ceil(physics.STEP_HZ / FPS))
+    steps, dt = np.arange(7) * sub, 1.0 / (FPS * sub)  # semi-implicit Euler, `sub` substeps a frame
     np.testing.assert_allclose(drop, -0.5 * G * dt ** 2 * steps * (steps + 1), atol=1e-4)
     assert np.abs(fall - drop[:, None] * up).max() < 1e-6
 
@@ -158,3 +159,16 @@ def test_bad_bodies_and_missing_pybullet_raise_clear_errors(monkeypatch):
     monkeypatch.setattr(physics, "available", lambda: False)
     with pytest.raises(PhysicsError, match="pybullet is not installed"):
         simulate([FLOOR], [0, 0, -G], FPS, 1, 2)
+
+
+def test_a_dropped_cube_never_sinks_into_what_it_lands_on():
+    """Bullet separates bodies after they overlap, so a coarse step lets an impact sink in for a frame."""
+    corners = np.array([[x, y, z] for x in (-0.1, 0.1) for y in (-0.08, 0.08) for z in (-0.036, 0.036)])
+    box = Body("box", "passive", "convex_parts", np.eye(4), parts=[corners])  # as a fitted object's proxy
+    start = pose([0.0, 0.0, 0.036 + 0.15 + 0.03], np.eye(3))
+    cube = Body("cube", "active", "box", start, half_extents_m=np.array([0.03, 0.03, 0.03]))
+    bottom = simulate([box, cube], [0, 0, -G], FPS, 1, 45)["cube"][:, 2, 3] - 0.03
+    assert bottom.min() > 0.036 - 0.001  # it lands on the box top and stays there
+    assert abs(bottom[-1] - 0.036) < 0.001
+    coarse = simulate([box, cube], [0, 0, -G], FPS, 1, 45, substeps=8)["cube"][:, 2, 3] - 0.03
+    assert coarse.min() < 0.036 - 0.004  # what the default step rate prevents
