@@ -108,22 +108,37 @@ def _is_distorted(result: pipeline.CoreResult) -> bool:
     return rec is not None and any(abs(k) > 1e-6 for k in rec.intrinsics.distortion_params)
 
 
-def demo_sample_points(result: pipeline.CoreResult) -> tuple[np.ndarray, np.ndarray]:
-    """Where the demo's virtual samples go: just behind the first real object as seen from the first
-    frame (so it is partly hidden), and above the table top's innermost point (so the ball lands on it
-    and stays there)."""
+def demo_sample_points(result: pipeline.CoreResult, clearance_m: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """Where the demo's virtual samples go: on the support just behind the first real object as seen from
+    the first frame, clear of it by `clearance_m` (so it is partly hidden and does not start inside the
+    object's rigid-body proxy), and above the table top's innermost point (so the ball lands on it and
+    stays there)."""
     rec = result.reconstruction
     supports = [p for p in result.planes if p.label == "table"] or [p for p in result.planes if p.label == "floor"]
     drop = interior_point(supports[0].polygon, supports[0].normal) if supports else np.zeros(3)
     real = [o for o in result.objects if o.gallery_id is not None] or list(result.objects)
     if not real:
-        return drop + np.array([0.1, 0.0, 0.0]), drop
-    target = np.asarray(real[0].world_from_object)[:3, 3].copy()
+        return drop + np.array([2.0 * clearance_m, 0.0, 0.0]), drop
+    obj = real[0]
+    target = np.asarray(obj.world_from_object)[:3, 3].copy()
     view = target - rec.world_from_cv_cam[0][:3, 3]
     view[2] = 0.0
-    behind = target + 0.12 * view / max(np.linalg.norm(view), 1e-9)
+    view /= max(np.linalg.norm(view), 1e-9)
+    reach = float(np.max((_object_extent(result, obj) - target) @ view))
+    behind = target + (max(reach, 0.0) + clearance_m) * view
     behind[2] = drop[2] if supports else 0.0
     return behind, drop
+
+
+def _object_extent(result: pipeline.CoreResult, obj) -> np.ndarray:
+    """World points spanning a real object: its posed gallery scan, or an unknown object's box corners."""
+    if obj.gallery_id is not None and result.gallery is not None:
+        world = np.asarray(obj.world_from_object)
+        return result.gallery.load_model(obj.gallery_id).points @ world[:3, :3].T + world[:3, 3]
+    if obj.bbox_world is not None:
+        lo, hi = obj.bbox_world
+        return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    return np.asarray(obj.world_from_object)[None, :3, 3]
 
 
 def save_outputs(result: pipeline.CoreResult, out_dir: str | Path, save_blend: bool = True,

@@ -66,7 +66,8 @@ def add_demo_samples(scene: bpy.types.Scene, behind_point: np.ndarray, drop_poin
     monkey = _mesh_object("Sample Monkey",
                           lambda bm: bmesh.ops.create_monkey(bm, matrix=Matrix.Scale(size_m / 2, 4)),
                           _material("Sample Orange", (0.9, 0.35, 0.05), 0.35), coll)
-    monkey.location = (float(behind_point[0]), float(behind_point[1]), float(behind_point[2]) + size_m * 0.35)
+    lowest = min(v.co.z for v in monkey.data.vertices)  # stands on the point, not through the support
+    monkey.location = (float(behind_point[0]), float(behind_point[1]), float(behind_point[2]) - lowest + 0.002)
     ball = _mesh_object("Sample Ball",
                         lambda bm: bmesh.ops.create_uvsphere(bm, u_segments=32, v_segments=16, radius=size_m * 0.3),
                         _material("Sample Blue", (0.1, 0.3, 0.9), 0.2), coll)

@@ -113,3 +113,25 @@ def test_a_virtual_ball_lands_on_an_unknown_object(processed):
     radius = ball.dimensions[2] / 2
     height = float(up @ (np.array(ball.matrix_world.translation) - centre)) - radius
     assert abs(height - 0.1) < 0.005  # resting on the box's top, not on the table under it
+
+
+def test_the_demo_monkey_stands_behind_the_object_and_stays_put(bpy, tmp_path):
+    """The demo's partly hidden sample must not start inside the real object's proxy or the table (pybullet
+    would throw it off the table): it stays where it was put."""
+    jobs = import_module(f"{PKG}.addon.jobs")
+    pipeline = import_module(f"{PKG}.core.pipeline")
+    bpy.ops.wm.read_homefile(use_empty=True)
+    options = pipeline.ProcessOptions(gallery_dir=str(jobs.SAMPLE_GALLERY), simulate=True)
+    jobs.process(str(jobs.SAMPLE_FOOTAGE), str(tmp_path / "out"), options, demo_samples=True)
+    scene = bpy.context.scene
+    monkey = bpy.data.objects["Sample Monkey"]
+    scene.frame_set(scene.frame_start)
+    start = np.array(monkey.matrix_world.translation)
+    scene.frame_set(scene.frame_end)
+    end = np.array(monkey.matrix_world.translation)
+    assert np.linalg.norm((end - start)[:2]) < 0.02  # it may settle onto its side, but it is not thrown
+    assert abs(end[2] - start[2]) < 0.04
+    fitted = next(o for o in bpy.data.objects if o.name.startswith("AR Physics Ycb"))
+    corners = np.array([fitted.matrix_world @ v.co for v in fitted.data.vertices])
+    gap = np.linalg.norm(end[:2] - corners[:, :2].mean(axis=0)) - np.max(np.linalg.norm(corners[:, :2] - corners[:, :2].mean(axis=0), axis=1))
+    assert gap > 0.0  # clear of the fitted object's proxy
