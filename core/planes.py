@@ -326,10 +326,12 @@ def detect_planes(points_xyz, options: PlaneOptions | None = None, up=None,
                               should_cancel)
     progress(0.7, "merging planes")
     found = _merge(sub, found, spacing, opts)
-    if found:  # a slab grown by merging past what its search accepted
-        largest = max(found, key=lambda f: len(f[2]))[0]
-        found = [f for i, f in enumerate(found)
-                 if not _tilted_slab(normals[f[2]], f[0], [g[0] for j, g in enumerate(found) if j != i], largest)]
+    if found:  # slabs grown by merging past what the search accepted, and pieces of noise
+        big = max(range(len(found)), key=lambda i: len(found[i][2]))
+        reference = _agreement(normals[found[big][2]], found[big][0])
+        found = [f for i, f in enumerate(found) if i == big or not (
+            _tilted_slab(normals[f[2]], f[0], [g[0] for j, g in enumerate(found) if j != i], found[big][0])
+            or _agreement(normals[f[2]], f[0]) < MIN_RELATIVE_AGREEMENT * reference)]
     check_cancel(should_cancel)
     progress(0.8, "assigning points")
     planes = _assign_all(points, sub_index, found, spacing, opts.min_support)
@@ -437,6 +439,17 @@ def _msac_planes(sub, owner, knn, normals, found, sigma0, rng, opts: PlaneOption
     return out
 
 
+#: A plane whose points agree with its normal less than this fraction as often as the largest plane's points agree
+#: with its own is a piece of noise: real planes of the tracked benchmark clips score 0.8-1.1, spurious ones
+#: 0.43-0.56 (a 320 px orbit's 'walls' of points that lie on no surface).
+MIN_RELATIVE_AGREEMENT = 0.7
+
+
+def _agreement(point_normals: np.ndarray, normal: np.ndarray, agree_deg: float = 30.0) -> float:
+    """Fraction of points whose own k-NN normal lies within agree_deg of the plane's."""
+    return float(np.mean(np.abs(point_normals @ normal) > np.cos(np.radians(agree_deg))))
+
+
 def _tilted_slab(point_normals: np.ndarray, normal: np.ndarray, families: list[np.ndarray], largest: np.ndarray,
                  family_deg: float = 10.0, agree_deg: float = 30.0, min_agree: float = 0.75) -> bool:
     """A plane parallel to no plane found and not perpendicular to the largest one (the floor or the main
@@ -449,7 +462,7 @@ def _tilted_slab(point_normals: np.ndarray, normal: np.ndarray, families: list[n
         return False
     if abs(float(largest @ normal)) < np.sin(np.radians(family_deg)):
         return False
-    return float(np.mean(np.abs(point_normals @ normal) > np.cos(np.radians(agree_deg)))) < min_agree
+    return _agreement(point_normals, normal, agree_deg) < min_agree
 
 
 def _msac_hypotheses(sub, free, seeds, knn, families, threshold, rng, count=600, max_score_points=4000):
