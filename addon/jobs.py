@@ -17,6 +17,7 @@ import numpy as np
 
 from ..core import pipeline
 from ..core.atomic import atomic_path, write_json
+from ..core.fitting_cluster import box_corners
 from ..core.planes import interior_point
 from ..core.pointio import write_ply
 from ..core.progress import CancelFn, ProgressFn, check_cancel, never_cancel, no_progress, sub_progress
@@ -136,8 +137,7 @@ def _object_extent(result: pipeline.CoreResult, obj) -> np.ndarray:
         world = np.asarray(obj.world_from_object)
         return result.gallery.load_model(obj.gallery_id).points @ world[:3, :3].T + world[:3, 3]
     if obj.bbox_world is not None:
-        lo, hi = obj.bbox_world
-        return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        return box_corners(*obj.bbox_world)
     return np.asarray(obj.world_from_object)[None, :3, 3]
 
 

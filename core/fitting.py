@@ -26,7 +26,7 @@ import numpy as np
 
 from .camera import invert_rigid
 from .errors import GalleryError, PointCloudError
-from .fitting_cluster import Cluster, find_clusters
+from .fitting_cluster import Cluster, box_corners, find_clusters
 from .fitting_regroup import Regrouping
 from .fitting_search import PlaneFit, evaluate_fit, fit_on_plane, icp_on_plane, truncated_score, turned_alternatives
 from .fitting_verify import free_space_violations, moving_frames
@@ -365,7 +365,7 @@ def _flag_moving(obj: FittedObject, fitter: _ClusterFitter, cameras: list, movin
         m = obj.world_from_object
     else:
         (lo, hi), m = obj.bbox_world, np.eye(4)
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    corners = box_corners(lo, hi)
     frames = moving_frames(corners @ m[:3, :3].T + m[:3, 3], cameras, moving_observations)
     if len(frames) >= min_frames:
         obj.moving = True

@@ -42,6 +42,11 @@ class Cluster:
     support: SupportPlane | None
 
 
+def box_corners(lo, hi) -> np.ndarray:
+    """(8, 3) corners of the axis-aligned box from `lo` to `hi`."""
+    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+
+
 def _plane_tolerance(points: np.ndarray, normal: np.ndarray, offset: float, inliers, footprint,
                      metric: bool, remeasure: bool) -> float:
     """Three robust sigmas of the distances of the points on the plane (clamped to 2 mm–1.5 cm on metric clouds).
@@ -104,9 +109,7 @@ def object_faces(planes: list[SupportPlane], is_horizontal: list[bool], up: np.n
     def width(sp) -> float:
         if sp.footprint is None:
             return float("nan")
-        lo, hi = sp.footprint
-        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-        return float(np.ptp(corners @ horiz_axes, axis=0).max())
+        return float(np.ptp(box_corners(*sp.footprint) @ horiz_axes, axis=0).max())
 
     widths = [width(sp) for sp in planes]
     faces = []
