@@ -3,7 +3,10 @@
 Occluders must be closed, and the phone never sees an object's inside or its underside, so the
 field is closed explicitly: voxels only ever seen hidden behind the measured surface count as inside,
 the support plane (the table or floor the object stands on) cuts the solid, and the box's faces
-are outside. The surface is extracted with marching tetrahedra (each voxel cube split into six
+are outside. A capture that orbits part way round never sees an object's back, and "hidden" would
+then fill the box behind it; so, with a support plane, the object's depth is bounded: seen from any
+view it reaches no farther back (horizontally, from its nearest point) than the widest it looked
+across any view, as cans, bottles and most boxes do. Voxels a view sees hidden beyond that are outside. The surface is extracted with marching tetrahedra (each voxel cube split into six
 tetrahedra along its main diagonal), which needs no lookup table and gives a watertight mesh
 whenever the field is outside on the box boundary.
 """
@@ -11,13 +14,20 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from itertools import permutations
+from typing import Callable
 
 import numpy as np
+from scipy import ndimage
 
 from .camera import Intrinsics
 from .errors import SidecarError
 from .progress import check_cancel, no_progress
 
+#: A view's depth pixels count as the object's when they lie in the box this far above the support plane
+#: (at least two truncation distances: the plane's own noisy surface stays out), and bound its depth when
+#: there are this many of them.
+OBJECT_MIN_HEIGHT_M = 0.01
+MIN_OBJECT_PIXELS = 20
 #: Largest volume held at once (≈ 10 bytes per voxel); without bounds the voxel grows to fit.
 MAX_VOXELS = 8_000_000
 _CHUNK = 1_000_000
@@ -27,7 +37,13 @@ _CHUNK = 1_000_000
 class TsdfVolume:
     """Voxel (i, j, k) has its centre at origin + voxel_m·(i, j, k). tsdf is the signed distance to the
     surface in units of trunc_m (positive in front), clipped to ±1; weight counts its observations;
-    behind counts the views that saw it hidden more than trunc_m behind the surface."""
+    behind counts the views that saw it hidden more than trunc_m behind the surface; depth_m is the farthest
+    behind the object's nearest point (horizontally, along the view) any such view placed it, and width_m
+    the widest the object looked across a view. support: (unit normal toward the object, offset) of the
+    plane the cropped object stands on, or None (no object: no depth bound). is_object: which measured
+    world points (N, 3) belong to the object, when the box holds more than it (None: all above the plane).
+    thin_planes: (unit normal, offset) of detected planes (tables, floors, walls): slabs with nothing inside,
+    so what a view sees hidden behind them is not counted as hidden."""
 
     origin: np.ndarray
     voxel_m: float
@@ -35,9 +51,15 @@ class TsdfVolume:
     tsdf: np.ndarray
     weight: np.ndarray
     behind: np.ndarray
+    depth_m: np.ndarray
+    support: tuple[np.ndarray, float] | None = None
+    is_object: Callable[[np.ndarray], np.ndarray] | None = None
+    thin_planes: tuple = ()
+    width_m: float = 0.0
 
     @classmethod
-    def empty(cls, lo, hi, voxel_m: float, trunc_m: float) -> "TsdfVolume":
+    def empty(cls, lo, hi, voxel_m: float, trunc_m: float, support_plane=None, is_object=None,
+              thin_planes=()) -> "TsdfVolume":
         lo, hi = np.asarray(lo, float), np.asarray(hi, float)
         shape = tuple(int(n) for n in np.maximum(np.ceil((hi - lo) / voxel_m), 1).astype(int) + 1)
         if int(np.prod(shape)) > MAX_VOXELS:
@@ -45,7 +67,9 @@ class TsdfVolume:
                                f"voxels needs {int(np.prod(shape)):,} voxels (max {MAX_VOXELS:,}): crop it or "
                                f"use larger voxels")
         return cls(lo, float(voxel_m), float(trunc_m), np.ones(shape, np.float32), np.zeros(shape, np.float32),
-                   np.zeros(shape, np.uint16))
+                   np.zeros(shape, np.uint16), np.full(shape, -np.inf, np.float32),
+                   None if support_plane is None else _unit_plane(support_plane), is_object,
+                   tuple(_unit_plane(pl) for pl in thin_planes))
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -65,7 +89,15 @@ class TsdfVolume:
         h, w = depth.shape
         cam_from_world = np.linalg.inv(np.asarray(world_from_cv_cam, float))
         rot, t = cam_from_world[:3, :3], cam_from_world[:3, 3]
+        pixels = _pixel_points(depth, valid, intr, world_from_cv_cam)
+        extent = self._object_extent(pixels, intr, world_from_cv_cam)
+        hides = valid.copy()  # pixels whose surface hides what lies behind it: not on a thin plane
+        v_px, u_px, pts = pixels
+        for normal, offset in self.thin_planes:
+            on_plane = np.abs(pts @ normal + offset) < 2.0 * self.trunc_m
+            hides[v_px[on_plane], u_px[on_plane]] = False
         tsdf, weight, behind = self.tsdf.reshape(-1), self.weight.reshape(-1), self.behind.reshape(-1)
+        depth_m = self.depth_m.reshape(-1)
         for start in range(0, tsdf.size, _CHUNK):
             idx = np.arange(start, min(start + _CHUNK, tsdf.size))
             pc = self.centres(idx) @ rot.T + t
@@ -85,27 +117,99 @@ class TsdfVolume:
             wt = weight[upd]
             tsdf[upd] = np.where(wt > 0, (tsdf[upd] * wt + val) / (wt + 1.0), val)
             weight[upd] = wt + 1.0
-            hid = idx[sel[~near]]
+            far = sel[~near]
+            hid = idx[far[hides[v[far], u[far]]]]
             behind[hid] = np.minimum(behind[hid].astype(np.int64) + 1, np.iinfo(np.uint16).max)
+            if extent is not None:
+                view_dir, nearest = extent
+                depth_m[hid] = np.maximum(depth_m[hid], self.centres(hid) @ view_dir - nearest)
 
-    def closed_field(self, support_plane=None) -> np.ndarray:
+    def _object_extent(self, pixels, intr: Intrinsics, world_from_cv_cam: np.ndarray):
+        """(horizontal direction from the camera to the object, the object's nearest coordinate along it) as this
+        view measured it, widening width_m to the object's width across that direction. None without a support
+        plane, when the view measures too little of the object, or looks at it nearly straight down."""
+        if self.support is None:
+            return None
+        up, offset = self.support
+        _, _, pts = pixels
+        hi = self.origin + self.voxel_m * (np.array(self.shape) - 1)
+        on_object = (np.all((pts >= self.origin) & (pts <= hi), axis=1)
+                     & (pts @ up + offset > max(OBJECT_MIN_HEIGHT_M, 2.0 * self.trunc_m)))
+        if self.is_object is not None:
+            on_object[on_object] = self.is_object(pts[on_object])
+        if on_object.sum() < MIN_OBJECT_PIXELS:
+            return None
+        pts = pts[on_object]
+        camera = np.asarray(world_from_cv_cam, float)
+        to_object = np.median(pts, axis=0) - camera[:3, 3]
+        view_dir = to_object - (to_object @ up) * up
+        if np.linalg.norm(view_dir) < 0.3 * np.linalg.norm(to_object):
+            return None
+        view_dir /= np.linalg.norm(view_dir)
+        along, across = pts @ view_dir, pts @ np.cross(up, view_dir)
+        pixel_m = float(np.median((pts - camera[:3, 3]) @ camera[:3, 2])) / intr.fx  # a pixel's footprint on it
+        width = np.percentile(across, 99.5) - np.percentile(across, 0.5) + pixel_m
+        self.width_m = max(self.width_m, float(width))
+        return view_dir, float(np.percentile(along, 2))
+
+    def closed_field(self) -> np.ndarray:
         """Signed field (negative inside, trunc units) that is outside on the box faces.
 
-        Voxels never observed in front of the surface but seen hidden behind it are inside; with a
-        support plane (normal pointing to the object side, offset: normal·x + offset = 0) the solid
-        is cut a fifth of a voxel above it (above the plane's own noisy surface), closing the unseen underside."""
-        f = np.where(self.weight > 0, self.tsdf, np.where(self.behind > 0, -1.0, 1.0)).astype(np.float32)
-        if support_plane is not None:
-            normal, offset = support_plane
-            normal = np.asarray(normal, float)
-            normal = normal / np.linalg.norm(normal)
-            axes = [self.origin[a] + self.voxel_m * np.arange(self.shape[a]) for a in range(3)]
-            height = (normal[0] * axes[0][:, None, None] + normal[1] * axes[1][None, :, None]
-                      + normal[2] * axes[2][None, None, :] + float(offset))
-            f = np.maximum(f, np.clip((0.2 * self.voxel_m - height) / self.trunc_m, -1.0, 1.0)).astype(np.float32)
+        Voxels never observed in front of the surface but seen hidden behind it, and by no view beyond the
+        object's depth bound, are inside; with a support plane the solid is cut a fifth of a voxel above it
+        (above the plane's own noisy surface), closing the unseen underside. Without one, the box holds
+        structure (a table's legs and edges), and the thin planes' own measured slabs are cut out of it."""
+        hidden = (self.behind > 0) & (self.depth_m <= self.width_m + self.voxel_m)
+        f = np.where(self.weight > 0, self.tsdf, np.where(hidden, -1.0, 1.0)).astype(np.float32)
+        f = self._cut_at_support(f)
+        if self.support is None and self.thin_planes:  # standing on nothing: furniture, with its planes cut out
+            centres = self.centres(np.arange(f.size))
+            for normal, offset in self.thin_planes:
+                band = (np.abs(centres @ normal + offset) < 2.0 * self.trunc_m).reshape(f.shape)
+                f[band] = np.maximum(f[band], 1e-3)
+        f[ndimage.binary_fill_holes(f < 0) & (f >= 0)] = -1e-3  # no voids sealed inside a solid
         f = np.pad(f, 1, constant_values=1.0)
         f[f == 0.0] = 1e-6  # no surface exactly on a grid point: keeps every triangle non-degenerate
         return f
+
+    def _cut_at_support(self, f: np.ndarray) -> np.ndarray:
+        if self.support is None:
+            return f
+        normal, offset = self.support
+        axes = [self.origin[a] + self.voxel_m * np.arange(self.shape[a]) for a in range(3)]
+        height = (normal[0] * axes[0][:, None, None] + normal[1] * axes[1][None, :, None]
+                  + normal[2] * axes[2][None, None, :] + float(offset))
+        return np.maximum(f, np.clip((0.2 * self.voxel_m - height) / self.trunc_m, -1.0, 1.0)).astype(np.float32)
+
+    def measured_inside(self) -> np.ndarray:
+        """Voxels measured just behind a surface (inside its truncation band) and above the support plane:
+        the objects' visible skins, without the space hidden behind them."""
+        return self._cut_at_support(np.where(self.weight > 0, self.tsdf, 1.0).astype(np.float32)) < 0
+
+    def mesh(self, keep: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Closed mesh of the field; with `keep` (a voxel mask) only the inside components that touch it."""
+        field = self.closed_field()
+        if keep is not None:
+            labels, _ = ndimage.label(field[1:-1, 1:-1, 1:-1] < 0)
+            wanted = np.setdiff1d(np.unique(labels[keep]), [0])
+            inner = field[1:-1, 1:-1, 1:-1]
+            inner[(labels > 0) & ~np.isin(labels, wanted)] = 1.0
+        return marching_tetrahedra(field, self.origin - self.voxel_m, self.voxel_m)
+
+
+def _unit_plane(plane) -> tuple[np.ndarray, float]:
+    normal = np.asarray(plane[0], float)
+    scale = float(np.linalg.norm(normal))
+    return normal / scale, float(plane[1]) / scale
+
+
+def _pixel_points(depth: np.ndarray, valid: np.ndarray, intr: Intrinsics, world_from_cv_cam: np.ndarray):
+    """(rows, columns, world points (N, 3)) of a depth map's valid pixels."""
+    v, u = np.nonzero(valid)
+    z = depth[v, u].astype(float)
+    pts_cam = np.stack([(u - intr.cx) / intr.fx * z, (v - intr.cy) / intr.fy * z, z], axis=1)
+    camera = np.asarray(world_from_cv_cam, float)
+    return v, u, pts_cam @ camera[:3, :3].T + camera[:3, 3]
 
 
 def marching_tetrahedra(field: np.ndarray, origin, voxel_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -196,6 +300,14 @@ def fuse_depth_maps(depths, intrinsics: Intrinsics, world_from_cv_cam, bounds=No
                     trunc_m: float = 0.04, confidences=None, min_confidence: int = 1, support_plane=None,
                     progress=no_progress, should_cancel=None) -> tuple[np.ndarray, np.ndarray]:
     """Closed mesh (vertices, faces) fused from depth maps in memory or any sequence (see `fuse_depth`)."""
+    return fuse_volume(depths, intrinsics, world_from_cv_cam, bounds, voxel_m, trunc_m, confidences, min_confidence,
+                       support_plane, progress=progress, should_cancel=should_cancel).mesh()
+
+
+def fuse_volume(depths, intrinsics: Intrinsics, world_from_cv_cam, bounds=None, voxel_m: float = 0.01,
+                trunc_m: float = 0.04, confidences=None, min_confidence: int = 1, support_plane=None, is_object=None,
+                thin_planes=(), progress=no_progress, should_cancel=None) -> TsdfVolume:
+    """The TsdfVolume of the depth maps (see `fuse_depth` and TsdfVolume for the arguments)."""
     poses = list(world_from_cv_cam)
     if len(poses) != len(depths):
         raise SidecarError(f"depth fusion: {len(depths)} depth maps but {len(poses)} poses")
@@ -207,7 +319,7 @@ def fuse_depth_maps(depths, intrinsics: Intrinsics, world_from_cv_cam, bounds=No
         lo, hi = (np.asarray(b, float).reshape(3) for b in bounds)
         if np.any(hi <= lo):
             raise SidecarError(f"depth fusion: empty bounds {lo.tolist()} .. {hi.tolist()}")
-    volume = TsdfVolume.empty(lo, hi, voxel_m, trunc_m)
+    volume = TsdfVolume.empty(lo, hi, voxel_m, trunc_m, support_plane, is_object, thin_planes)
     used = 0
     for i, pose in enumerate(poses):
         check_cancel(should_cancel)
@@ -224,8 +336,7 @@ def fuse_depth_maps(depths, intrinsics: Intrinsics, world_from_cv_cam, bounds=No
         progress((i + 1) / len(depths), f"fused depth map {i + 1}/{len(depths)}")
     if not used:
         raise SidecarError("depth fusion: no depth map has a pose")
-    field = volume.closed_field(support_plane)
-    return marching_tetrahedra(field, volume.origin - volume.voxel_m, volume.voxel_m)
+    return volume
 
 
 def fuse_depth(depth_frames, world_from_cv_cam, bounds=None, voxel_m: float = 0.01, trunc_m: float = 0.04,
@@ -237,10 +348,16 @@ def fuse_depth(depth_frames, world_from_cv_cam, bounds=None, voxel_m: float = 0.
     to an object's box for an occluder — or None for everything measured (voxels then grow to fit
     MAX_VOXELS). support_plane: (normal, offset) of the plane the cropped object stands on, normal toward it.
     min_confidence: ARKit confidence (0 low, 1 medium, 2 high) a depth pixel needs."""
+    depths, confidences = lazy_maps(depth_frames)
+    return fuse_depth_maps(depths, depth_frames.intrinsics, world_from_cv_cam, bounds, voxel_m, trunc_m, confidences,
+                           min_confidence, support_plane, progress, should_cancel)
+
+
+def lazy_maps(depth_frames) -> tuple:
+    """(depth maps, confidence maps or None) of a DepthFrames, each read only when indexed."""
     n = len(depth_frames)
     confidences = None if depth_frames.confidence_paths is None else _LazyList(depth_frames.confidence, n)
-    return fuse_depth_maps(_LazyList(depth_frames.depth_m, n), depth_frames.intrinsics, world_from_cv_cam, bounds,
-                           voxel_m, trunc_m, confidences, min_confidence, support_plane, progress, should_cancel)
+    return _LazyList(depth_frames.depth_m, n), confidences
 
 
 class _LazyList:

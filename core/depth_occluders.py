@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .depth_fusion import fuse_depth
+from scipy import ndimage
+
+from .depth_fusion import fuse_volume, lazy_maps
 from .errors import SidecarError
 from .occluders import OccluderMesh
 from .reconstruction import Reconstruction
@@ -29,6 +31,9 @@ MAX_OBJECT_M = 1.5
 #: Voxel size for hand-sized objects (metres); larger boxes (furniture) get larger voxels, at most this many.
 VOXEL_M = 0.005
 MAX_BOX_VOXELS = 500_000
+#: Measured skins smaller than this (voxels, and cubic metres) are depth noise, not objects.
+MIN_SKIN_VOXELS = 8
+MIN_SKIN_M3 = 2e-6
 #: Depth frames fused per object, evenly spread over those with a camera: neighbouring frames of a clip see
 #: the same surface, so more frames add time, not coverage.
 MAX_FRAMES = 24
@@ -54,17 +59,21 @@ def _metric_camera(world_from_cam: np.ndarray, m_per_unit: float) -> np.ndarray:
     return cam
 
 
-def fused_object_occluder(depth: DepthFrames, cameras: list, bbox_world, support_plane, m_per_unit: float,
-                          name: str, reasons: list[str] | None = None) -> OccluderMesh | None:
-    """Closed occluder fused from depth inside the object's grown box, or None (the reason appended).
+def fused_object_occluders(depth: DepthFrames, cameras: list, bbox_world, support_plane, m_per_unit: float,
+                           name: str, reasons: list[str] | None = None, planes=()) -> list[OccluderMesh]:
+    """Closed occluders fused from depth inside the object's grown box: one per object the depth shows there
+    (a sparse cluster often holds several standing close), or none (the reason appended).
 
-    support_plane: (normal, offset) in world units, normal pointing up out of the plane, or None."""
+    support_plane: (normal, offset) in world units, normal pointing up out of the plane, or None; planes: every
+    detected plane as (normal, offset) in world units — the space a view sees hidden behind a table top or a
+    wall is not an object's inside (a cluster under a table would otherwise fill down to the floor). The box is
+    fused once to find the objects' measured skins; each skin is then fused again in its own box, where
+    only its own pixels bound its unseen back (core.depth_fusion)."""
     lo, hi = (np.asarray(b, float) * m_per_unit for b in bbox_world)
     if float(np.max(hi - lo)) > MAX_OBJECT_M:
-        if reasons is not None:
-            reasons.append(f"{name}: not fused from depth: its points span {float(np.max(hi - lo)):.1f} m, more than "
-                           f"an object ({MAX_OBJECT_M} m)")
-        return None
+        _say(reasons, f"{name}: not fused from depth: its points span {float(np.max(hi - lo)):.1f} m, more than "
+                      f"an object ({MAX_OBJECT_M} m)")
+        return []
     lo, hi = lo - BOX_MARGIN_M, hi + BOX_MARGIN_M
     plane = None
     if support_plane is not None:
@@ -75,18 +84,72 @@ def fused_object_occluder(depth: DepthFrames, cameras: list, bbox_world, support
     have = [i for i, c in enumerate(cameras) if c is not None]
     chosen = {have[int(round(k))] for k in np.linspace(0, len(have) - 1, min(MAX_FRAMES, len(have)))} if have else set()
     scaled = [_metric_camera(cam, m_per_unit) if i in chosen else None for i, cam in enumerate(cameras)]
-    voxel_m = max(VOXEL_M, float(np.cbrt(np.prod(hi - lo) / MAX_BOX_VOXELS)))
+    depths, confidences = lazy_maps(depth)
+    thin = [(np.asarray(n, float), float(d) * m_per_unit) for n, d in planes]
+
+    def fuse(box_lo, box_hi, is_object=None):
+        voxel_m = max(VOXEL_M, float(np.cbrt(np.prod(box_hi - box_lo) / MAX_BOX_VOXELS)))
+        return fuse_volume(depths, depth.intrinsics, scaled, (box_lo, box_hi), voxel_m, 3.0 * voxel_m, confidences,
+                           support_plane=plane, is_object=is_object, thin_planes=thin)
+
     try:
-        vertices, faces = fuse_depth(depth, scaled, bounds=(lo, hi), voxel_m=voxel_m, trunc_m=3.0 * voxel_m,
-                                     support_plane=plane)
+        whole = fuse(lo, hi)
+        skins = _object_skins(whole) if plane is not None else []
+        if not skins:  # no object standing on a plane: the box's closed surface as a whole
+            parts = [(whole, None)]
+        else:
+            parts = []
+            for skin in skins:
+                box_lo, box_hi = _skin_box(whole, skin, lo, hi)
+                near_skin = _voxel_lookup(ndimage.binary_dilation(skin, iterations=2), whole)
+                vol = fuse(box_lo, box_hi, near_skin)
+                parts.append((vol, _voxel_lookup(skin, whole)(vol.centres(np.arange(vol.tsdf.size))).reshape(vol.shape)))
     except SidecarError as exc:
-        if reasons is not None:
-            reasons.append(f"{name}: depth fusion failed ({exc})")
-        return None
-    occ = OccluderMesh(name, "unknown", vertices / m_per_unit, faces,
-                       {"method": "depth_fusion", "depth_frames": len(chosen), "voxel_m": voxel_m})
-    if not len(faces) or not occ.is_closed():
-        if reasons is not None:
-            reasons.append(f"{name}: the depth maps hold no closed surface in the object's box")
-        return None
-    return occ
+        _say(reasons, f"{name}: depth fusion failed ({exc})")
+        return []
+    out = []
+    for vol, keep in parts:
+        vertices, faces = vol.mesh(keep)
+        occ = OccluderMesh(name if len(parts) == 1 else f"{name}-{len(out) + 1}", "unknown", vertices / m_per_unit,
+                           faces, {"method": "depth_fusion", "depth_frames": len(chosen), "voxel_m": vol.voxel_m})
+        if len(faces) and occ.is_closed():
+            out.append(occ)
+    if not out:
+        _say(reasons, f"{name}: the depth maps hold no closed surface in the object's box")
+    return out
+
+
+def _say(reasons: list[str] | None, message: str) -> None:
+    if reasons is not None:
+        reasons.append(message)
+
+
+def _object_skins(volume) -> list[np.ndarray]:
+    """Voxel masks of the objects' measured skins standing on the support plane, largest first."""
+    labels, n = ndimage.label(volume.measured_inside(), structure=np.ones((3, 3, 3)))
+    sizes = np.bincount(labels.reshape(-1), minlength=n + 1)[1:]
+    min_voxels = max(MIN_SKIN_VOXELS, int(np.ceil(MIN_SKIN_M3 / volume.voxel_m**3)))
+    return [labels == k + 1 for k in np.argsort(-sizes) if sizes[k] >= min_voxels]
+
+
+def _skin_box(volume, skin: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A skin's box grown across by its own horizontal size (the unseen back lies behind it), within lo..hi."""
+    pts = volume.centres(np.flatnonzero(skin.reshape(-1)))
+    s_lo, s_hi = pts.min(axis=0), pts.max(axis=0)
+    grow = max(BOX_MARGIN_M, float(np.max(s_hi[:2] - s_lo[:2])))
+    box_lo = np.array([s_lo[0] - grow, s_lo[1] - grow, lo[2]])
+    box_hi = np.array([s_hi[0] + grow, s_hi[1] + grow, s_hi[2] + BOX_MARGIN_M])
+    return np.maximum(box_lo, lo), np.minimum(box_hi, hi)
+
+
+def _voxel_lookup(mask: np.ndarray, volume):
+    """points (N, 3) → whether each falls in a voxel of `mask` (a mask on `volume`'s grid)."""
+
+    def inside(points: np.ndarray) -> np.ndarray:
+        ijk = np.rint((np.asarray(points, float) - volume.origin) / volume.voxel_m).astype(np.int64)
+        ok = np.all((ijk >= 0) & (ijk < np.array(mask.shape)), axis=1)
+        out = np.zeros(len(ijk), bool)
+        out[ok] = mask[ijk[ok, 0], ijk[ok, 1], ijk[ok, 2]]
+        return out
+
+    return inside

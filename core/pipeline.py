@@ -23,7 +23,7 @@ from .report import STAGE_NAMES, StageStatus
 from .densify import boxes_above_supports, densify_regions, with_dense_points
 from .fitting import fit_gallery, scene_scale_m_per_unit
 from .gallery import Gallery
-from .depth_occluders import depth_cameras, fused_object_occluder
+from .depth_occluders import depth_cameras, fused_object_occluders
 from .occluders import dilate, gallery_occluder, plane_occluder, unknown_object_occluder
 from .orient import ScaleHint, orient_scene, relabel_planes, transform_plane
 from .planes import detect_planes
@@ -288,19 +288,19 @@ def run_occluders(result: CoreResult, options: ProcessOptions) -> None:
                                               name=entry.name, gallery_id=entry.id))
         else:
             support = supports.get(obj.support_plane)
-            occ = None
+            fused = []
             if depth is not None and obj.bbox_world is not None:
                 cameras, m_per_unit = depth
-                occ = fused_object_occluder(result.depth, cameras, obj.bbox_world,
-                                            None if support is None else (support.normal, support.offset),
-                                            m_per_unit, f"Unknown {i}", reasons)
-                if occ is not None:
-                    occ = dilate(occ, dilation_m)
-            if occ is None:
+                fused = fused_object_occluders(result.depth, cameras, obj.bbox_world,
+                                               None if support is None else (support.normal, support.offset),
+                                               m_per_unit, f"Unknown {i}", reasons,
+                                               [(p.normal, p.offset) for p in result.planes])
+            occluders += [dilate(occ, dilation_m) for occ in fused]
+            if not fused:
                 occ = unknown_object_occluder(points[obj.point_indices], support, (0.0, 0.0, 1.0),
                                               dilation_m, name=f"Unknown {i}", reasons=reasons)
-            if occ is not None:
-                occluders.append(occ)
+                if occ is not None:
+                    occluders.append(occ)
     result.occluders = occluders
     status = "done" if occluders else "degraded"
     reason = "; ".join(reasons) if reasons else ("" if occluders else "nothing to occlude: no walls or objects found")

@@ -73,6 +73,51 @@ def test_fused_box_is_closed_and_matches():
     assert voxel_iou((v2, f2), (box.vertices, box.faces), lo, hi, 0.004) < iou
 
 
+CAN_RADIUS, CAN_HEIGHT = 0.05, 0.12
+
+
+def _ray_cast_can(world_from_cam: np.ndarray) -> np.ndarray:
+    """Depth along the camera axis of a floor (z = 0) and a can (vertical cylinder on the floor at the origin)."""
+    u, v = np.meshgrid(np.arange(INTR.width), np.arange(INTR.height))
+    rays_cam = np.stack([(u - INTR.cx) / INTR.fx, (v - INTR.cy) / INTR.fy, np.ones(u.shape)], -1)
+    d = rays_cam @ world_from_cam[:3, :3].T
+    o = world_from_cam[:3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_floor = np.where(d[..., 2] < 0, -o[2] / d[..., 2], np.inf)
+        a = d[..., 0] ** 2 + d[..., 1] ** 2
+        b = 2 * (o[0] * d[..., 0] + o[1] * d[..., 1])
+        c = o[0] ** 2 + o[1] ** 2 - CAN_RADIUS**2
+        t_side = (-b - np.sqrt(b * b - 4 * a * c)) / (2 * a)
+        z_side = o[2] + t_side * d[..., 2]
+        t_side = np.where((z_side >= 0) & (z_side <= CAN_HEIGHT) & (t_side > 0), t_side, np.inf)
+        t_top = (CAN_HEIGHT - o[2]) / d[..., 2]
+        xy_top = o[:2] + t_top[..., None] * d[..., :2]
+        t_top = np.where((np.linalg.norm(xy_top, axis=-1) <= CAN_RADIUS) & (t_top > 0), t_top, np.inf)
+    depth = np.nanmin(np.stack([t_floor, t_side, t_top]), axis=0)
+    return np.where(np.isfinite(depth), depth, np.nan).astype(np.float32)
+
+
+def test_unseen_back_of_a_can_is_bounded_by_its_width():
+    """A 50° arc sees one side of the can only: its back stays within the width it showed, not the whole box."""
+    poses = [_look_at(np.array([0.6 * np.cos(a), 0.6 * np.sin(a), 0.4]), np.array([0.0, 0.0, 0.05]))
+             for a in np.radians(np.linspace(-25, 25, 9))]
+    rng = np.random.default_rng(2)
+    depths = [_ray_cast_can(p) + rng.normal(scale=0.002, size=(INTR.height, INTR.width)).astype(np.float32)
+              for p in poses]
+    lo, hi = np.array([-0.12, -0.08, -0.02]), np.array([0.08, 0.08, CAN_HEIGHT + 0.03])
+    vertices, faces = fuse_depth_maps(depths, INTR, poses, bounds=(lo, hi), voxel_m=0.005, trunc_m=0.015,
+                                      support_plane=([0.0, 0.0, 1.0], 0.0))
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    assert mesh.is_watertight and mesh.volume > 0
+    assert vertices[:, 0].min() > -CAN_RADIUS - 0.02  # the box reaches 7 cm behind the can's axis
+    can = trimesh.creation.cylinder(radius=CAN_RADIUS, height=CAN_HEIGHT, sections=64)
+    can.apply_translation([0.0, 0.0, CAN_HEIGHT / 2])
+    assert voxel_iou((vertices, faces), (can.vertices, can.faces), lo, hi, 0.004) >= 0.88  # 0.72 unbounded
+    # without a support plane there is no object to bound: the hidden space behind fills the box
+    v2, _ = fuse_depth_maps(depths, INTR, poses, bounds=(lo, hi), voxel_m=0.005, trunc_m=0.015)
+    assert v2[:, 0].min() < lo[0] + 0.01
+
+
 def test_fusion_rejects_bad_input():
     with pytest.raises(SidecarError, match="crop it"):
         TsdfVolume.empty([0, 0, 0], [10, 10, 10], 0.01, 0.04)

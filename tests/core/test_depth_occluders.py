@@ -7,7 +7,7 @@ import pytest
 import trimesh
 
 from bench.sidecars import occupancy
-from core.depth_occluders import depth_cameras, fused_object_occluder
+from core.depth_occluders import depth_cameras, fused_object_occluders
 from core.reconstruction import Reconstruction
 from core.sidecar_align import Alignment
 from core.sidecars import DepthFrames
@@ -58,9 +58,11 @@ def test_box_fused_from_depth_in_any_world_scale(capture, units_per_m):
     assert all(c is not None for c in cameras)
     # the sparse cluster reached only part of the box: the fused box grows beyond it
     cluster_box = (np.array([-0.06, -0.05, 0.01]) * units_per_m, np.array([0.07, 0.05, 0.1]) * units_per_m)
-    occ = fused_object_occluder(depth, cameras, cluster_box, (np.array([0.0, 0.0, 1.0]), 0.0),
-                                1.0 / units_per_m, "Unknown 0")
-    assert occ is not None and occ.is_closed()
+    occs = fused_object_occluders(depth, cameras, cluster_box, (np.array([0.0, 0.0, 1.0]), 0.0),
+                                  1.0 / units_per_m, "Unknown 0")
+    assert [o.name for o in occs] == ["Unknown 0"]
+    occ = occs[0]
+    assert occ.is_closed()
     assert occ.source["method"] == "depth_fusion"
     metric = trimesh.Trimesh(occ.vertices / units_per_m, occ.faces)
     recall, outside_y = _occupancy_vs_box(metric)
@@ -86,11 +88,49 @@ def test_empty_box_gives_a_reason_not_a_mesh(capture):
     cameras = depth_cameras(depth, alignment, _reconstruction(poses, 1.0))
     reasons = []
     far_box = (np.array([0.5, 0.5, 0.02]), np.array([0.6, 0.6, 0.1]))  # nothing stands there
-    assert fused_object_occluder(depth, cameras, far_box, (np.array([0.0, 0.0, 1.0]), 0.0), 1.0, "Unknown 3",
-                                 reasons) is None
+    assert fused_object_occluders(depth, cameras, far_box, (np.array([0.0, 0.0, 1.0]), 0.0), 1.0, "Unknown 3",
+                                  reasons) == []
     assert reasons and "Unknown 3" in reasons[0]
     reasons = []
     room_box = (np.array([-2.0, -1.0, 0.0]), np.array([1.0, 1.0, 0.5]))  # stray points spread over the room
-    assert fused_object_occluder(depth, cameras, room_box, (np.array([0.0, 0.0, 1.0]), 0.0), 1.0, "Unknown 4",
-                                 reasons) is None
+    assert fused_object_occluders(depth, cameras, room_box, (np.array([0.0, 0.0, 1.0]), 0.0), 1.0, "Unknown 4",
+                                  reasons) == []
     assert "span 3.0 m" in reasons[0]
+
+
+def test_two_objects_in_one_cluster_get_one_occluder_each(tmp_path):
+    """A sparse cluster that takes in two cans standing 6 cm apart: the depth shows two objects, and each
+    gets its own occluder, whose unseen back is bounded by its own width, not by the pair's."""
+    from tests.core.test_depth_fusion import CAN_HEIGHT, CAN_RADIUS, _ray_cast_can
+
+    centres = [np.array([-0.08, 0.0, 0.0]), np.array([0.08, 0.0, 0.0])]
+    angles = np.radians(np.linspace(-25, 25, 11))
+    poses = np.array([_look_at(np.array([0.6 * np.sin(a), -0.6 * np.cos(a), 0.4]), np.array([0.0, 0.0, 0.05]))
+                      for a in angles])
+    paths = []
+    for i, pose in enumerate(poses):
+        d = np.fmin(*[_ray_cast_can(_shifted(pose, -c)) for c in centres])  # nearest of the two cans
+        paths.append(str(tmp_path / f"{i:06d}.png"))
+        cv2.imwrite(paths[-1], np.where(np.isfinite(d), np.round(d * 1000.0), 0).astype(np.uint16))
+    frame_times = np.arange(len(poses)) / 30.0
+    depth = DepthFrames(paths, frame_times, INTR)
+    alignment = Alignment(np.arange(1, len(poses) + 1), frame_times, 0.0, "given",
+                          np.arange(len(poses), dtype=float), np.zeros(len(poses)))
+    cameras = depth_cameras(depth, alignment, _reconstruction(poses, 1.0))
+    cluster_box = (np.array([-0.12, -0.04, 0.01]), np.array([0.12, 0.08, 0.11]))  # reaches 6 cm behind the cans
+    occs = fused_object_occluders(depth, cameras, cluster_box, (np.array([0.0, 0.0, 1.0]), 0.0), 1.0, "Unknown 2")
+    assert sorted(o.name for o in occs) == ["Unknown 2-1", "Unknown 2-2"]
+    for occ in occs:
+        assert occ.is_closed()
+    for c in centres:
+        occ = min(occs, key=lambda o: np.linalg.norm(o.vertices.mean(axis=0)[:2] - c[:2]))
+        lo, hi = occ.vertices.min(axis=0), occ.vertices.max(axis=0)
+        assert np.abs(lo[:2] - (c[:2] - CAN_RADIUS)).max() < 0.015 and np.abs(hi[:2] - (c[:2] + CAN_RADIUS)).max() < 0.015
+        assert hi[2] == pytest.approx(CAN_HEIGHT, abs=0.01)
+
+
+def _shifted(world_from_cam: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    """The same camera in a world moved by `offset` (to ray-cast a can standing off the origin)."""
+    m = world_from_cam.copy()
+    m[:3, 3] += offset
+    return m
