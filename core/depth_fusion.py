@@ -6,9 +6,10 @@ the support plane (the table or floor the object stands on) cuts the solid, and 
 are outside. A capture that orbits part way round never sees an object's back, and "hidden" would
 then fill the box behind it; so, with a support plane, the object's depth is bounded: seen from any
 view it reaches no farther back (horizontally, from its nearest point) than the widest it looked
-across any view, as cans, bottles and most boxes do. Voxels a view sees hidden beyond that are outside. The surface is extracted with marching tetrahedra (each voxel cube split into six
-tetrahedra along its main diagonal), which needs no lookup table and gives a watertight mesh
-whenever the field is outside on the box boundary.
+across any view, as cans, bottles and most boxes do. Voxels a view sees hidden beyond that are
+outside. The surface is extracted with marching tetrahedra (each voxel cube split into six tetrahedra
+along its main diagonal), which needs no lookup table and gives a watertight mesh whenever the field
+is outside on the box boundary.
 """
 from __future__ import annotations
 
@@ -24,7 +25,7 @@ from .errors import SidecarError
 from .progress import check_cancel, no_progress
 
 #: A view's depth pixels count as the object's when they lie in the box this far above the support plane
-#: (at least two truncation distances: the plane's own noisy surface stays out), and bound its depth when
+#: (at least TsdfVolume.plane_band_m: the plane's own noisy surface stays out), and bound its depth when
 #: there are this many of them.
 OBJECT_MIN_HEIGHT_M = 0.01
 MIN_OBJECT_PIXELS = 20
@@ -72,6 +73,11 @@ class TsdfVolume:
                    tuple(_unit_plane(pl) for pl in thin_planes))
 
     @property
+    def plane_band_m(self) -> float:
+        """How far from a plane its measured surface (and the noise the truncation admits) reaches."""
+        return 2.0 * self.trunc_m
+
+    @property
     def shape(self) -> tuple[int, int, int]:
         return self.tsdf.shape
 
@@ -89,13 +95,15 @@ class TsdfVolume:
         h, w = depth.shape
         cam_from_world = np.linalg.inv(np.asarray(world_from_cv_cam, float))
         rot, t = cam_from_world[:3, :3], cam_from_world[:3, 3]
-        pixels = _pixel_points(depth, valid, intr, world_from_cv_cam)
-        extent = self._object_extent(pixels, intr, world_from_cv_cam)
-        hides = valid.copy()  # pixels whose surface hides what lies behind it: not on a thin plane
-        v_px, u_px, pts = pixels
-        for normal, offset in self.thin_planes:
-            on_plane = np.abs(pts @ normal + offset) < 2.0 * self.trunc_m
-            hides[v_px[on_plane], u_px[on_plane]] = False
+        extent, hides = None, valid  # hides: pixels whose surface hides what lies behind it (not a thin plane)
+        if self.support is not None or self.thin_planes:
+            pixels = _pixel_points(depth, valid, intr, world_from_cv_cam)
+            extent = self._object_extent(pixels, intr, world_from_cv_cam)
+            hides = valid.copy()
+            v_px, u_px, pts = pixels
+            for normal, offset in self.thin_planes:
+                on_plane = np.abs(pts @ normal + offset) < self.plane_band_m
+                hides[v_px[on_plane], u_px[on_plane]] = False
         tsdf, weight, behind = self.tsdf.reshape(-1), self.weight.reshape(-1), self.behind.reshape(-1)
         depth_m = self.depth_m.reshape(-1)
         for start in range(0, tsdf.size, _CHUNK):
@@ -134,7 +142,7 @@ class TsdfVolume:
         _, _, pts = pixels
         hi = self.origin + self.voxel_m * (np.array(self.shape) - 1)
         on_object = (np.all((pts >= self.origin) & (pts <= hi), axis=1)
-                     & (pts @ up + offset > max(OBJECT_MIN_HEIGHT_M, 2.0 * self.trunc_m)))
+                     & (pts @ up + offset > max(OBJECT_MIN_HEIGHT_M, self.plane_band_m)))
         if self.is_object is not None:
             on_object[on_object] = self.is_object(pts[on_object])
         if on_object.sum() < MIN_OBJECT_PIXELS:
@@ -165,7 +173,7 @@ class TsdfVolume:
         if self.support is None and self.thin_planes:  # standing on nothing: furniture, with its planes cut out
             centres = self.centres(np.arange(f.size))
             for normal, offset in self.thin_planes:
-                band = (np.abs(centres @ normal + offset) < 2.0 * self.trunc_m).reshape(f.shape)
+                band = (np.abs(centres @ normal + offset) < self.plane_band_m).reshape(f.shape)
                 f[band] = np.maximum(f[band], 1e-3)
         f[ndimage.binary_fill_holes(f < 0) & (f >= 0)] = -1e-3  # no voids sealed inside a solid
         f = np.pad(f, 1, constant_values=1.0)
@@ -281,15 +289,12 @@ def _auto_bounds(depths, intrinsics: Intrinsics, poses, confidences, min_confide
     for i, pose in enumerate(poses):
         if pose is None:
             continue
-        d = np.asarray(depths[i], np.float32)[::4, ::4]
-        ok = np.isfinite(d) & (d > 0)
+        d = np.asarray(depths[i], np.float32)
+        ok = np.zeros(d.shape, bool)
+        ok[::4, ::4] = np.isfinite(d[::4, ::4]) & (d[::4, ::4] > 0)
         if confidences is not None and confidences[i] is not None:
-            ok &= np.asarray(confidences[i])[::4, ::4] >= min_confidence
-        v, u = np.nonzero(ok)
-        z = d[v, u]
-        x = (4 * u - intrinsics.cx) / intrinsics.fx * z
-        y = (4 * v - intrinsics.cy) / intrinsics.fy * z
-        pts.append(np.stack([x, y, z], 1) @ pose[:3, :3].T + pose[:3, 3])
+            ok &= np.asarray(confidences[i]) >= min_confidence
+        pts.append(_pixel_points(d, ok, intrinsics, pose)[2])
     if not pts or not sum(len(p) for p in pts):
         raise SidecarError("depth fusion: no valid depth measurement in any frame with a pose")
     pts = np.concatenate(pts)
