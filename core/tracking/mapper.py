@@ -30,6 +30,7 @@ class MapperSettings:
     bundle_all_frames: bool = True
     final_window: int = 120  # frames one final adjustment varies: bounds its memory on long clips
     final_iterations: int = 10  # the final adjustment starts near its optimum: more changed no pose
+    final_thin: int = 2  # observations of in-between frames the final adjustment solves with: 1 in final_thin
 
 
 @dataclass
@@ -189,8 +190,13 @@ class Map:
         return found
 
     def adjust(self, variable_frames, constant_frames=(), refine_intrinsics: bool = False,
-               max_iterations: int = 30, fix_gauge: bool = True, point_ids: np.ndarray | None = None) -> None:
-        """Bundle-adjust the points seen in variable_frames (or the given points); constant_frames only constrain."""
+               max_iterations: int = 30, fix_gauge: bool = True, point_ids: np.ndarray | None = None,
+               thin: int = 1) -> None:
+        """Bundle-adjust the points seen in variable_frames (or the given points); constant_frames only constrain.
+
+        thin > 1 solves with about 1/thin of the observations outside the keyframes (`_thinned`);
+        the outlier filter still judges every row.
+        """
         s = self.settings
         if not len(variable_frames) and point_ids is not None and len(point_ids) > self.points_per_chunk:
             for chunk in np.array_split(point_ids, int(np.ceil(len(point_ids) / self.points_per_chunk))):
@@ -217,8 +223,11 @@ class Map:
         constant = np.zeros(len(frames), bool)
         constant[len(variable_frames):] = True
         refine = refine_intrinsics and (s.refine_focal or s.refine_k1)
+        solve = np.ones(len(rows), bool)
+        if thin > 1:
+            solve = self._thinned(rows, thin)
         cam, R, t, X = bundle_adjust(
-            self.cam, R, t, self.X[point_ids], obs_cam, obs_pt, self.obs.xy[rows],
+            self.cam, R, t, self.X[point_ids], obs_cam[solve], obs_pt[solve], self.obs.xy[rows[solve]],
             constant_cams=constant, refine_focal=refine and s.refine_focal, refine_k1=refine and s.refine_k1,
             max_iterations=max_iterations, fix_gauge=fix_gauge)
         for f, i in frame_index.items():
@@ -229,6 +238,23 @@ class Map:
             self.update_undistorted()
         self.filter(rows, obs_cam, obs_pt, point_ids, R, t)
 
+    def _thinned(self, rows: np.ndarray, thin: int) -> np.ndarray:
+        """Mask of the rows a thinned adjustment solves with.
+
+        Consecutive video frames see a track almost alike, so most of its observations add time, not
+        constraint. Kept: every keyframe row; each track's first and last row (its whole baseline);
+        and pairs of consecutive rows, one pair in thin, staggered by track, so each frame keeps 1/thin
+        of its tracks and neighbouring frames share some (every other row alone would split the frames
+        into two sets with no track in common, each with a gauge of its own).
+        """
+        track, frame = self.obs.track[rows], self.obs.frame[rows]
+        first = np.full(self.obs.n_tracks, np.iinfo(np.int64).max)
+        last = np.full(self.obs.n_tracks, -1)
+        np.minimum.at(first, track, frame)
+        np.maximum.at(last, track, frame)
+        return (np.isin(frame, list(self.keyframes)) | ((frame + track) % (2 * thin) < 2)
+                | (frame == first[track]) | (frame == last[track]))
+
     def filter(self, rows, obs_cam, obs_pt, point_ids, R, t) -> None:
         """Drop observations beyond the reprojection threshold and points left with < 2 views."""
         err = reprojection_errors(self.cam, R, t, self.X[point_ids], obs_cam, obs_pt, self.obs.xy[rows])
@@ -238,6 +264,14 @@ class Map:
         dead = point_ids[counts < 2]
         self.alive[dead] = False
         self.point_of_track[self.point_track[dead]] = -1
+
+    def refine_motion(self, frames) -> None:
+        """Motion-only refinement of each frame's pose on all its good observations (map held)."""
+        for f in frames:
+            rows = self.rows_with_points([f])
+            if len(rows) >= 6:
+                X = self.X[self.point_of_track[self.obs.track[rows]]]
+                self.poses[f] = geometry.refine_pose(X, self.xy_und[rows], self.cam.K, *self.poses[f])
 
     def registered(self) -> list[int]:
         return sorted(self.poses)
@@ -351,7 +385,7 @@ def solve_full(obs: Observations, cam: CameraModel, keyframes: list[int], init: 
             m.adjust(window, m.constant_neighbours(window, solved), refine_intrinsics=len(solved) >= 5,
                      max_iterations=30)
             last_global = len(m.keyframes)
-        else:
+        elif len(m.keyframes) % 2 == 0:  # local adjustment every second keyframe: the window holds both
             window = sorted(solved, key=lambda f: abs(f - k))[: settings.local_window]
             m.adjust(window, m.constant_neighbours(window, solved, settings.local_constant), max_iterations=15)
     if failed:
@@ -389,13 +423,21 @@ def final_adjust(m: Map, frames: list[int]) -> None:
     observations together removes that. Long clips are adjusted in windows of final_window frames
     overlapping by half, each holding the half-window before it constant (already adjusted: the
     outlier filter may then judge its observations), so memory stays bounded; intrinsics are
-    refined only when one window holds the whole clip.
+    refined only when one window holds the whole clip. The adjustment solves with a thinned set of
+    the in-between frames' observations (`Map.adjust`); each of those frames then gets a motion-only
+    refinement on all of its observations, which gives back the pose precision thinning cost
+    (jitter 0.06 -> 0.03 px on walk_960) at a fraction of the joint solve's time.
     """
     s = m.settings
+    between = [f for f in frames if f not in m.keyframes]
+    # photo sets are mostly keyframes, far apart: nothing to gain, and each view's observations count
+    thin = s.final_thin if len(between) >= 2 * (len(frames) - len(between)) else 1
     if len(frames) <= s.final_window:
-        m.adjust(frames, refine_intrinsics=True, max_iterations=s.final_iterations)
-        return
-    stride = max(1, s.final_window // 2)
-    for start in range(0, len(frames) - stride, stride):
-        m.adjust(frames[start:start + s.final_window], frames[max(0, start - stride):start],
-                 max_iterations=s.final_iterations)
+        m.adjust(frames, refine_intrinsics=True, max_iterations=s.final_iterations, thin=thin)
+    else:
+        stride = max(1, s.final_window // 2)
+        for start in range(0, len(frames) - stride, stride):
+            m.adjust(frames[start:start + s.final_window], frames[max(0, start - stride):start],
+                     max_iterations=s.final_iterations, thin=thin)
+    if thin > 1:
+        m.refine_motion(between)

@@ -117,7 +117,10 @@ def test_bundle_adjustment_reduces_error_and_recovers_focal():
 
 
 @pytest.mark.parametrize("window", [120, 8])
-def test_final_adjustment_refines_every_frame_in_one_or_several_windows(window):
+@pytest.mark.parametrize("thin", [1, 2])
+def test_final_adjustment_refines_every_frame_in_one_or_several_windows(window, thin):
+    """Also with thinned observations: every other row alone would split the frames into two
+    unconnected sets (median error 0.7-1.9 px here), the kept baselines and shared pairs do not."""
     rng = np.random.default_rng(9)
     n_frames = 24
     X = _scene(rng, 1200)
@@ -126,7 +129,7 @@ def test_final_adjustment_refines_every_frame_in_one_or_several_windows(window):
     first = rng.integers(-5, n_frames, len(X))  # video tracks: each point followed for 6 frames
     seen = (oc >= first[op]) & (oc < first[op] + 6)
     oc, op, uv = oc[seen], op[seen], uv[seen]
-    m = Map(CAM, Observations(op, oc + 1, uv, len(X)), MapperSettings(final_window=window))
+    m = Map(CAM, Observations(op, oc + 1, uv, len(X)), MapperSettings(final_window=window, final_thin=thin))
     m.poses = {f + 1: (Rotation.from_rotvec(rng.normal(0, 0.002, 3)).as_matrix() @ R[f], t[f] + rng.normal(0, 0.01, 3))
                for f in range(n_frames)}
     m.add_points(np.arange(len(X)), X + rng.normal(0, 0.02, X.shape))
@@ -141,7 +144,9 @@ def test_final_adjustment_refines_every_frame_in_one_or_several_windows(window):
     final_adjust(m, m.registered())
     after = frame_errors()
     assert before.min() > 1.0
-    assert after.max() < 0.45  # every frame, not just the first window, reaches the 0.3 px noise
+    # every frame, not just the first window, reaches the 0.3 px noise (thinned: 6-frame tracks cut
+    # by 8-frame windows keep few rows, a little above it)
+    assert after.max() < (0.45 if thin == 1 else 0.5)
 
 
 def test_pure_rotation_is_detected_and_solved_as_tripod():
