@@ -49,10 +49,16 @@ class CameraModel:
         return xn * self.f + [self.cx, self.cy]
 
 
-def reprojection_errors(cam: CameraModel, R, t, X, obs_cam, obs_pt, obs_xy) -> np.ndarray:
-    """Per-observation reprojection error in pixels (inf behind the camera)."""
-    uv = cam.project(R[obs_cam], t[obs_cam], X[obs_pt])
-    err = np.linalg.norm(uv - obs_xy, axis=1)
+def reprojection_errors(cam: CameraModel, R, t, X, obs_cam, obs_pt, obs_xy, chunk: int = 65536) -> np.ndarray:
+    """Per-observation reprojection error in pixels (inf behind the camera).
+
+    Worked in chunks of rows: a per-row rotation is 72 bytes, which over a whole clip's observations
+    (10^5-10^6) would make the peak memory grow with the clip's length.
+    """
+    err = np.empty(len(obs_cam))
+    for lo in range(0, len(obs_cam), chunk):
+        c, p = obs_cam[lo:lo + chunk], obs_pt[lo:lo + chunk]
+        err[lo:lo + chunk] = np.linalg.norm(cam.project(R[c], t[c], X[p]) - obs_xy[lo:lo + chunk], axis=1)
     return np.where(np.isfinite(err), err, np.inf)
 
 
@@ -171,8 +177,9 @@ def _options(refine_focal, refine_k1, loss_scale_px, max_iterations, problem: _P
     options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     options.ceres.loss_function_scale = float(loss_scale_px)
     options.ceres.solver_options.max_num_iterations = int(max_iterations)
-    options.ceres.solver_options.num_threads = 2
-    options.ceres.min_num_residuals_for_cpu_multi_threading = 2000  # local windows are small but many
+    # one thread: on these problem sizes (up to ~10^5 residuals) Ceres' second thread costs more in
+    # overhead than it gains (orbit_960: 1.19 s of adjustment with two, 0.97 s with one)
+    options.ceres.solver_options.num_threads = 1
     options.ceres.solver_options.function_tolerance = 1e-6
     options.ceres.max_num_images_direct_dense_cpu_solver = 120  # dense Schur beats sparse up to ~120 views
     return options

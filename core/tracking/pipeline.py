@@ -12,7 +12,7 @@ from ..footage import FootageInfo, iter_frames
 from ..prefetch import prefetched
 from ..progress import check_cancel, never_cancel, no_progress, sub_progress
 from ..reconstruction import Reconstruction
-from .bundle import CameraModel
+from .bundle import CameraModel, reprojection_errors
 from .frontend import FrontEnd
 from .keyframes import max_motion_px, select_keyframes
 from .mapper import MapperSettings, find_init_pair, solve_full
@@ -140,17 +140,15 @@ def _to_full_px(xy: np.ndarray, scale: float) -> np.ndarray:
 
 
 def _assemble(intr, cam, frames, R, t, point_tracks, X, obs, rows_mask, fe, scale, mode) -> Reconstruction:
-    """Common output: per-frame/per-point errors and observations in full-resolution pixels."""
-    frame_index = {f: i for i, f in enumerate(frames)}
+    """Common output: per-frame/per-point errors and observations in full-resolution pixels (frames sorted)."""
     point_of_track = np.full(obs.n_tracks, -1, np.int64)
     point_of_track[point_tracks] = np.arange(len(point_tracks))
     in_frames = np.isin(obs.frame, frames)
     pts = point_of_track[obs.track]
     rows = np.flatnonzero(rows_mask & in_frames & (pts >= 0))
-    cam_i = np.array([frame_index[int(f)] for f in obs.frame[rows]], np.int64)
+    cam_i = np.searchsorted(frames, obs.frame[rows])
     pt_i = pts[rows]
-    uv = cam.project(R[cam_i], t[cam_i], X[pt_i])
-    err = np.linalg.norm(uv - obs.xy[rows], axis=1) / scale
+    err = reprojection_errors(cam, R, t, X, cam_i, pt_i, obs.xy[rows]) / scale
     err = np.where(np.isfinite(err), err, 0.0)
     n_f = len(frames)
     counts = np.bincount(cam_i, minlength=n_f)
@@ -185,15 +183,14 @@ def _tripod_reconstruction(sol, obs, fe, scale, info) -> Reconstruction:
     t = np.zeros((len(frames), 3))
     intr = _full_intrinsics(sol.cam, scale, info, sol.cam.k1 != 0.0)
     # outliers are the observations a rotation does not explain
-    frame_index = {f: i for i, f in enumerate(frames)}
     point_of_track = np.full(obs.n_tracks, -1, np.int64)
     point_of_track[sol.track_ids] = np.arange(len(sol.track_ids))
     ok = np.isin(obs.frame, frames) & (point_of_track[obs.track] >= 0)
     rows = np.flatnonzero(ok)
-    cam_i = np.array([frame_index[int(f)] for f in obs.frame[rows]], np.int64)
-    uv = sol.cam.project(R[cam_i], t[cam_i], sol.directions[point_of_track[obs.track[rows]]])
+    err = reprojection_errors(sol.cam, R, t, sol.directions, np.searchsorted(frames, obs.frame[rows]),
+                              point_of_track[obs.track[rows]], obs.xy[rows])
     good = np.zeros(len(obs.track), bool)
-    good[rows] = np.linalg.norm(uv - obs.xy[rows], axis=1) < 3.0
+    good[rows] = err < 3.0
     return _assemble(intr, sol.cam, frames, R, t, sol.track_ids, sol.directions, obs, good, fe, scale, "tripod")
 
 
