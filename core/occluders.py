@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 import trimesh
 from scipy import ndimage, stats
@@ -167,6 +168,24 @@ def plane_occluder(polygon: np.ndarray, normal: np.ndarray, thickness_m: float =
     return OccluderMesh(name, "plane", vertices, faces, source)
 
 
+def under_outline(points: np.ndarray, polygon: np.ndarray, normal: np.ndarray, depth_m: float,
+                  margin_m: float) -> np.ndarray:
+    """Mask of the points inside the slab from a plane's outline down to `depth_m` below it (the outline
+    grown by `margin_m`, and `margin_m` above the plane too): where its holdout slab already is."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    normal = np.asarray(normal, dtype=np.float64) / np.linalg.norm(normal)
+    height = points @ normal - float(np.mean(np.asarray(polygon) @ normal))
+    mask = (height <= margin_m) & (height >= -depth_m - margin_m)
+    if not mask.any():
+        return mask
+    basis = plane_basis(normal)
+    contour = (np.asarray(polygon, dtype=np.float64) @ basis.T).astype(np.float32).reshape(-1, 1, 2)
+    for i in np.flatnonzero(mask):
+        x, y = points[i] @ basis.T
+        mask[i] = cv2.pointPolygonTest(contour, (float(x), float(y)), True) >= -margin_m
+    return mask
+
+
 def convex_hull_mesh(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(vertices, faces) of the points' convex hull, wound outward; raises QhullError when they are flat.
 
@@ -293,6 +312,79 @@ def _clear_diagonal_contacts(mask: np.ndarray) -> np.ndarray:
     return mask
 
 
+def carve_seen_through(cells: np.ndarray, cell_height: np.ndarray, origin_xy: np.ndarray, cell_m: float,
+                       basis: np.ndarray, normal: np.ndarray, offset: float, origins: np.ndarray,
+                       targets: np.ndarray, margin_m: float, min_lines: int = 2) -> np.ndarray:
+    """Footprint cells whose column (support plane up to the cell's height) sight lines pass through.
+
+    A camera that saw a point saw the space in front of it empty. The points of a sparse cloud stand where
+    something is, but the column under a stray point (or the table's edge, or the gap bridged between two
+    objects) is a guess that a line of sight can refute: a cell counts as seen through when at least
+    `min_lines` lines cross its column more than `margin_m` inside it, stopping `margin_m` short of their
+    targets (noise, and the object's own points).
+    """
+    origins = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
+    targets = np.asarray(targets, dtype=np.float64).reshape(-1, 3)
+    rows, cols = cells.shape
+    lo = np.array([origin_xy[0], origin_xy[1]])
+    hi = lo + cell_m * np.array([cols, rows])
+    top = float(cell_height.max())
+    o_xy, t_xy = origins @ basis.T, targets @ basis.T
+    o_h, t_h = origins @ normal + offset, targets @ normal + offset
+    seg = t_xy - o_xy
+    length = np.linalg.norm(np.column_stack([seg, t_h - o_h]), axis=1)
+    # clip each line to the grid's box (slab method over x, y and height), then sample it every half cell
+    t0, t1 = np.zeros(len(seg)), np.maximum(1.0 - margin_m / np.maximum(length, 1e-12), 0.0)
+    for start, delta, a, b in ((o_xy[:, 0], seg[:, 0], lo[0], hi[0]), (o_xy[:, 1], seg[:, 1], lo[1], hi[1]),
+                               (o_h, t_h - o_h, margin_m, top)):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ta, tb = (a - start) / delta, (b - start) / delta
+        flat = np.abs(delta) < 1e-12
+        enter = np.where(flat, np.where((start >= a) & (start <= b), -np.inf, np.inf), np.minimum(ta, tb))
+        leave = np.where(flat, np.where((start >= a) & (start <= b), np.inf, -np.inf), np.maximum(ta, tb))
+        t0, t1 = np.maximum(t0, enter), np.minimum(t1, leave)
+    crossing = np.flatnonzero(t1 > t0)
+    hits = np.zeros(cells.shape, np.int64)
+    if not len(crossing):
+        return hits > 0
+    span = (t1 - t0)[crossing] * length[crossing]
+    steps = np.maximum(2, np.ceil(span / (0.5 * cell_m)).astype(np.int64) + 1)
+    line = np.repeat(crossing, steps)
+    frac = (np.arange(steps.sum()) - np.repeat(np.cumsum(steps) - steps, steps)) / np.repeat(steps - 1, steps)
+    t = t0[line] + frac * (t1 - t0)[line]
+    xy = o_xy[line] + t[:, None] * seg[line]
+    h = o_h[line] + t * (t_h - o_h)[line]
+    ij = np.floor((xy - lo) / cell_m).astype(np.int64)[:, ::-1]
+    ok = (ij[:, 0] >= 0) & (ij[:, 0] < rows) & (ij[:, 1] >= 0) & (ij[:, 1] < cols)
+    line, ij, h = line[ok], ij[ok], h[ok]
+    inside = cells[ij[:, 0], ij[:, 1]] & (h < cell_height[ij[:, 0], ij[:, 1]] - margin_m)
+    cell_id = ij[inside, 0] * cols + ij[inside, 1]
+    pairs = np.unique(np.column_stack([line[inside], cell_id]), axis=0)  # one vote per line and cell
+    np.add.at(hits.reshape(-1), pairs[:, 1], 1)
+    return hits >= min_lines
+
+
+#: Fewest points in a band of a footprint that is kept uneroded (fewer are strays; a face seen by a sparse
+#: cloud of a small object holds 10-50).
+MIN_BAND_POINTS = 6
+
+
+def _bands(cells: np.ndarray, depth_m: np.ndarray, count: np.ndarray, max_width_m: float, cell_m: float,
+           min_points: int) -> np.ndarray:
+    """The cells of a footprint that lie in a band: within max_width_m of its edge wherever they are, in a
+    connected part holding at least min_points points.
+
+    A sparse cloud sees an object from one side, so its footprint is often the band of its visible faces
+    (a can's front arc), which eroding for noise would cut into slivers (a can seen over ±60° then kept
+    23 % of its silhouette, 92 % with the band whole). Parts of a few stray points are eroded as before.
+    """
+    reach = int(np.ceil(max_width_m / cell_m)) * 2 + 1
+    thin = cells & (ndimage.maximum_filter(depth_m, size=reach, mode="constant") < max_width_m)
+    labels, parts = ndimage.label(thin, structure=np.ones((3, 3)))
+    points_in = ndimage.sum(count, labels, index=np.arange(1, parts + 1))
+    return thin & np.isin(labels, 1 + np.flatnonzero(points_in >= min_points))
+
+
 def _height_field_mesh(cells: np.ndarray, corner_height: np.ndarray, origin_xy: np.ndarray, cell_m: float,
                        basis: np.ndarray, normal: np.ndarray,
                        plane_point: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -365,15 +457,17 @@ def _support(support_plane, up: np.ndarray) -> tuple[np.ndarray, float] | None:
 
 def unknown_object_occluder(points_xyz: np.ndarray, support_plane, up: np.ndarray, dilation_m: float = 0.0,
                             name: str = "unknown", cell_m: float | None = None, min_points: int = 20,
-                            reasons: list[str] | None = None) -> OccluderMesh | None:
+                            reasons: list[str] | None = None,
+                            sight_lines: tuple[np.ndarray, np.ndarray] | None = None) -> OccluderMesh | None:
     """Closed occluder for an object known only from its points, or None (the reason appended to `reasons`).
 
     `support_plane` is `(normal, offset)` (or anything with `.normal`/`.offset`) of the plane the object rests
     on, or None. With a support plane: points are binned over the plane at `cell_m` (default: their spacing),
     the footprint is the densely occupied cells with gaps closed, eroded by twice the measured surface noise;
     the top is the maximum height near each cell less the expected overshoot of a noisy maximum, median-smoothed
-    against strays; the sides go straight down to the plane. Without one: the convex hull. `dilation_m` then
-    grows sides and top (the bottom stays on the plane).
+    against strays; the sides go straight down to the plane. `sight_lines` (camera centres, the points they
+    saw: (M, 3) each) carve away the columns the cameras saw through (`carve_seen_through`). Without a
+    support plane: the convex hull. `dilation_m` then grows sides and top (the bottom stays on the plane).
     """
     points = np.asarray(points_xyz, dtype=np.float64).reshape(-1, 3)
     points = points[np.all(np.isfinite(points), axis=1)]
@@ -443,10 +537,12 @@ def unknown_object_occluder(points_xyz: np.ndarray, support_plane, up: np.ndarra
     cells = ndimage.binary_closing(np.pad(dense, gap), structure=disk)[gap:-gap, gap:-gap] | dense
     cells = ndimage.binary_fill_holes(cells)
     # The outermost of the many samples along a side lies about two sigma beyond it: erode the footprint by
-    # that much, to the nearest whole cell and never by more than a quarter of its width.
+    # that much, to the nearest whole cell and never by more than a quarter of its width; bands too thin to
+    # erode (one visible face) stay whole.
     depth = ndimage.distance_transform_edt(np.pad(cells, 1))[1:-1, 1:-1] * cell_m  # to the outside cells' centres
     compensation = min(2.0 * noise_m, 0.5 * float(depth.max()))
-    cells = cells & (depth >= compensation + 0.5 * cell_m)
+    keep_depth = compensation + 0.5 * cell_m
+    cells = cells & ((depth >= keep_depth) | _bands(cells, depth, count, 2.0 * keep_depth, cell_m, MIN_BAND_POINTS))
     cells = _clear_diagonal_contacts(cells)
     # Heights everywhere from the nearest occupied cell, then a median wide enough to remove the plateau a
     # single stray point leaves after the maximum filter.
@@ -455,6 +551,15 @@ def unknown_object_occluder(points_xyz: np.ndarray, support_plane, up: np.ndarra
     size = 4 * reach + 1
     smooth = ndimage.median_filter(filled, size=size, mode="nearest")
     cell_height = np.where(cells, np.maximum(smooth, 1e-3), 0.0)
+    carved = 0
+    if sight_lines is not None:
+        seen = carve_seen_through(cells, cell_height, origin_xy, cell_m, basis, normal, offset, *sight_lines,
+                                  margin_m=max(2.0 * noise_m, cell_m))
+        carved = int(seen.sum())
+        cells = _clear_diagonal_contacts(cells & ~seen)
+        cell_height = np.where(cells, cell_height, 0.0)
+        if not cells.any():
+            return fail("the cameras saw through every part of it")
     # Corner heights: mean over the footprint cells that share the corner.
     padded_h, padded_c = np.pad(cell_height, 1), np.pad(cells, 1).astype(np.float64)
     total = padded_h[:-1, :-1] + padded_h[1:, :-1] + padded_h[:-1, 1:] + padded_h[1:, 1:]
@@ -468,5 +573,6 @@ def unknown_object_occluder(points_xyz: np.ndarray, support_plane, up: np.ndarra
         vertices = offset_vertices(vertices, faces[is_side], np.full(int(is_side.sum()), float(dilation_m)))
         vertices[: len(vertices) // 2] += float(dilation_m) * normal
     source = {**source, "method": "height_field", "cell_m": float(cell_m), "noise_m": noise_m,
-              "noise_compensation_m": float(compensation), "footprint_m2": float(cells.sum() * cell_m ** 2)}
+              "noise_compensation_m": float(compensation), "footprint_m2": float(cells.sum() * cell_m ** 2),
+              "carved_cells": carved}
     return OccluderMesh(name, "unknown", vertices, faces, source, float(dilation_m))

@@ -24,7 +24,7 @@ from .densify import boxes_above_supports, densify_regions, with_dense_points
 from .fitting import fit_gallery, scene_scale_m_per_unit
 from .gallery import Gallery
 from .depth_occluders import depth_cameras, fused_object_occluders
-from .occluders import dilate, gallery_occluder, plane_occluder, unknown_object_occluder
+from .occluders import dilate, gallery_occluder, plane_occluder, under_outline, unknown_object_occluder
 from .orient import ScaleHint, orient_scene, relabel_planes, transform_plane
 from .planes import detect_planes
 from .sidecar_align import Alignment, align_to_frames, align_track, angular_speed_from_gyro
@@ -261,6 +261,10 @@ def _sidecar_hints(result: CoreResult, rec: Reconstruction, alignment):
 
 #: Support holdouts start this far below their shadow catcher, so the two surfaces never z-fight.
 SUPPORT_HOLDOUT_GAP_M = 0.002
+#: How deep a support's holdout slab reaches (a table top's thickness).
+SUPPORT_HOLDOUT_DEPTH_M = 0.03
+#: Points this close to a support's slab (its edge, its underside) belong to the slab, not to an object.
+SUPPORT_EDGE_MARGIN_M = 0.015
 
 
 def run_occluders(result: CoreResult, options: ProcessOptions) -> None:
@@ -275,10 +279,11 @@ def run_occluders(result: CoreResult, options: ProcessOptions) -> None:
             occluders.append(plane_occluder(plane.polygon, plane.normal, name=f"Plane {i} ({plane.label})"))
         else:  # the shadow catcher is a surface; a slab just below it hides what is under or behind it
             below = plane.polygon - SUPPORT_HOLDOUT_GAP_M * plane.normal
-            occluders.append(plane_occluder(below, plane.normal, thickness_m=0.03,
+            occluders.append(plane_occluder(below, plane.normal, thickness_m=SUPPORT_HOLDOUT_DEPTH_M,
                                             name=f"Plane {i} ({plane.label}) holdout"))
     supports = {p.label: p for p in result.planes if p.label in ("floor", "table")}
     points = result.reconstruction.points_xyz
+    sight_lines = _sight_lines(result.reconstruction)
     depth = _depth_for_occluders(result, reasons)
     for i, obj in enumerate(result.objects):
         if obj.gallery_id is not None:
@@ -297,14 +302,28 @@ def run_occluders(result: CoreResult, options: ProcessOptions) -> None:
                                                [(p.normal, p.offset) for p in result.planes])
             occluders += [dilate(occ, dilation_m) for occ in fused]
             if not fused:
-                occ = unknown_object_occluder(points[obj.point_indices], support, (0.0, 0.0, 1.0),
-                                              dilation_m, name=f"Unknown {i}", reasons=reasons)
+                own = points[obj.point_indices]
+                # a table's edge and underside, clustered as an object on the floor: its holdout slab hides them
+                for other in supports.values():
+                    if other is not support:
+                        own = own[~under_outline(own, other.polygon, other.normal, SUPPORT_HOLDOUT_DEPTH_M,
+                                                 SUPPORT_EDGE_MARGIN_M)]
+                occ = unknown_object_occluder(own, support, (0.0, 0.0, 1.0), dilation_m, name=f"Unknown {i}",
+                                              reasons=reasons, sight_lines=sight_lines)
                 if occ is not None:
                     occluders.append(occ)
     result.occluders = occluders
     status = "done" if occluders else "degraded"
     reason = "; ".join(reasons) if reasons else ("" if occluders else "nothing to occlude: no walls or objects found")
     result.stages["occluders"] = StageStatus(status, reason, time.perf_counter() - t0)
+
+
+def _sight_lines(rec, max_lines: int = 40000) -> tuple[np.ndarray, np.ndarray]:
+    """(camera centres, the points they saw) of up to max_lines observations, evenly strided."""
+    obs = rec.observations[:: max(1, int(np.ceil(len(rec.observations) / max_lines)))]
+    index = np.searchsorted(rec.frames, obs[:, 1].astype(np.int64))
+    ok = (index < len(rec.frames)) & (rec.frames[np.minimum(index, len(rec.frames) - 1)] == obs[:, 1])
+    return rec.world_from_cv_cam[index[ok], :3, 3], rec.points_xyz[obs[ok, 0].astype(np.int64)]
 
 
 def _depth_for_occluders(result: CoreResult, reasons: list[str]):

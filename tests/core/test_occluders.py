@@ -1,12 +1,13 @@
 """Closed occluders on known geometry: plane slabs (concave too), unknown objects from noisy points, gallery poses."""
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 import trimesh
 
 from core.occluders import (OccluderMesh, gallery_occluder, plane_basis, plane_occluder, triangulate_polygon,
-                            unknown_object_occluder)
+                            under_outline, unknown_object_occluder)
 
 UP = np.array([0.0, 0.0, 1.0])
 
@@ -210,3 +211,61 @@ def test_broken_gallery_mesh_falls_back_to_its_hull():
     mesh = assert_closed(occ)
     assert occ.source["fallback"] == "convex_hull"
     assert np.isclose(mesh.volume, 0.2 * 0.1 * 0.05)
+
+
+def silhouette_from_front(occ: OccluderMesh, res_m: float = 0.001) -> tuple[np.ndarray, float, float]:
+    """Orthographic silhouette of an occluder seen along +y: a mask over (z, x) and its x, z origin."""
+    x0, z0 = occ.vertices[:, 0].min(), occ.vertices[:, 2].min()
+    uv = np.stack([(occ.vertices[:, 0] - x0) / res_m, (occ.vertices[:, 2] - z0) / res_m], axis=1)
+    shape = (int(np.ceil(uv[:, 1].max())) + 2, int(np.ceil(uv[:, 0].max())) + 2)
+    mask = np.zeros(shape, np.uint8)
+    for tri in np.round(uv[occ.faces] * 16).astype(np.int32):  # one by one: fillPoly is even-odd over a list
+        cv2.fillConvexPoly(mask, tri, 1, shift=4)
+    return mask.astype(bool), x0, z0
+
+
+def test_unknown_object_seen_from_one_side_covers_its_silhouette():
+    """A can whose points lie on the arc a narrow orbit sees (±60° about the view direction, no top): its
+    footprint is a band a few millimetres wide. Eroded for noise like a filled footprint, the band fell
+    apart into slivers covering 0.23 of the seen silhouette; kept whole it covers 0.92."""
+    rng = np.random.default_rng(3)
+    radius, height = 0.05, 0.12
+    angle = rng.uniform(-np.pi / 3, np.pi / 3, 300)
+    points = np.stack([radius * np.sin(angle), -radius * np.cos(angle), rng.uniform(0.0, height, 300)], axis=1)
+    points += rng.normal(0.0, 0.002, points.shape)
+    occ = unknown_object_occluder(points, (UP, 0.0), UP, name="can")
+    assert_closed(occ)
+    mask, x0, z0 = silhouette_from_front(occ)
+    zz, xx = np.mgrid[0:mask.shape[0], 0:mask.shape[1]] * 0.001 + np.array([z0, x0])[:, None, None]
+    seen = (np.abs(xx) <= radius * np.sin(np.pi / 3)) & (zz >= 0.0) & (zz <= height)
+    can = (np.abs(xx) <= radius) & (zz <= height + 0.005)
+    assert (mask & seen).sum() / seen.sum() >= 0.8
+    assert (mask & ~can).sum() / mask.sum() <= 0.05
+
+
+def test_points_under_a_plane_outline_are_found():
+    square = np.array([[0, 0, 0.75], [1, 0, 0.75], [1, 1, 0.75], [0, 1, 0.75]], float)
+    points = np.array([[0.5, 0.5, 0.74],    # inside the slab
+                       [0.5, 0.5, 0.70],    # deeper than the slab
+                       [1.01, 0.5, 0.73],   # at its edge, within the margin
+                       [1.10, 0.5, 0.74],   # beside it
+                       [0.5, 0.5, 0.80]])   # above it
+    assert under_outline(points, square, UP, depth_m=0.03, margin_m=0.015).tolist() == [True, False, True, False, False]
+
+
+def test_columns_the_cameras_saw_through_are_carved():
+    """Sight lines at mid-height through the box's right quarter (the cameras saw the wall behind through
+    it) remove that part; lines passing over the top change nothing."""
+    points = noisy_box_points(outlier_fraction=0.0)
+    x = np.linspace(0.36, 0.39, 40)
+    through = tuple(np.stack([x, np.full(40, y), np.full(40, 0.05)], 1) for y in (-1.0, 1.0))
+    over = (through[0] + [0, 0, 0.15], through[1] + [0, 0, 0.15])
+    plain = unknown_object_occluder(points, (UP, 0.0), UP)
+    carved = unknown_object_occluder(points, (UP, 0.0), UP, sight_lines=through)
+    untouched = unknown_object_occluder(points, (UP, 0.0), UP, sight_lines=over)
+    assert_closed(carved)
+    assert carved.source["carved_cells"] > 0 and untouched.source["carved_cells"] == 0
+    assert np.allclose(untouched.vertices, plain.vertices)
+    probes = np.array([[0.375, -0.1, 0.05], [0.25, -0.1, 0.05]])  # in the carved quarter; in the rest of the box
+    assert inside(plain, probes).tolist() == [True, True]
+    assert inside(carved, probes).tolist() == [False, True]
