@@ -315,13 +315,14 @@ def _clear_diagonal_contacts(mask: np.ndarray) -> np.ndarray:
 def carve_seen_through(cells: np.ndarray, cell_height: np.ndarray, origin_xy: np.ndarray, cell_m: float,
                        basis: np.ndarray, normal: np.ndarray, offset: float, origins: np.ndarray,
                        targets: np.ndarray, margin_m: float, min_lines: int = 2) -> np.ndarray:
-    """Footprint cells whose column (support plane up to the cell's height) sight lines pass through.
+    """Footprint cell heights lowered under the sight lines that pass through their columns.
 
     A camera that saw a point saw the space in front of it empty. The points of a sparse cloud stand where
     something is, but the column under a stray point (or the table's edge, or the gap bridged between two
-    objects) is a guess that a line of sight can refute: a cell counts as seen through when at least
-    `min_lines` lines cross its column more than `margin_m` inside it, stopping `margin_m` short of their
-    targets (noise, and the object's own points).
+    objects) and the height of a top guessed from the highest nearby point are guesses that a line of
+    sight can refute: each cell's column is cut `margin_m` below the `min_lines`-th lowest line crossing
+    it (lines stop `margin_m` short of their targets: noise, and the object's own points). Returns the new
+    heights; a cell cut to under `margin_m` is gone (0).
     """
     origins = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
     targets = np.asarray(targets, dtype=np.float64).reshape(-1, 3)
@@ -336,17 +337,17 @@ def carve_seen_through(cells: np.ndarray, cell_height: np.ndarray, origin_xy: np
     # clip each line to the grid's box (slab method over x, y and height), then sample it every half cell
     t0, t1 = np.zeros(len(seg)), np.maximum(1.0 - margin_m / np.maximum(length, 1e-12), 0.0)
     for start, delta, a, b in ((o_xy[:, 0], seg[:, 0], lo[0], hi[0]), (o_xy[:, 1], seg[:, 1], lo[1], hi[1]),
-                               (o_h, t_h - o_h, margin_m, top)):
+                               (o_h, t_h - o_h, 0.0, top)):
         with np.errstate(divide="ignore", invalid="ignore"):
             ta, tb = (a - start) / delta, (b - start) / delta
         flat = np.abs(delta) < 1e-12
         enter = np.where(flat, np.where((start >= a) & (start <= b), -np.inf, np.inf), np.minimum(ta, tb))
         leave = np.where(flat, np.where((start >= a) & (start <= b), np.inf, -np.inf), np.maximum(ta, tb))
         t0, t1 = np.maximum(t0, enter), np.minimum(t1, leave)
+    height = np.where(cells, cell_height, 0.0)
     crossing = np.flatnonzero(t1 > t0)
-    hits = np.zeros(cells.shape, np.int64)
     if not len(crossing):
-        return hits > 0
+        return height
     span = (t1 - t0)[crossing] * length[crossing]
     steps = np.maximum(2, np.ceil(span / (0.5 * cell_m)).astype(np.int64) + 1)
     line = np.repeat(crossing, steps)
@@ -357,11 +358,25 @@ def carve_seen_through(cells: np.ndarray, cell_height: np.ndarray, origin_xy: np
     ij = np.floor((xy - lo) / cell_m).astype(np.int64)[:, ::-1]
     ok = (ij[:, 0] >= 0) & (ij[:, 0] < rows) & (ij[:, 1] >= 0) & (ij[:, 1] < cols)
     line, ij, h = line[ok], ij[ok], h[ok]
-    inside = cells[ij[:, 0], ij[:, 1]] & (h < cell_height[ij[:, 0], ij[:, 1]] - margin_m)
-    cell_id = ij[inside, 0] * cols + ij[inside, 1]
-    pairs = np.unique(np.column_stack([line[inside], cell_id]), axis=0)  # one vote per line and cell
-    np.add.at(hits.reshape(-1), pairs[:, 1], 1)
-    return hits >= min_lines
+    cell_id = ij[:, 0] * cols + ij[:, 1]
+    inside = cells.reshape(-1)[cell_id] & (h < height.reshape(-1)[cell_id])
+    line, cell_id, h = line[inside], cell_id[inside], h[inside]
+    if not len(h):
+        return height
+    # each line's lowest height over each cell, then per cell the min_lines-th lowest line
+    order = np.lexsort((h, line, cell_id))
+    line, cell_id, h = line[order], cell_id[order], h[order]
+    first = np.ones(len(h), bool)
+    first[1:] = (line[1:] != line[:-1]) | (cell_id[1:] != cell_id[:-1])
+    line, cell_id, h = line[first], cell_id[first], h[first]
+    order = np.lexsort((h, cell_id))
+    cell_id, h = cell_id[order], h[order]
+    rank = np.arange(len(h)) - np.searchsorted(cell_id, cell_id)
+    pick = rank == min_lines - 1
+    flat_height = height.reshape(-1).copy()
+    flat_height[cell_id[pick]] = np.minimum(flat_height[cell_id[pick]], h[pick] - margin_m)
+    flat_height[flat_height < margin_m] = 0.0
+    return flat_height.reshape(height.shape)
 
 
 #: Fewest points in a band of a footprint that is kept uneroded (fewer are strays; a face seen by a sparse
@@ -372,17 +387,20 @@ MIN_BAND_POINTS = 6
 def _bands(cells: np.ndarray, depth_m: np.ndarray, count: np.ndarray, max_width_m: float, cell_m: float,
            min_points: int) -> np.ndarray:
     """The cells of a footprint that lie in a band: within max_width_m of its edge wherever they are, in a
-    connected part holding at least min_points points.
+    connected part holding at least min_points points, and the footprint cells joining it to the rest.
 
     A sparse cloud sees an object from one side, so its footprint is often the band of its visible faces
     (a can's front arc), which eroding for noise would cut into slivers (a can seen over ±60° then kept
     23 % of its silhouette, 92 % with the band whole). Parts of a few stray points are eroded as before.
+    Where a band meets a thicker part, the cells between them are neither (too near the thick part to be
+    band, too near the edge to survive its erosion): grown back from the band, they leave no gap.
     """
-    reach = int(np.ceil(max_width_m / cell_m)) * 2 + 1
-    thin = cells & (ndimage.maximum_filter(depth_m, size=reach, mode="constant") < max_width_m)
+    half = int(np.ceil(max_width_m / cell_m))
+    thin = cells & (ndimage.maximum_filter(depth_m, size=2 * half + 1, mode="constant") < max_width_m)
     labels, parts = ndimage.label(thin, structure=np.ones((3, 3)))
     points_in = ndimage.sum(count, labels, index=np.arange(1, parts + 1))
-    return thin & np.isin(labels, 1 + np.flatnonzero(points_in >= min_points))
+    bands = thin & np.isin(labels, 1 + np.flatnonzero(points_in >= min_points))
+    return cells & ndimage.binary_dilation(bands, structure=np.ones((3, 3)), iterations=half + 1)
 
 
 def _height_field_mesh(cells: np.ndarray, corner_height: np.ndarray, origin_xy: np.ndarray, cell_m: float,
@@ -551,13 +569,13 @@ def unknown_object_occluder(points_xyz: np.ndarray, support_plane, up: np.ndarra
     size = 4 * reach + 1
     smooth = ndimage.median_filter(filled, size=size, mode="nearest")
     cell_height = np.where(cells, np.maximum(smooth, 1e-3), 0.0)
-    carved = 0
+    carved = lowered = 0
     if sight_lines is not None:
-        seen = carve_seen_through(cells, cell_height, origin_xy, cell_m, basis, normal, offset, *sight_lines,
-                                  margin_m=max(2.0 * noise_m, cell_m))
-        carved = int(seen.sum())
-        cells = _clear_diagonal_contacts(cells & ~seen)
-        cell_height = np.where(cells, cell_height, 0.0)
+        cut = carve_seen_through(cells, cell_height, origin_xy, cell_m, basis, normal, offset, *sight_lines,
+                                 margin_m=max(2.0 * noise_m, cell_m))
+        carved, lowered = int((cells & (cut <= 0)).sum()), int((cells & (cut > 0) & (cut < cell_height)).sum())
+        cells = _clear_diagonal_contacts(cells & (cut > 0))
+        cell_height = np.where(cells, cut, 0.0)
         if not cells.any():
             return fail("the cameras saw through every part of it")
     # Corner heights: mean over the footprint cells that share the corner.
@@ -574,5 +592,5 @@ def unknown_object_occluder(points_xyz: np.ndarray, support_plane, up: np.ndarra
         vertices[: len(vertices) // 2] += float(dilation_m) * normal
     source = {**source, "method": "height_field", "cell_m": float(cell_m), "noise_m": noise_m,
               "noise_compensation_m": float(compensation), "footprint_m2": float(cells.sum() * cell_m ** 2),
-              "carved_cells": carved}
+              "carved_cells": carved, "lowered_cells": lowered}
     return OccluderMesh(name, "unknown", vertices, faces, source, float(dilation_m))

@@ -253,19 +253,20 @@ def test_points_under_a_plane_outline_are_found():
     assert under_outline(points, square, UP, depth_m=0.03, margin_m=0.015).tolist() == [True, False, True, False, False]
 
 
-def test_columns_the_cameras_saw_through_are_carved():
+def test_columns_the_cameras_saw_through_are_cut_below_the_sight_lines():
     """Sight lines at mid-height through the box's right quarter (the cameras saw the wall behind through
-    it) remove that part; lines passing over the top change nothing."""
+    it) cut that part down to below them; lines passing over the top change nothing."""
     points = noisy_box_points(outlier_fraction=0.0)
     x = np.linspace(0.36, 0.39, 40)
     through = tuple(np.stack([x, np.full(40, y), np.full(40, 0.05)], 1) for y in (-1.0, 1.0))
     over = (through[0] + [0, 0, 0.15], through[1] + [0, 0, 0.15])
     plain = unknown_object_occluder(points, (UP, 0.0), UP)
-    carved = unknown_object_occluder(points, (UP, 0.0), UP, sight_lines=through)
+    cut = unknown_object_occluder(points, (UP, 0.0), UP, sight_lines=through)
     untouched = unknown_object_occluder(points, (UP, 0.0), UP, sight_lines=over)
-    assert_closed(carved)
-    assert carved.source["carved_cells"] > 0 and untouched.source["carved_cells"] == 0
+    assert_closed(cut)
+    assert cut.source["lowered_cells"] > 0 and untouched.source["lowered_cells"] == 0
     assert np.allclose(untouched.vertices, plain.vertices)
-    probes = np.array([[0.375, -0.1, 0.05], [0.25, -0.1, 0.05]])  # in the carved quarter; in the rest of the box
-    assert inside(plain, probes).tolist() == [True, True]
-    assert inside(carved, probes).tolist() == [False, True]
+    # on a sight line in the cut quarter; under it; the rest of the box at the lines' height
+    probes = np.array([[0.375, -0.1, 0.05], [0.375, -0.1, 0.02], [0.25, -0.1, 0.05]])
+    assert inside(plain, probes).tolist() == [True, True, True]
+    assert inside(cut, probes).tolist() == [False, True, True]
