@@ -31,6 +31,7 @@ class MapperSettings:
     final_window: int = 120  # frames one final adjustment varies: bounds its memory on long clips
     final_iterations: int = 10  # the final adjustment starts near its optimum: more changed no pose
     final_thin: int = 2  # observations of in-between frames the final adjustment solves with: 1 in final_thin
+    final_thin_min_side_px: int = 640  # frames smaller than this are not thinned (each track's noise counts)
 
 
 @dataclass
@@ -431,8 +432,11 @@ def final_adjust(m: Map, frames: list[int]) -> None:
     """
     s = m.settings
     between = [f for f in frames if f not in m.keyframes]
-    # photo sets are mostly keyframes, far apart: nothing to gain, and each view's observations count
-    thin = s.final_thin if len(between) >= 2 * (len(frames) - len(between)) else 1
+    # Not on photo sets (mostly keyframes, far apart: nothing to gain, and each view's observations count,
+    # ATE 0.017 -> 0.022 % thinned) nor on small frames, where a track's pixel noise is a larger share of
+    # the view (320 px orbit and walk: ATE +12-17 % thinned; 960 px: within +-10 % either way).
+    video = len(between) >= 2 * (len(frames) - len(between))
+    thin = s.final_thin if video and max(m.cam.width, m.cam.height) >= s.final_thin_min_side_px else 1
     if len(frames) <= s.final_window:
         m.adjust(frames, refine_intrinsics=True, max_iterations=s.final_iterations, thin=thin)
     else:
