@@ -90,9 +90,9 @@ def make(gray: np.ndarray, xy: np.ndarray, grid: np.ndarray, damping: float = 1e
     reach = float((grid ** 2).sum(axis=1).max())
     for i in range(4):
         hessian[:, i, i] += damping * trans * reach
-    h_inv = np.linalg.inv(hessian.astype(np.float64) + 1e-9 * np.eye(6)).astype(np.float32)
+    h_inv = np.linalg.inv(hessian.astype(np.float64) + 1e-9 * np.eye(6))
     linear = np.repeat(np.eye(2, dtype=np.float32)[None], len(xy), axis=0)
-    return Patches(template.astype(np.float32), h_inv @ steepest, linear)
+    return Patches(template.astype(np.float32), (h_inv @ steepest.astype(np.float64)).astype(np.float32), linear)
 
 
 def align(gray: np.ndarray, patches: Patches, xy: np.ndarray, grid: np.ndarray, iterations: int = 6,
