@@ -16,20 +16,20 @@ import numpy as np
 
 @dataclass
 class Patches:
-    """Reference patches of N tracks: normalised grey levels (N, P), the Gauss-Newton update
-    operator (N, 6, P) — inverse Hessian times steepest-descent images, fixed on the reference
-    patch, so an iteration's affine step is one product with the error — and each track's current
+    """Reference patches of N tracks: normalised grey levels (N, P), steepest-descent images
+    (N, 6, P) and inverse Hessians (N, 6, 6) of the affine parameters, and each track's current
     2×2 linear part of the reference-patch → image warp."""
 
     template: np.ndarray
-    update: np.ndarray
+    steepest: np.ndarray
+    h_inv: np.ndarray
     linear: np.ndarray
 
     def __len__(self) -> int:
         return len(self.template)
 
     def _arrays(self) -> tuple[np.ndarray, ...]:
-        return self.template, self.update, self.linear
+        return self.template, self.steepest, self.h_inv, self.linear
 
     def take(self, index) -> "Patches":
         return Patches(*(a[index] for a in self._arrays()))
@@ -53,12 +53,13 @@ def offsets(radius: int, step: int) -> np.ndarray:
 
 def empty(grid: np.ndarray) -> Patches:
     p = len(grid)
-    return Patches(np.zeros((0, p), np.float32), np.zeros((0, 6, p), np.float32), np.zeros((0, 2, 2), np.float32))
+    return Patches(np.zeros((0, p), np.float32), np.zeros((0, 6, p), np.float32),
+                   np.zeros((0, 6, 6), np.float32), np.zeros((0, 2, 2), np.float32))
 
 
 def _sample(gray: np.ndarray, map_x: np.ndarray, map_y: np.ndarray) -> np.ndarray:
-    return cv2.remap(gray, map_x.astype(np.float32, copy=False), map_y.astype(np.float32, copy=False),
-                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return cv2.remap(gray, map_x.astype(np.float32), map_y.astype(np.float32), cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE)
 
 
 def _normalise(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -90,9 +91,9 @@ def make(gray: np.ndarray, xy: np.ndarray, grid: np.ndarray, damping: float = 1e
     reach = float((grid ** 2).sum(axis=1).max())
     for i in range(4):
         hessian[:, i, i] += damping * trans * reach
-    h_inv = np.linalg.inv(hessian.astype(np.float64) + 1e-9 * np.eye(6))
+    h_inv = np.linalg.inv(hessian.astype(np.float64) + 1e-9 * np.eye(6)).astype(np.float32)
     linear = np.repeat(np.eye(2, dtype=np.float32)[None], len(xy), axis=0)
-    return Patches(template.astype(np.float32), (h_inv @ steepest.astype(np.float64)).astype(np.float32), linear)
+    return Patches(template.astype(np.float32), steepest, h_inv, linear)
 
 
 def align(gray: np.ndarray, patches: Patches, xy: np.ndarray, grid: np.ndarray, iterations: int = 6,
@@ -115,7 +116,7 @@ def align(gray: np.ndarray, patches: Patches, xy: np.ndarray, grid: np.ndarray, 
         warped, _ = _normalise(_sample(gray, map_x, map_y))
         e = warped - sub.template
         error[pool] = e
-        step = np.einsum("nkp,np->nk", sub.update, e)
+        step = (sub.h_inv @ (sub.steepest @ e[:, :, None]))[:, :, 0]
         # compose with the inverse of the increment: W <- W o D^-1, D = [[1+p0, p1, p4], [p2, 1+p3, p5]]
         a, b, c, d = 1 + step[:, 0], step[:, 1], step[:, 2], 1 + step[:, 3]
         det = a * d - b * c

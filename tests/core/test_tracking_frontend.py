@@ -86,7 +86,7 @@ def test_patch_shapes(radius, step):
     grid = patch_align.offsets(radius, step)
     assert len(grid) == (2 * radius // step + 1) ** 2
     patches = patch_align.make(np.zeros((50, 50), np.float32), np.float32([[25, 25], [20, 30]]), grid)
-    assert patches.template.shape == (2, len(grid)) and patches.update.shape == (2, 6, len(grid))
+    assert patches.template.shape == (2, len(grid)) and patches.steepest.shape == (2, 6, len(grid))
     assert len(patches.take(np.array([True, False])).extend(patch_align.empty(grid))) == 1
 
 
