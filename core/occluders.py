@@ -484,7 +484,7 @@ def unknown_object_occluder(points_xyz: np.ndarray, support_plane, up: np.ndarra
     the footprint is the densely occupied cells with gaps closed, eroded by twice the measured surface noise;
     the top is the maximum height near each cell less the expected overshoot of a noisy maximum, median-smoothed
     against strays; the sides go straight down to the plane. `sight_lines` (camera centres, the points they
-    saw: (M, 3) each) carve away the columns the cameras saw through (`carve_seen_through`). Without a
+    saw: (M, 3) each) cut down the columns the cameras saw through (`carve_seen_through`). Without a
     support plane: the convex hull. `dilation_m` then grows sides and top (the bottom stays on the plane).
     """
     points = np.asarray(points_xyz, dtype=np.float64).reshape(-1, 3)
