@@ -29,6 +29,8 @@ from .progress import check_cancel, no_progress
 #: there are this many of them.
 OBJECT_MIN_HEIGHT_M = 0.01
 MIN_OBJECT_PIXELS = 20
+#: How thick a table top may be: its slab below its plane is the table's, not an object's under it.
+TABLE_TOP_M = 0.05
 #: Largest volume held at once (≈ 10 bytes per voxel); without bounds the voxel grows to fit.
 MAX_VOXELS = 8_000_000
 _CHUNK = 1_000_000
@@ -165,20 +167,35 @@ class TsdfVolume:
 
         Voxels never observed in front of the surface but seen hidden behind it, and by no view beyond the
         object's depth bound, are inside; with a support plane the solid is cut a fifth of a voxel above it
-        (above the plane's own noisy surface), closing the unseen underside. Without one, the box holds
-        structure (a table's legs and edges), and the thin planes' own measured slabs are cut out of it."""
+        (above the plane's own noisy surface), closing the unseen underside, and a table top above that plane
+        is cut out with the slab under it (TABLE_TOP_M): its sides are the table's. Without one, the box
+        holds structure (a table's legs and edges), and the thin planes' own measured slabs are cut out of it."""
         hidden = (self.behind > 0) & (self.depth_m <= self.width_m + self.voxel_m)
         f = np.where(self.weight > 0, self.tsdf, np.where(hidden, -1.0, 1.0)).astype(np.float32)
         f = self._cut_at_support(f)
-        if self.support is None and self.thin_planes:  # standing on nothing: furniture, with its planes cut out
+        if self.thin_planes and self.support is None:  # standing on nothing: furniture, its planes cut out
             centres = self.centres(np.arange(f.size))
             for normal, offset in self.thin_planes:
                 band = (np.abs(centres @ normal + offset) < self.plane_band_m).reshape(f.shape)
                 f[band] = np.maximum(f[band], 1e-3)
+        elif self.thin_planes:  # a table top above the floor the object stands on: its slab is the table's
+            centres = self.centres(np.arange(f.size))
+            for normal, offset in self.thin_planes:
+                if self._above_support((normal, offset)):
+                    h = (centres @ normal + offset) * np.sign(normal @ self.support[0])
+                    slab = ((h < self.plane_band_m) & (h > -self.plane_band_m - TABLE_TOP_M)).reshape(f.shape)
+                    f[slab] = np.maximum(f[slab], 1e-3)
         f[ndimage.binary_fill_holes(f < 0) & (f >= 0)] = -1e-3  # no voids sealed inside a solid
         f = np.pad(f, 1, constant_values=1.0)
         f[f == 0.0] = 1e-6  # no surface exactly on a grid point: keeps every triangle non-degenerate
         return f
+
+    def _above_support(self, plane) -> bool:
+        """A plane parallel to the support and clear above it (a table top over the floor)."""
+        normal, offset = plane
+        up, support_offset = self.support
+        return abs(float(normal @ up)) > 0.95 and abs(float(offset) * np.sign(normal @ up) - support_offset) > \
+            2.0 * self.plane_band_m
 
     def _cut_at_support(self, f: np.ndarray) -> np.ndarray:
         if self.support is None:

@@ -134,3 +134,50 @@ def _shifted(world_from_cam: np.ndarray, offset: np.ndarray) -> np.ndarray:
     m = world_from_cam.copy()
     m[:3, 3] += offset
     return m
+
+
+def _ray_cast_boxes(world_from_cam: np.ndarray, boxes) -> np.ndarray:
+    """Depth along the camera axis of the floor (z = 0) and axis-aligned boxes (lo, hi), per pixel of INTR."""
+    u, v = np.meshgrid(np.arange(INTR.width), np.arange(INTR.height))
+    d = np.stack([(u - INTR.cx) / INTR.fx, (v - INTR.cy) / INTR.fy, np.ones(u.shape)], -1) @ world_from_cam[:3, :3].T
+    o = world_from_cam[:3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        depth = np.where(d[..., 2] < 0, -o[2] / d[..., 2], np.inf)
+        for lo, hi in boxes:
+            t1, t2 = (lo - o) / d, (hi - o) / d
+            near, far = np.nanmax(np.minimum(t1, t2), axis=-1), np.nanmin(np.maximum(t1, t2), axis=-1)
+            depth = np.minimum(depth, np.where((near <= far) & (near > 0), near, np.inf))
+    return np.where(np.isfinite(depth), depth, np.nan).astype(np.float32)
+
+
+def test_a_table_top_over_a_floor_object_is_not_fused_into_it(tmp_path):
+    """A floor cluster whose box reaches up into a table top behind the object (its edge points were taken
+    for the object's): the table's slab is a detected plane, not part of the object. Before, the slab's
+    measured sides fused into a solid spanning the table (on orbit_960d, a 1.1 x 1.2 m block over every
+    object on it)."""
+    slab = (np.array([-0.25, 0.12, 0.20]), np.array([0.25, 0.45, 0.24]))
+    angles = np.radians(np.linspace(-40, 40, 13))
+    poses = np.array([_look_at(np.array([0.8 * np.sin(a), -0.8 * np.cos(a), 0.6]), np.array([0.0, 0.1, 0.1]))
+                      for a in angles])
+    paths = []
+    for i, pose in enumerate(poses):
+        d = _ray_cast_boxes(pose, [(BOX_LO, BOX_HI), slab])
+        paths.append(str(tmp_path / f"{i:06d}.png"))
+        cv2.imwrite(paths[-1], np.where(np.isfinite(d), np.round(d * 1000.0), 0).astype(np.uint16))
+    frame_times = np.arange(len(poses)) / 30.0
+    depth = DepthFrames(paths, frame_times, INTR)
+    alignment = Alignment(np.arange(1, len(poses) + 1), frame_times, 0.0, "given",
+                          np.arange(len(poses), dtype=float), np.zeros(len(poses)))
+    cameras = depth_cameras(depth, alignment, _reconstruction(poses, 1.0))
+    up = np.array([0.0, 0.0, 1.0])
+    cluster_box = (np.array([-0.2, -0.08, 0.01]), np.array([0.2, 0.3, 0.24]))
+    occs = fused_object_occluders(depth, cameras, cluster_box, (up, 0.0), 1.0, "Unknown 1",
+                                  planes=[(up, 0.0), (up, -0.24)])
+    assert occs and all(o.is_closed() for o in occs)
+    top = max(float(o.vertices[:, 2].max()) for o in occs)
+    assert top < BOX_HI[2] + 0.02  # nothing at the table's height
+    box = min(occs, key=lambda o: np.linalg.norm(o.vertices.mean(axis=0)[:2]))
+    lo, hi = box.vertices.min(axis=0), box.vertices.max(axis=0)
+    # the object itself is still there (its unseen back, hidden under the table too, is the width rule's)
+    assert np.abs(lo[:2] - BOX_LO[:2]).max() < 0.02 and abs(hi[0] - BOX_HI[0]) < 0.02
+    assert hi[2] == pytest.approx(BOX_HI[2], abs=0.01)
