@@ -173,29 +173,31 @@ class TsdfVolume:
         hidden = (self.behind > 0) & (self.depth_m <= self.width_m + self.voxel_m)
         f = np.where(self.weight > 0, self.tsdf, np.where(hidden, -1.0, 1.0)).astype(np.float32)
         f = self._cut_at_support(f)
-        if self.thin_planes and self.support is None:  # standing on nothing: furniture, its planes cut out
+        cuts = self._plane_cuts()
+        if cuts:
             centres = self.centres(np.arange(f.size))
-            for normal, offset in self.thin_planes:
-                band = (np.abs(centres @ normal + offset) < self.plane_band_m).reshape(f.shape)
-                f[band] = np.maximum(f[band], 1e-3)
-        elif self.thin_planes:  # a table top above the floor the object stands on: its slab is the table's
-            centres = self.centres(np.arange(f.size))
-            for normal, offset in self.thin_planes:
-                if self._above_support((normal, offset)):
-                    h = (centres @ normal + offset) * np.sign(normal @ self.support[0])
-                    slab = ((h < self.plane_band_m) & (h > -self.plane_band_m - TABLE_TOP_M)).reshape(f.shape)
-                    f[slab] = np.maximum(f[slab], 1e-3)
+            for normal, offset, below_m in cuts:
+                h = centres @ normal + offset
+                slab = ((h < self.plane_band_m) & (h > -self.plane_band_m - below_m)).reshape(f.shape)
+                f[slab] = np.maximum(f[slab], 1e-3)
         f[ndimage.binary_fill_holes(f < 0) & (f >= 0)] = -1e-3  # no voids sealed inside a solid
         f = np.pad(f, 1, constant_values=1.0)
         f[f == 0.0] = 1e-6  # no surface exactly on a grid point: keeps every triangle non-degenerate
         return f
 
-    def _above_support(self, plane) -> bool:
-        """A plane parallel to the support and clear above it (a table top over the floor)."""
-        normal, offset = plane
+    def _plane_cuts(self) -> list[tuple[np.ndarray, float, float]]:
+        """(normal, offset, depth cut behind it) of the thin planes whose slabs are no object's: every
+        one when the box stands on nothing (furniture), else the planes parallel to the support and clear
+        above it (a table top over the floor), with TABLE_TOP_M under them."""
+        if self.support is None:
+            return [(normal, offset, 0.0) for normal, offset in self.thin_planes]
         up, support_offset = self.support
-        return abs(float(normal @ up)) > 0.95 and abs(float(offset) * np.sign(normal @ up) - support_offset) > \
-            2.0 * self.plane_band_m
+        cuts = []
+        for normal, offset in self.thin_planes:
+            sign = float(np.sign(normal @ up))
+            if abs(float(normal @ up)) > 0.95 and -offset * sign > -support_offset + 2.0 * self.plane_band_m:
+                cuts.append((normal * sign, offset * sign, TABLE_TOP_M))
+        return cuts
 
     def _cut_at_support(self, f: np.ndarray) -> np.ndarray:
         if self.support is None:

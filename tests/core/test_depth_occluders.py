@@ -98,6 +98,20 @@ def test_empty_box_gives_a_reason_not_a_mesh(capture):
     assert "span 3.0 m" in reasons[0]
 
 
+def _capture(folder, poses: np.ndarray, ray_cast) -> tuple[DepthFrames, list]:
+    """Depth maps ray_cast(pose) written as 16-bit millimetre PNGs, on the video's clock, and their cameras."""
+    paths = []
+    for i, pose in enumerate(poses):
+        d = ray_cast(pose)
+        paths.append(str(folder / f"{i:06d}.png"))
+        cv2.imwrite(paths[-1], np.where(np.isfinite(d), np.round(d * 1000.0), 0).astype(np.uint16))
+    frame_times = np.arange(len(poses)) / 30.0
+    depth = DepthFrames(paths, frame_times, INTR)
+    alignment = Alignment(np.arange(1, len(poses) + 1), frame_times, 0.0, "given",
+                          np.arange(len(poses), dtype=float), np.zeros(len(poses)))
+    return depth, depth_cameras(depth, alignment, _reconstruction(poses, 1.0))
+
+
 def test_two_objects_in_one_cluster_get_one_occluder_each(tmp_path):
     """A sparse cluster that takes in two cans standing 6 cm apart: the depth shows two objects, and each
     gets its own occluder, whose unseen back is bounded by its own width, not by the pair's."""
@@ -107,16 +121,10 @@ def test_two_objects_in_one_cluster_get_one_occluder_each(tmp_path):
     angles = np.radians(np.linspace(-25, 25, 11))
     poses = np.array([_look_at(np.array([0.6 * np.sin(a), -0.6 * np.cos(a), 0.4]), np.array([0.0, 0.0, 0.05]))
                       for a in angles])
-    paths = []
-    for i, pose in enumerate(poses):
-        d = np.fmin(*[_ray_cast_can(_shifted(pose, -c)) for c in centres])  # nearest of the two cans
-        paths.append(str(tmp_path / f"{i:06d}.png"))
-        cv2.imwrite(paths[-1], np.where(np.isfinite(d), np.round(d * 1000.0), 0).astype(np.uint16))
-    frame_times = np.arange(len(poses)) / 30.0
-    depth = DepthFrames(paths, frame_times, INTR)
-    alignment = Alignment(np.arange(1, len(poses) + 1), frame_times, 0.0, "given",
-                          np.arange(len(poses), dtype=float), np.zeros(len(poses)))
-    cameras = depth_cameras(depth, alignment, _reconstruction(poses, 1.0))
+    def nearest_can(pose):
+        return np.fmin(*[_ray_cast_can(_shifted(pose, -c)) for c in centres])
+
+    depth, cameras = _capture(tmp_path, poses, nearest_can)
     cluster_box = (np.array([-0.12, -0.04, 0.01]), np.array([0.12, 0.08, 0.11]))  # reaches 6 cm behind the cans
     occs = fused_object_occluders(depth, cameras, cluster_box, (np.array([0.0, 0.0, 1.0]), 0.0), 1.0, "Unknown 2")
     assert sorted(o.name for o in occs) == ["Unknown 2-1", "Unknown 2-2"]
@@ -159,16 +167,7 @@ def test_a_table_top_over_a_floor_object_is_not_fused_into_it(tmp_path):
     angles = np.radians(np.linspace(-40, 40, 13))
     poses = np.array([_look_at(np.array([0.8 * np.sin(a), -0.8 * np.cos(a), 0.6]), np.array([0.0, 0.1, 0.1]))
                       for a in angles])
-    paths = []
-    for i, pose in enumerate(poses):
-        d = _ray_cast_boxes(pose, [(BOX_LO, BOX_HI), slab])
-        paths.append(str(tmp_path / f"{i:06d}.png"))
-        cv2.imwrite(paths[-1], np.where(np.isfinite(d), np.round(d * 1000.0), 0).astype(np.uint16))
-    frame_times = np.arange(len(poses)) / 30.0
-    depth = DepthFrames(paths, frame_times, INTR)
-    alignment = Alignment(np.arange(1, len(poses) + 1), frame_times, 0.0, "given",
-                          np.arange(len(poses), dtype=float), np.zeros(len(poses)))
-    cameras = depth_cameras(depth, alignment, _reconstruction(poses, 1.0))
+    depth, cameras = _capture(tmp_path, poses, lambda pose: _ray_cast_boxes(pose, [(BOX_LO, BOX_HI), slab]))
     up = np.array([0.0, 0.0, 1.0])
     cluster_box = (np.array([-0.2, -0.08, 0.01]), np.array([0.2, 0.3, 0.24]))
     occs = fused_object_occluders(depth, cameras, cluster_box, (up, 0.0), 1.0, "Unknown 1",
