@@ -142,3 +142,43 @@ def refine_pose(X, xy, K, R, t) -> tuple[np.ndarray, np.ndarray]:
     rvec, tvec = cv2.solvePnPRefineLM(np.ascontiguousarray(X, np.float64), np.ascontiguousarray(xy, np.float64),
                                       K, None, cv2.Rodrigues(R)[0], np.array(t, np.float64).reshape(3, 1))  # a copy: refined in place
     return cv2.Rodrigues(rvec)[0], tvec.ravel()
+
+
+def refine_points(K, R, t, X, obs_cam, obs_pt, xy, iterations: int = 3, loss_scale_px: float = 1.0) -> np.ndarray:
+    """Structure-only least squares (poses fixed): every point is independent, so Gauss-Newton runs
+    on all of them at once with a 3x3 system per point; Cauchy weights as in the bundle adjustment.
+
+    R (C, 3, 3), t (C, 3) cam_from_world; obs_cam/obs_pt index them and X (P, 3); xy (N, 2) pixels.
+    Points whose system is singular or that go behind a camera keep their input position.
+    """
+    f = np.array([K[0, 0], K[1, 1]])
+    c = np.array([K[0, 2], K[1, 2]])
+    X = np.array(X, np.float64)
+    n_pts = len(X)
+    for _ in range(iterations):
+        Rn = R[obs_cam]
+        cam = np.einsum("nij,nj->ni", Rn, X[obs_pt]) + t[obs_cam]
+        z = cam[:, 2]
+        if not (z > 1e-9).all():
+            behind = np.unique(obs_pt[~(z > 1e-9)])
+            keep = ~np.isin(obs_pt, behind)
+            Rn, cam, z, oc, op, oxy = Rn[keep], cam[keep], z[keep], obs_cam[keep], obs_pt[keep], xy[keep]
+        else:
+            oc, op, oxy = obs_cam, obs_pt, xy
+        r = cam[:, :2] / z[:, None] * f + c - oxy  # (N, 2)
+        # d(uv)/d(cam) = f/z [[1, 0, -x/z], [0, 1, -y/z]]; d(cam)/dX = R
+        dproj = np.zeros((len(z), 2, 3))
+        dproj[:, 0, 0] = f[0] / z
+        dproj[:, 1, 1] = f[1] / z
+        dproj[:, :, 2] = -cam[:, :2] * f / (z * z)[:, None]
+        J = np.einsum("nij,njk->nik", dproj, Rn)
+        w = 1.0 / (1.0 + (r**2).sum(axis=1) / loss_scale_px**2)  # Cauchy IRLS weight
+        JtJ = (np.einsum("nji,njk->nik", J, J) * w[:, None, None]).reshape(-1, 9)
+        Jtr = np.einsum("nji,nj->ni", J, r) * w[:, None]
+        H = np.stack([np.bincount(op, JtJ[:, k], n_pts) for k in range(9)], axis=1).reshape(-1, 3, 3)
+        g = np.stack([np.bincount(op, Jtr[:, k], n_pts) for k in range(3)], axis=1)
+        ok = np.linalg.det(H) > 1e-12 * np.maximum(np.einsum("nii->n", H), 1e-300) ** 3
+        step = np.zeros_like(X)
+        step[ok] = np.linalg.solve(H[ok], -g[ok][:, :, None])[:, :, 0]
+        X = X + step
+    return X

@@ -116,6 +116,34 @@ def test_bundle_adjustment_reduces_error_and_recovers_focal():
     assert abs(cam.k1 + 0.04) < 0.01
 
 
+def test_structure_refinement_moves_points_onto_their_rays_despite_outliers():
+    rng = np.random.default_rng(5)
+    X = _scene(rng, 300)
+    R, t = _orbit(10, step_deg=2.0)
+    oc, op, uv = _observe(CAM, R, t, X, rng, noise_px=0.3)
+    uv[::40] += rng.uniform(-30, 30, (len(uv[::40]), 2))  # 2.5 % gross outliers
+    X0 = X + rng.normal(0, 0.05, X.shape)
+    X1 = geometry.refine_points(CAM.K, R, t, X0, oc, op, uv)
+    assert X1.shape == X.shape
+    before = np.median(np.linalg.norm(X0 - X, axis=1))
+    after = np.linalg.norm(X1 - X, axis=1)
+    # 0.3 px over an 18 deg arc at 4-9 m leaves 7 mm median, 28 mm p95 even without outliers; the
+    # Cauchy weights keep the outliers from pulling points off (plain least squares: p95 0.2 m)
+    assert np.median(after) < 0.1 * before
+    assert np.percentile(after, 95) < 0.04
+    err = reprojection_errors(CAM, R, t, X1, oc, op, uv)
+    assert np.median(err) < 0.35
+
+
+def test_structure_refinement_keeps_points_it_cannot_solve():
+    R, t = _orbit(2, step_deg=2.0)
+    X0 = np.array([[0.0, 0.0, 6.0], [0.5, 0.2, 7.0]])
+    uv = CAM.project(R[[0]], t[[0]], X0[[1]])
+    # the first point has no observation, the second only one (a ray, no depth): both stay put
+    X1 = geometry.refine_points(CAM.K, R, t, X0, np.array([0]), np.array([1]), uv + 0.5)
+    assert np.allclose(X1, X0)
+
+
 @pytest.mark.parametrize("window", [120, 8])
 @pytest.mark.parametrize("thin", [1, 2])
 def test_final_adjustment_refines_every_frame_in_one_or_several_windows(window, thin):
