@@ -8,7 +8,6 @@ tracks nearby in the image, are on something that moved. Isolated ones are KLT f
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .bundle import CameraModel
 from .observations import Observations
@@ -86,10 +85,22 @@ def _coherent(obs: Observations, dynamic: np.ndarray, frames: np.ndarray, radius
         if len(sel) < min_group:
             continue
         xy = obs.xy[rows[sel]]
-        for i, nb in enumerate(cKDTree(features[sel]).query_ball_point(features[sel], radius_px)):
+        for i, nb in enumerate(_within(features[sel], radius_px)):
             if len(nb) >= min_group:  # the track itself plus min_group − 1 others
                 spread = np.linalg.svd(xy[nb] - xy[nb].mean(axis=0), compute_uv=False)
                 grouped[sel[i]] = spread[1] >= min_aspect * spread[0]
     share = (np.bincount(track, grouped, obs.n_tracks)[dynamic]
              / np.maximum(np.bincount(track[follows], minlength=obs.n_tracks)[dynamic], 1))
     return np.sort(dynamic[share >= 0.5])
+
+
+def _within(points: np.ndarray, radius: float, chunk: int = 256) -> list[np.ndarray]:
+    """Indices of the points within radius of each point (itself included), by brute force in chunks.
+
+    A frame holds a few dozen such tracks (at most max_candidates): cheaper than importing a k-d tree
+    (scipy.spatial: 0.25 s on every clip)."""
+    out = []
+    for lo in range(0, len(points), chunk):
+        d2 = ((points[lo:lo + chunk, None, :] - points[None, :, :]) ** 2).sum(axis=2)
+        out.extend(np.flatnonzero(row) for row in d2 <= radius * radius)
+    return out

@@ -12,7 +12,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.spatial import cKDTree
 
 _SIFT = None
 
@@ -50,6 +49,8 @@ def snap(view: View, track_xy: np.ndarray, track_ids: np.ndarray, snap_px: float
     free = np.flatnonzero(view.track_ids < 0)
     if not len(track_xy) or not len(free):
         return
+    from scipy.spatial import cKDTree  # here, not at the top: only broken tracking needs it (0.25 s to import)
+
     dist, nearest = cKDTree(track_xy).query(view.xy[free], distance_upper_bound=snap_px)
     close = np.isfinite(dist)
     view.track_ids[free[close]] = track_ids[nearest[close]]

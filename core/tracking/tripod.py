@@ -14,7 +14,6 @@ from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from ..progress import check_cancel
 from .bundle import CameraModel
@@ -130,7 +129,6 @@ def _fit(cam: CameraModel, R0: np.ndarray, pairs: _Pairs, refine_focal: bool, re
     """
     n = len(R0)
     n_intr = int(refine_focal) + int(refine_k1)
-    n_params = 3 * (n - 1) + n_intr
     ka, kb = pairs.ka, pairs.kb
     both_a = np.concatenate([ka, kb])  # forward then backward transfer
     both_b = np.concatenate([kb, ka])
@@ -163,32 +161,11 @@ def _fit(cam: CameraModel, R0: np.ndarray, pairs: _Pairs, refine_focal: bool, re
             h = np.zeros(n_intr)
             h[j] = 1e-5
             J_i[:, :, j] = (residuals(with_intrinsics(cam, h), R) - residuals(with_intrinsics(cam, -h), R)) / 2e-5
-        H = np.zeros((n_params, n_params))
-        g = np.zeros(n_params)
-        blocks = [(both_a, J_a), (both_b, J_b)]
-        for ki, Ji in blocks:
-            var = ki > 0
-            gi = np.einsum("n,nrj,nr->nj", w[var], Ji[var], r[var])
-            np.add.at(g, (3 * (ki[var, None] - 1) + np.arange(3)), gi)
-            for kj, Jj in blocks:
-                both = var & (kj > 0)
-                Hij = np.einsum("n,nri,nrj->nij", w[both], Ji[both], Jj[both])
-                acc = np.zeros((n - 1, n - 1, 3, 3))
-                np.add.at(acc, (ki[both] - 1, kj[both] - 1), Hij)
-                H[: 3 * (n - 1), : 3 * (n - 1)] += acc.transpose(0, 2, 1, 3).reshape(3 * (n - 1), 3 * (n - 1))
-            if n_intr:
-                Hi = np.einsum("n,nri,nrj->nij", w[var], Ji[var], J_i[var])
-                acc = np.zeros((n - 1, 3, n_intr))
-                np.add.at(acc, ki[var] - 1, Hi)
-                H[: 3 * (n - 1), 3 * (n - 1):] += acc.reshape(3 * (n - 1), n_intr)
-        if n_intr:
-            H[3 * (n - 1):, : 3 * (n - 1)] = H[: 3 * (n - 1), 3 * (n - 1):].T
-            H[3 * (n - 1):, 3 * (n - 1):] = np.einsum("n,nri,nrj->ij", w, J_i, J_i)
-            g[3 * (n - 1):] = np.einsum("n,nrj,nr->j", w, J_i, r)
+        H, g = _normal_equations(w, r, (both_a, both_b), (J_a, J_b), J_i, n)
         while True:
             step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-9), g)
             R_new = R.copy()
-            R_new[1:] = Rotation.from_rotvec(step[: 3 * (n - 1)].reshape(-1, 3)).as_matrix() @ R[1:]
+            R_new[1:] = [cv2.Rodrigues(omega)[0] @ Rk for omega, Rk in zip(step[: 3 * (n - 1)].reshape(-1, 3), R[1:])]
             cam_new = with_intrinsics(cam, step[3 * (n - 1):])
             r_new, Ja_new, Jb_new = residuals(cam_new, R_new, True)
             cost_new = robust_cost(r_new)
@@ -206,6 +183,36 @@ def _fit(cam: CameraModel, R0: np.ndarray, pairs: _Pairs, refine_focal: bool, re
             break
     err = np.linalg.norm(r, axis=1).reshape(2, -1).max(axis=0) / np.sqrt(2.0)  # per pair, per view
     return cam, R, err, cost
+
+
+def _normal_equations(w, r, keys, jacobians, J_i, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted normal equations (H, g) of the transfer residuals r (N, 2) over the 3·(n − 1) rotation
+    parameters (keyframe 0 held) and the intrinsics. keys/jacobians: each residual's two keyframes and
+    its (N, 2, 3) Jacobians for them; J_i (N, 2, n_intr). Blocks are summed with bincount (np.add.at
+    is ~10x slower)."""
+    n_rot = 3 * (n - 1)
+    size = n_rot + J_i.shape[2]
+    views = [(k > 0, 3 * (k[:, None] - 1) + np.arange(3), Jk * w[:, None, None]) for k, Jk in zip(keys, jacobians)]
+    H = np.zeros(size * size)
+    g = np.zeros(size)
+    for var, cols, Jw in views:
+        Jt = Jw[var].transpose(0, 2, 1)  # batched matmul: ~4x faster than einsum on these shapes
+        g += np.bincount(cols[var].ravel(), (Jt @ r[var][:, :, None]).ravel(), size)
+        for (var_b, cols_b, _), Jb in zip(views, jacobians):
+            both = var & var_b
+            block = Jw[both].transpose(0, 2, 1) @ Jb[both]
+            H += np.bincount((cols[both][:, :, None] * size + cols_b[both][:, None, :]).ravel(), block.ravel(),
+                             size * size)
+        if J_i.shape[2]:
+            block = Jt @ J_i[var]
+            H += np.bincount((cols[var][:, :, None] * size + n_rot + np.arange(J_i.shape[2])).ravel(),
+                             block.ravel(), size * size)
+    H = H.reshape(size, size)
+    if J_i.shape[2]:
+        H[n_rot:, :n_rot] = H[:n_rot, n_rot:].T
+        H[n_rot:, n_rot:] = np.einsum("n,nri,nrj->ij", w, J_i, J_i)
+        g[n_rot:] = np.einsum("n,nrj,nr->j", w, J_i, r)
+    return H, g
 
 
 def solve_tripod(obs: Observations, cam: CameraModel, keyframes: list[int], refine_focal: bool,
