@@ -17,6 +17,20 @@ def align_rotations(est_world_from_cam: np.ndarray, true_world_from_cam: np.ndar
     return u @ sign @ vt
 
 
+def align_poses(est_world_from_cam: np.ndarray, true_world_from_cam: np.ndarray, ahead_m: float = 1.5,
+                with_scale: bool = True) -> np.ndarray:
+    """Similarity `true_from_est` from the camera centres and a point `ahead_m` (true metres) ahead of each.
+
+    For scene geometry (planes, occluders) rather than ATE: on a short orbit the centres lie near a line,
+    which leaves the rotation about that chord loosely tied (0.25 deg on orbit_960d, which put the table top
+    5 mm high); the points ahead tie it by where the cameras look."""
+    est, true = np.asarray(est_world_from_cam, float), np.asarray(true_world_from_cam, float)
+    scale = float(np.cbrt(np.linalg.det(umeyama(est[:, :3, 3], true[:, :3, 3], with_scale)[:3, :3])))
+    est_ahead = est[:, :3, 3] + est[:, :3, 2] * ahead_m / scale
+    true_ahead = true[:, :3, 3] + true[:, :3, 2] * ahead_m
+    return umeyama(np.vstack([est[:, :3, 3], est_ahead]), np.vstack([true[:, :3, 3], true_ahead]), with_scale)
+
+
 def apply_similarity(new_from_old: np.ndarray, world_from_cam: np.ndarray) -> np.ndarray:
     """Camera poses in the new world; scale is removed from the rotations (cameras stay rigid)."""
     scale = np.cbrt(np.linalg.det(new_from_old[:3, :3]))

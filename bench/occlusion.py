@@ -36,7 +36,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tools"))
 
-from bench.metrics import umeyama  # noqa: E402
+from bench.metrics import align_poses  # noqa: E402
 from bench.occlusion_metric import Solid, alpha_mask, box_samples, dilate, pixel_rays, score_frames, sphere_mask  # noqa: E402
 from core.camera import Intrinsics, invert_rigid, opencv_from_blender_cam  # noqa: E402
 
@@ -95,17 +95,11 @@ def load_truth(folder: Path) -> Truth:
                  gt["planes"], gt["frames_dir"])
 
 
-def align_worlds(rec, frames: list[int], truth: Truth, depth_m: float = 1.5) -> np.ndarray:
-    """Sim(3) `gt_from_est` from camera centres and a point `depth_m` ahead of each camera: centres alone leave
-    the rotation about an orbit's chord loosely tied (degrees), which would shift every probe in the image."""
+def align_worlds(rec, frames: list[int], truth: Truth) -> np.ndarray:
+    """Sim(3) `gt_from_est` of the frames' cameras (bench.metrics.align_poses: centres and where they look)."""
     est = {int(f): p for f, p in zip(rec.frames, rec.world_from_cv_cam)}
-    est_c = np.array([est[f][:3, 3] for f in frames])
-    gt_poses = [opencv_from_blender_cam(truth.world_from_blender_cam[f]) for f in frames]
-    gt_c = np.array([p[:3, 3] for p in gt_poses])
-    scale = float(np.cbrt(np.linalg.det(umeyama(est_c, gt_c)[:3, :3])))
-    est_ahead = np.array([est[f][:3, 3] + est[f][:3, 2] * depth_m / scale for f in frames])
-    gt_ahead = np.array([p[:3, 3] + p[:3, 2] * depth_m for p in gt_poses])
-    return umeyama(np.vstack([est_c, est_ahead]), np.vstack([gt_c, gt_ahead]))
+    gt_poses = np.array([opencv_from_blender_cam(truth.world_from_blender_cam[f]) for f in frames])
+    return align_poses(np.array([est[f] for f in frames]), gt_poses)
 
 
 # ------------------------------------------------------------------ probes

@@ -10,7 +10,7 @@ Cases (ground-truth planes known exactly):
 - every generated clip under bench/work/clips, tracked by the project's camera tracker (`core.tracking.track`):
   the sparse cloud as it reaches the pipeline (`tracked_case`, second table). Each tracked point gets its true
   surface by triangulating its 2D track with the TRUE cameras; the detected planes are scored end to end after a
-  Sim(3) alignment of the camera centres (Umeyama), and against planes fitted to the tracker's own points of each
+  Sim(3) alignment of the cameras (`bench.metrics.align_poses`: centres and a point 1.5 m ahead of each), and against planes fitted to the tracker's own points of each
   true surface (the detector's own error, apart from the tracker's distortion of the cloud).
 For each case: planes found / missed / spurious (every true plane with >= 30 supporting points must be found),
 normal and offset errors in metres, the up direction from `orient_scene` (planes + cameras), the scale error when a
@@ -33,7 +33,7 @@ from scipy.spatial.transform import Rotation
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from bench.metrics import rotation_angle_deg, umeyama  # noqa: E402
+from bench.metrics import align_poses, rotation_angle_deg  # noqa: E402
 from core.camera import blender_from_opencv_cam, invert_rigid  # noqa: E402
 from core.footage import open_footage  # noqa: E402
 from core.orient import ScaleHint, orient_scene  # noqa: E402
@@ -263,7 +263,7 @@ def tracked_case(clip: Path) -> dict | None:
     rec, gt, track_s = tracked
     truth = true_planes(gt)
     true_cv = blender_from_opencv_cam(np.array([f["world_from_cam"] for f in gt["frames"]]))[rec.frames - 1]
-    metric_from_rec = umeyama(rec.world_from_cv_cam[:, :3, 3], true_cv[:, :3, 3])
+    metric_from_rec = align_poses(rec.world_from_cv_cam, true_cv)
     s = float(np.cbrt(np.linalg.det(metric_from_rec[:3, :3])))
     rot, shift = metric_from_rec[:3, :3] / s, metric_from_rec[:3, 3]
     labels = surface_labels(true_track_points(rec, gt), truth)
@@ -341,13 +341,14 @@ def render_tracked(rows: list[dict]) -> list[str]:
         "triangulated with the true cameras, within 5 cm of a true plane (points off every true plane: objects, "
         "table legs, and tracks too noisy to place). A detected plane is the true surface that >= 60 % (and >= 10) "
         "of its inliers with a known surface lie on; spurious = matches none or a duplicate. Errors are the worst over the true planes "
-        f"with >= {MIN_SUPPORT} tracked points. *End to end*: after the Sim(3) that best maps the tracked camera "
-        "centres onto the true ones (Umeyama); offset = distance of the centre of the seen part of the true surface "
+        f"with >= {MIN_SUPPORT} tracked points. *End to end*: after the Sim(3) that best maps the tracked cameras "
+        "onto the true ones (their centres and a point 1.5 m ahead of each: centres alone leave a short orbit's "
+        "rotation about its chord loose, which put orbit_960d's table top 5 mm high); offset = distance of the centre of the seen part of the true surface "
         "from the plane. *Tracker limit*: the same errors for a plane fitted (robust least squares) to the tracker's "
         "own points of that surface, i.e. what a perfect detector would get. *Detector*: detected plane vs that "
-        "fitted plane (metres via the Umeyama scale). Up (detector): angle between the up found and the fitted "
+        "fitted plane (metres via that Sim(3)'s scale). Up (detector): angle between the up found and the fitted "
         "floor plane's normal. *Cloud off its surfaces*: median distance of the tracked points (after the "
-        "Umeyama alignment) from the true plane they were seen on; *camera rotation err*: median angle between the "
+        "alignment) from the true plane they were seen on; *camera rotation err*: median angle between the "
         "aligned and true camera orientations (both are tracker errors, not detector errors).", "",
         f"Targets (end to end): normal <= {t['normal_deg']} deg, offset <= {t['offset_m'] * 100:.0f} cm, no spurious "
         f"plane, up <= {t['up_deg']} deg.", "",

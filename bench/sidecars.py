@@ -111,7 +111,7 @@ def _tracker(clip: Path):
 
 
 def bench_clip(name: str, seed: int = 0) -> dict:
-    from bench.metrics import align_rotations, ate, umeyama as bench_umeyama
+    from bench.metrics import align_poses, align_rotations, ate, umeyama as bench_umeyama
     from clipgen.sidecars import write_sidecars
     from core.camera import opencv_from_blender_cam
     from core.depth_fusion import depth_frame_poses, fuse_depth
@@ -131,7 +131,7 @@ def bench_clip(name: str, seed: int = 0) -> dict:
 
     al = align_track(cap.track, frame_times)
     res["stray_alignment"] = al.to_report()
-    clip_from_phone_rigid = bench_umeyama(cap.track.world_from_cam[:, :3, 3], clip_cv[:, :3, 3], with_scale=False)
+    clip_from_phone_rigid = align_poses(cap.track.world_from_cam, clip_cv, with_scale=False)
     res["phone_ate_m"] = ate(cap.track.world_from_cam, clip_cv)["rmse_m"]
     res["down_phone_err_deg"] = _angle_deg(gravity_from_imu(cap.imu, al), truth["down_phone_world"])
 
@@ -201,17 +201,17 @@ def bench_clip(name: str, seed: int = 0) -> dict:
 
 def _product_occluders(capture: Path, gt: dict, clip_cv: np.ndarray, clip: Path) -> list[dict]:
     """`process CAPTURE --gallery` end to end (the sample gallery, so most objects stay unknown): for each
-    true object, the union of the object occluders the product built (after a Sim(3) of the camera centres
-    onto the truth) against the true mesh, by voxel IoU within the object's box grown by 2 cm — one cluster
+    true object, the union of the object occluders the product built (after a Sim(3) of the cameras onto
+    the truth, `bench.metrics.align_poses`) against the true mesh, by voxel IoU within the object's box grown by 2 cm — one cluster
     may hold two objects standing close, so occluders are not matched one to one."""
     import trimesh
 
-    from bench.metrics import umeyama as bench_umeyama
+    from bench.metrics import align_poses
     from core.pipeline import ProcessOptions, run_core
 
     result = run_core(capture, ProcessOptions(gallery_dir=str(REPO / "blend_assets" / "gallery")))
     rec = result.reconstruction
-    gt_from_est = bench_umeyama(rec.world_from_cv_cam[:, :3, 3], clip_cv[rec.frames - 1, :3, 3])
+    gt_from_est = align_poses(rec.world_from_cv_cam, clip_cv[rec.frames - 1])
     built = [(occ, occ.vertices @ gt_from_est[:3, :3].T + gt_from_est[:3, 3]) for occ in result.occluders
              if occ.kind != "plane"]
     rows = []
@@ -265,7 +265,7 @@ def write_markdown(results: list[dict], path: Path) -> None:
     lines += ["", "## The product: `process CAPTURE --gallery` (sample gallery: most objects stay unknown)", "",
               "Each true object's occluder as `process` builds it from the capture (unknown objects fused from the "
               "depth maps with the refined cameras; gallery fits; the height field where depth gives no closed "
-              "surface), after a Sim(3) of the camera centres onto the truth; voxel IoU (4 mm) of all object "
+              "surface), after a Sim(3) of the cameras onto the truth (their centres and a point 1.5 m ahead of each); voxel IoU (4 mm) of all object "
               "occluders against the true mesh inside the object's box + 2 cm. 'none': no occluder reaches the "
               "object's box (no cluster was found there).", "",
               "| clip | object | occluder | IoU |", "|---|---|---|---|"]

@@ -69,10 +69,14 @@ class TsdfVolume:
             raise SidecarError(f"depth fusion box {np.round(hi - lo, 3).tolist()} m at {voxel_m * 1000:.1f} mm "
                                f"voxels needs {int(np.prod(shape)):,} voxels (max {MAX_VOXELS:,}): crop it or "
                                f"use larger voxels")
+        support = None if support_plane is None else _unit_plane(support_plane)
+        thin = [_unit_plane(pl) for pl in thin_planes]
+        if support is not None:  # the support is no thin plane here: its band would take the object's lowest
+            # centimetres for plane pixels that hide nothing (orbit_960d: a 5 cm brick's bottom 5 mm lost)
+            thin = [(n, d) for n, d in thin if not (abs(n @ support[0]) > 0.95
+                                                    and abs(d * np.sign(n @ support[0]) - support[1]) < 2.0 * trunc_m)]
         return cls(lo, float(voxel_m), float(trunc_m), np.ones(shape, np.float32), np.zeros(shape, np.float32),
-                   np.zeros(shape, np.uint16), np.full(shape, -np.inf, np.float32),
-                   None if support_plane is None else _unit_plane(support_plane), is_object,
-                   tuple(_unit_plane(pl) for pl in thin_planes))
+                   np.zeros(shape, np.uint16), np.full(shape, -np.inf, np.float32), support, is_object, tuple(thin))
 
     @property
     def plane_band_m(self) -> float:

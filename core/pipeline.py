@@ -23,7 +23,9 @@ from .report import STAGE_NAMES, StageStatus
 from .densify import boxes_above_supports, densify_regions, with_dense_points
 from .fitting import fit_gallery, scene_scale_m_per_unit
 from .gallery import Gallery
+from .depth_fusion import lazy_maps
 from .depth_occluders import depth_cameras, fused_object_occluders
+from .depth_planes import refit_supports
 from .occluders import dilate, gallery_occluder, plane_occluder, under_outline, unknown_object_occluder
 from .orient import ScaleHint, orient_scene, relabel_planes, transform_plane
 from .planes import detect_planes
@@ -165,10 +167,14 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
                                gravity=gravity)
     rec = rec.transformed(orientation.new_from_old)
     planes = relabel_planes([transform_plane(p, orientation.new_from_old) for p in detection])
-    world_from_recon = orientation.new_from_old @ phone_from_tracked
+    lift, planes, refits = _supports_from_depth(result, rec, planes, [])
+    rec = rec.transformed(lift)
+    world_from_recon = lift @ orientation.new_from_old @ phone_from_tracked
     # detection guesses up from the planes alone; orientation's own up (cameras, gravity) supersedes it
     warnings = [w for w in detection.warnings if not w.startswith("up guessed")] + list(orientation.warnings)
     report = orientation.to_report()
+    if refits:
+        result.sidecar = {**(result.sidecar or {}), "supports_from_depth": [r.to_report() for r in refits]}
     result.stages["orient"] = StageStatus("done" if planes else "degraded",
                                           "; ".join(warnings) if warnings else "", time.perf_counter() - t0)
     check_cancel(should_cancel)
@@ -284,7 +290,7 @@ def run_occluders(result: CoreResult, options: ProcessOptions) -> None:
     supports = {p.label: p for p in result.planes if p.label in ("floor", "table")}
     points = result.reconstruction.points_xyz
     sight_lines = _sight_lines(result.reconstruction)
-    depth = _depth_for_occluders(result, reasons)
+    depth = _depth_cameras(result, result.reconstruction, reasons)
     for i, obj in enumerate(result.objects):
         if obj.gallery_id is not None:
             entry = result.gallery.get(obj.gallery_id)
@@ -326,19 +332,36 @@ def _sight_lines(rec, max_lines: int = 40000) -> tuple[np.ndarray, np.ndarray]:
     return rec.world_from_cv_cam[index[ok], :3, 3], rec.points_xyz[obs[ok, 0].astype(np.int64)]
 
 
-def _depth_for_occluders(result: CoreResult, reasons: list[str]):
-    """(camera per depth frame, phone metres per world unit) when the capture's depth can be fused, else None."""
+def _depth_cameras(result: CoreResult, rec: Reconstruction, reasons: list[str]):
+    """(camera per depth frame, phone metres per world unit) when the capture's depth can be used with rec, else None."""
     if result.depth is None or result.alignment is None or result.phone_track is None:
         return None
-    if result.reconstruction.mode != "full":
-        reasons.append("depth maps not fused: the track has no metric translation (tripod or static camera)")
+    if rec.mode != "full":
+        reasons.append("depth maps not used: the track has no metric translation (tripod or static camera)")
         return None
-    m_per_unit, _ = metric_scale_from_phone(result.phone_track, result.reconstruction, result.alignment)
-    cameras = depth_cameras(result.depth, result.alignment, result.reconstruction)
+    m_per_unit, _ = metric_scale_from_phone(result.phone_track, rec, result.alignment)
+    cameras = depth_cameras(result.depth, result.alignment, rec)
     if not any(c is not None for c in cameras):
-        reasons.append("depth maps not fused: none of them falls on a registered video frame")
+        reasons.append("depth maps not used: none of them falls on a registered video frame")
         return None
     return cameras, m_per_unit
+
+
+def _supports_from_depth(result: CoreResult, rec: Reconstruction, planes: list, reasons: list[str]):
+    """Floor and table re-fitted to the capture's depth maps (core.depth_planes), then the scene moved along z
+    so the floor stays at z = 0: (new_from_old translation, planes, refits)."""
+    depth = _depth_cameras(result, rec, reasons)
+    if depth is None:
+        return np.eye(4), planes, []
+    cameras, m_per_unit = depth
+    depths, confidences = lazy_maps(result.depth)
+    planes, refits = refit_supports(planes, depths, confidences, result.depth.intrinsics, cameras, m_per_unit)
+    lift = np.eye(4)
+    floor = next((p for p in planes if p.label == "floor"), None)
+    if floor is not None and abs(floor.normal[2]) > 0.9:
+        lift[2, 3] = floor.offset / floor.normal[2]  # the floor's height at the origin, removed
+        planes = [transform_plane(p, lift) for p in planes]
+    return lift, planes, refits
 
 
 def apply_similarity(result: CoreResult, new_from_old: np.ndarray) -> None:

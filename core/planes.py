@@ -112,7 +112,7 @@ def _trimmed_fit(points: np.ndarray) -> tuple[np.ndarray, float]:
     return fit_plane(points[keep]) if keep.sum() >= 3 else (normal, offset)
 
 
-def _robust_fit(points: np.ndarray, iterations: int = 10) -> tuple[np.ndarray, float]:
+def robust_fit_plane(points: np.ndarray, iterations: int = 10) -> tuple[np.ndarray, float]:
     """Plane by iteratively reweighted least squares with Tukey's biweight (scale: the residuals' MAD).
 
     Unlike one trimming pass, points of a neighbouring surface or object that sit inside
@@ -514,7 +514,7 @@ def _adapt_scale(sub, free, normal, offset, sigma0, iterations=12):
         inliers = free[np.abs(resid) < 3.0 * sigma]
         if len(inliers) < 3:
             break
-        new_normal, new_offset = _robust_fit(sub[inliers])
+        new_normal, new_offset = robust_fit_plane(sub[inliers])
         moved = abs(new_normal @ normal) < 1.0 - 1e-9 or abs(new_offset - offset) > 0.01 * sigma
         normal, offset = new_normal, new_offset
         if not moved:
@@ -655,7 +655,7 @@ def _assign_all(points, sub_index, found, spacing, min_support) -> list[Plane]:
         idx = np.flatnonzero(owner == pid)
         if len(idx) < min_support:
             continue
-        normal, offset = _robust_fit(points[idx])
+        normal, offset = robust_fit_plane(points[idx])
         if not _is_planar(points[idx], normal, offset, band):
             continue
         polygon, area = plane_outline(points[idx], normal, offset)

@@ -203,3 +203,16 @@ def test_gallery_fits_that_contradict_the_phone_scale_do_not_rescale_the_scene(m
     assert "refitted" in result.stages["gallery_fit"].reason
     centres = result.reconstruction.world_from_cv_cam[:, :3, 3]
     assert 0.2 < np.ptp(centres, axis=0).max() < 5.0  # a room-sized orbit in metres, not 20 times smaller
+
+def test_a_capture_refits_its_supports_to_the_depth_and_keeps_the_floor_at_zero():
+    """The sparse table plane of this 320 px capture is a centimetre off what the LiDAR measured; orientation
+    re-fits the supports to the depth maps (core.depth_planes) and reports how far each moved."""
+    import core.pipeline as pipeline
+
+    result = pipeline.run_core(FIXTURE / "stray", pipeline.ProcessOptions())
+    refits = {r["label"]: r for r in result.sidecar["supports_from_depth"]}
+    assert "table" in refits and refits["table"]["depth_points"] > 1000 and abs(refits["table"]["shift_m"]) > 0.005
+    floor = next(p for p in result.planes if p.label == "floor")
+    assert abs(floor.offset / floor.normal[2]) < 1e-9  # still at z = 0 under the origin
+    table = next(p for p in result.planes if p.label == "table")
+    assert np.abs(table.polygon @ table.normal + table.offset).max() < 1e-9  # its outline moved with it
