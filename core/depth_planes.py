@@ -15,14 +15,16 @@ import numpy as np
 
 from .camera import Intrinsics
 from .occluders import plane_basis
-from .planes import Plane, robust_fit_plane
+from .planes import Plane, plane_outline, robust_fit_plane
 
 #: Depth points this close to a plane (metres), and over its outline grown by OUTLINE_MARGIN_M, are its
 #: candidates; the robust fit then weighs off what stands on it (an object's lowest centimetres). The fit is
 #: repeated around its last result until it settles (a sparse plane off by more than the band, or tilted, only
 #: crosses part of the measured surface: orbit_320's floor, 3.6 cm low and 1 deg off, took three rounds).
 BAND_M = 0.03
-OUTLINE_MARGIN_M = 0.05
+#: How far beyond the sparse outline the depth may extend a plane (the sparse cloud rarely reaches a table's
+#: corners); its new outline is then traced from the depth points on it (planes.plane_outline).
+OUTLINE_MARGIN_M = 0.25
 MAX_ROUNDS = 5
 #: Refits that would move or turn a plane more than this are another surface, not the same one measured better.
 MAX_SHIFT_M = 0.10
@@ -62,9 +64,9 @@ def refit_supports(planes: list[Plane], depths, confidences, intrinsics: Intrins
     if not chosen or not supports:
         return list(planes), []
     gathered = {i: [] for i in supports}
-    masks = {i: _outline_mask(planes[i], m_per_unit) for i in supports}
+    masks = {i: outline_mask(planes[i], m_per_unit) for i in supports}
     for k in chosen:
-        pts = _world_points(depths[k], None if confidences is None else confidences[k], intrinsics, cameras[k],
+        pts = depth_world_points(depths[k], None if confidences is None else confidences[k], intrinsics, cameras[k],
                             m_per_unit)
         for i in supports:
             p = planes[i]
@@ -97,13 +99,13 @@ def refit_supports(planes: list[Plane], depths, confidences, intrinsics: Intrins
         tilt = float(np.degrees(np.arccos(np.clip(normal @ p.normal, -1.0, 1.0))))
         if abs(shift_m) > MAX_SHIFT_M or tilt > MAX_TILT_DEG:
             continue
-        polygon = p.polygon - np.outer(p.polygon @ normal + offset, normal)  # the outline dropped onto the new plane
-        out[i] = replace(p, normal=normal, offset=float(offset), polygon=polygon)
+        polygon, area = plane_outline(band, normal, offset)
+        out[i] = replace(p, normal=normal, offset=float(offset), polygon=polygon, area_m2=area)
         moved.append(PlaneRefit(p.label, used, shift_m, tilt))
     return out, moved
 
 
-def _world_points(depth, confidence, intr: Intrinsics, world_from_cv_cam, m_per_unit: float) -> np.ndarray:
+def depth_world_points(depth, confidence, intr: Intrinsics, world_from_cv_cam, m_per_unit: float) -> np.ndarray:
     """(N, 3) world points (world units) of a depth map's confident pixels."""
     depth = np.asarray(depth, np.float32)
     valid = np.isfinite(depth) & (depth > 0)
@@ -116,7 +118,7 @@ def _world_points(depth, confidence, intr: Intrinsics, world_from_cv_cam, m_per_
     return cam_pts @ camera[:3, :3].T + camera[:3, 3]
 
 
-def _outline_mask(plane: Plane, m_per_unit: float, cell_m: float = 0.01):
+def outline_mask(plane: Plane, m_per_unit: float, cell_m: float = 0.01):
     """points (N, 3) → whether each lies over the plane's outline grown by OUTLINE_MARGIN_M (a raster in the plane)."""
     basis = plane_basis(plane.normal)
     cell = cell_m / m_per_unit

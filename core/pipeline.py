@@ -24,7 +24,8 @@ from .densify import boxes_above_supports, densify_regions, with_dense_points
 from .fitting import fit_gallery, scene_scale_m_per_unit
 from .gallery import Gallery
 from .depth_fusion import lazy_maps
-from .depth_occluders import depth_cameras, fused_object_occluders
+from .depth_objects import object_boxes
+from .depth_occluders import MAX_OBJECT_M, depth_cameras, fused_object_occluders
 from .depth_planes import refit_supports
 from .occluders import dilate, gallery_occluder, plane_occluder, under_outline, unknown_object_occluder
 from .orient import ScaleHint, orient_scene, relabel_planes, transform_plane
@@ -318,6 +319,8 @@ def run_occluders(result: CoreResult, options: ProcessOptions) -> None:
                                               reasons=reasons, sight_lines=sight_lines)
                 if occ is not None:
                     occluders.append(occ)
+    if depth is not None:
+        occluders += _depth_found_occluders(result, depth, occluders, dilation_m, reasons)
     result.occluders = occluders
     status = "done" if occluders else "degraded"
     reason = "; ".join(reasons) if reasons else ("" if occluders else "nothing to occlude: no walls or objects found")
@@ -330,6 +333,31 @@ def _sight_lines(rec, max_lines: int = 40000) -> tuple[np.ndarray, np.ndarray]:
     index = np.searchsorted(rec.frames, obs[:, 1].astype(np.int64))
     ok = (index < len(rec.frames)) & (rec.frames[np.minimum(index, len(rec.frames) - 1)] == obs[:, 1])
     return rec.world_from_cv_cam[index[ok], :3, 3], rec.points_xyz[obs[ok, 0].astype(np.int64)]
+
+
+def _depth_found_occluders(result: CoreResult, depth, built: list, dilation_m: float, reasons: list[str]) -> list:
+    """Occluders fused for the objects the depth maps show on a support that no cluster or fit covers
+    (core.depth_objects): the sparse cloud can miss an object the LiDAR measured in every frame."""
+    cameras, m_per_unit = depth
+    depths, confidences = lazy_maps(result.depth)
+    taken = [(o.vertices.min(axis=0), o.vertices.max(axis=0)) for o in built if o.kind != "plane" and len(o.vertices)]
+    taken += [o.bbox_world for o in result.objects if o.bbox_world is not None]
+    # a scatter of stray points clustered over metres is no object: it does not hide what depth found
+    taken = [(lo, hi) for lo, hi in taken if float(np.max(np.subtract(hi, lo))) * m_per_unit <= MAX_OBJECT_M]
+    supports = {p.label: p for p in result.planes if p.label in ("floor", "table")}
+    planes = [(p.normal, p.offset) for p in result.planes]
+    out = []
+    for k, (label, lo, hi) in enumerate(object_boxes(result.planes, depths, confidences, result.depth.intrinsics,
+                                                     cameras, m_per_unit)):
+        if any(np.all(lo <= t_hi) and np.all(hi >= t_lo) for t_lo, t_hi in taken):
+            continue
+        support = supports[label]
+        for occ in fused_object_occluders(result.depth, cameras, (lo, hi), (support.normal, support.offset),
+                                          m_per_unit, f"Depth object {k}", reasons, planes):
+            occ.source["found_by"] = "depth"
+            out.append(dilate(occ, dilation_m))
+            taken.append((occ.vertices.min(axis=0), occ.vertices.max(axis=0)))  # parts of one object fuse once
+    return out
 
 
 def _depth_cameras(result: CoreResult, rec: Reconstruction, reasons: list[str]):

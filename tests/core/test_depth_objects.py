@@ -1,0 +1,63 @@
+"""Objects found in depth maps: a box on a floor (ray-cast depth with range noise) and a floor with nothing on it."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from core.depth_objects import object_boxes
+from core.planes import Plane
+from tests.core.test_depth_fusion import BOX_HI, BOX_LO, INTR, _look_at, _ray_cast
+
+FLOOR = Plane(np.array([0.0, 0.0, 1.0]), 0.0, np.arange(50),
+              np.array([[-1.5, -1.5, 0.0], [1.5, -1.5, 0.0], [1.5, 1.5, 0.0], [-1.5, 1.5, 0.0]]), 9.0, "floor")
+WALL = Plane(np.array([-1.0, 0.0, 0.0]), 1.2, np.arange(50),
+             np.array([[1.2, -1.5, 0.0], [1.2, 1.5, 0.0], [1.2, 1.5, 1.0], [1.2, -1.5, 1.0]]), 3.0, "wall")
+
+
+def _poses():
+    return [_look_at(np.array([0.7 * np.cos(a), 0.7 * np.sin(a), 0.5]), np.array([0.0, 0.0, 0.05]))
+            for a in np.linspace(0, 2 * np.pi, 12, endpoint=False)]
+
+
+def _floor_and_wall_only(pose) -> np.ndarray:
+    u, v = np.meshgrid(np.arange(INTR.width), np.arange(INTR.height))
+    rays = np.stack([(u - INTR.cx) / INTR.fx, (v - INTR.cy) / INTR.fy, np.ones(u.shape)], -1) @ pose[:3, :3].T
+    o = pose[:3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_floor = np.where(rays[..., 2] < 0, -o[2] / rays[..., 2], np.inf)
+        t_wall = np.where(rays[..., 0] > 0, (1.2 - o[0]) / rays[..., 0], np.inf)
+    t = np.minimum(t_floor, t_wall)
+    return np.where(np.isfinite(t), t, np.nan).astype(np.float32)
+
+
+def _noisy(depth, rng, sigma_m=None):
+    """Range noise as a phone LiDAR's: 3 mm + 0.3 % of the range (or sigma_m)."""
+    sigma = 0.003 + 0.003 * np.nan_to_num(depth) if sigma_m is None else sigma_m
+    return (depth + rng.normal(size=depth.shape) * sigma).astype(np.float32)
+
+
+@pytest.mark.parametrize("units_per_m", [1.0, 2.5])
+def test_the_box_on_the_floor_is_found_and_boxed(units_per_m):
+    rng = np.random.default_rng(4)
+    poses = _poses()
+    depths = [_noisy(_ray_cast(p), rng) for p in poses]
+    cameras = [np.array(p) for p in poses]
+    for c in cameras:
+        c[:3, 3] *= units_per_m
+    floor = Plane(FLOOR.normal, 0.0, FLOOR.inlier_indices, FLOOR.polygon * units_per_m, FLOOR.area_m2, "floor")
+    boxes = object_boxes([floor], depths, None, INTR, cameras, 1.0 / units_per_m)
+    assert len(boxes) == 1
+    label, lo, hi = boxes[0]
+    assert label == "floor"
+    # the box's measured faces, to a cell (1 cm); its bottom centimetre is the floor's
+    assert np.allclose(lo / units_per_m, BOX_LO + [0.0, 0.0, 0.01], atol=0.015)
+    assert np.allclose(hi / units_per_m, BOX_HI, atol=0.015)
+
+
+def test_range_noise_on_an_empty_floor_and_a_wall_finds_nothing():
+    rng = np.random.default_rng(5)
+    poses = _poses()
+    depths = [_noisy(_floor_and_wall_only(p), rng, sigma_m=0.012) for p in poses]
+    # the noise of a floor 3 m away (12 mm) puts points 1-4 cm above it in a few frames at every spot, never
+    # in most of the frames that see the spot
+    assert object_boxes([FLOOR, WALL], depths, None, INTR, poses, 1.0) == []
