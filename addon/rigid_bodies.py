@@ -15,13 +15,17 @@ import numpy as np
 import trimesh
 
 from ..core import physics
-from ..core.occluders import plane_occluder
+from ..core.occluders import plane_basis, plane_occluder
 from ..core.progress import ProgressFn, no_progress
 from . import scene_writer
 from .virtual import virtual_objects
 
 GRAVITY_M_S2 = 9.81
 SUPPORT_LABELS = {"floor", "table"}
+#: The floor runs on past what the cameras measured of it: its physics slab is the outline's bounding
+#: rectangle grown by this much (scene units, metres once scaled), so what rolls off a table or an object, or
+#: drops where the sparse cloud held no floor point, still lands on it.
+FLOOR_MARGIN = 3.0
 
 
 def _add_rigid_body(obj: bpy.types.Object, kind: str, shape: str) -> None:
@@ -62,7 +66,8 @@ def build_passive_proxies(scene: bpy.types.Scene, planes: list, objects: list, g
     for i, plane in enumerate(planes):
         if plane.label not in SUPPORT_LABELS:
             continue
-        slab = plane_occluder(plane.polygon, plane.normal, thickness_m=0.05, name=f"support {i}")
+        outline = _grown_rectangle(plane.polygon, plane.normal, FLOOR_MARGIN) if plane.label == "floor" else plane.polygon
+        slab = plane_occluder(outline, plane.normal, thickness_m=0.05, name=f"support {i}")
         obj = scene_writer.new_object(f"AR Physics {plane.label} {i}",
                                        scene_writer.mesh_from_arrays(f"AR Physics {i}", slab.vertices, slab.faces), coll)
         _add_rigid_body(obj, "PASSIVE", "MESH")
@@ -93,6 +98,16 @@ def build_passive_proxies(scene: bpy.types.Scene, planes: list, objects: list, g
         obj.hide_render = True
         obj.display_type = "WIRE"
     return bodies
+
+
+def _grown_rectangle(polygon: np.ndarray, normal: np.ndarray, margin: float) -> np.ndarray:
+    """The polygon's bounding rectangle in its plane, grown by margin on every side (counter-clockwise about normal)."""
+    basis = plane_basis(normal)
+    uv = np.asarray(polygon, dtype=np.float64) @ basis.T
+    lo, hi = uv.min(axis=0) - margin, uv.max(axis=0) + margin
+    corners = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]])
+    n = np.asarray(normal, dtype=np.float64) / np.linalg.norm(normal)
+    return corners @ basis + n * float(np.mean(np.asarray(polygon) @ n))
 
 
 def _active_body(obj: bpy.types.Object) -> physics.Body:

@@ -66,6 +66,25 @@ def test_a_dropped_virtual_object_rests_on_the_table(processed):
     assert ball.rigid_body.kinematic
 
 
+def test_a_ball_dropped_past_the_measured_floor_still_lands_on_the_floor(processed):
+    """The sparse cloud outlines only the floor it saw; the floor's physics slab runs on past it."""
+    bpy, report, _ = processed
+    floor = next(p for p in report["planes"] if p["label"] == "floor")
+    normal, offset, polygon = np.array(floor["normal"]), floor["offset"], np.array(floor["polygon"])
+    beyond = polygon[np.argmax(polygon[:, 0])] + [1.0, 0.0, 0.5]  # a metre past its outline, half a metre up
+    virtual = import_module(f"{PKG}.addon.virtual")
+    rigid = import_module(f"{PKG}.addon.rigid_bodies")
+    scene = bpy.context.scene
+    monkey, ball = virtual.add_demo_samples(scene, beyond + [0.3, 0, 0], beyond)
+    bpy.data.objects.remove(monkey)
+    pipeline = import_module(f"{PKG}.core.pipeline")
+    core = pipeline.run_core(str(ORBIT), pipeline.ProcessOptions())
+    assert rigid.simulate(scene, rigid.build_passive_proxies(scene, core.planes, core.objects, core.gallery)) == "pybullet"
+    scene.frame_set(scene.frame_end)
+    gap = float(normal @ np.array(ball.matrix_world.translation) + offset) - ball.dimensions[2] / 2
+    assert abs(gap) < 0.005
+
+
 def test_preview_composites_over_the_footage(processed):
     bpy, report, out = processed
     preview = import_module(f"{PKG}.addon.preview")
