@@ -401,6 +401,19 @@ class _LazyList:
         return self._read(i)
 
 
+#: Depth frames a plane refit, an object search or an object's fusion uses, evenly spread over those with
+#: a camera: neighbouring frames of a clip see the same surfaces, so more of them add time, not coverage.
+FRAMES_USED = 24
+
+
+def spread_frames(cameras: list, max_frames: int = FRAMES_USED) -> list[int]:
+    """Indices of at most max_frames of the depth frames that have a camera, evenly spread."""
+    have = [i for i, c in enumerate(cameras) if c is not None]
+    if not have:
+        return []
+    return sorted({have[int(round(k))] for k in np.linspace(0, len(have) - 1, min(max_frames, len(have)))})
+
+
 def depth_frame_poses(track, depth_frames) -> list:
     """The phone's world_from_cv_cam for each depth frame (matched by frame number, else by timestamp)."""
     if depth_frames.frame_numbers is not None and track.frame_numbers is not None:

@@ -17,6 +17,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from .camera import Intrinsics
+from .depth_fusion import spread_frames
 from .depth_planes import depth_world_points, outline_mask
 from .planes import Plane
 
@@ -35,7 +36,6 @@ MIN_HIT_SHARE = 0.3
 MIN_CELLS = 8
 #: Parts closer than this (metres) are one object's.
 JOIN_M = 0.02
-MAX_FRAMES = 24
 
 
 def object_boxes(planes: list[Plane], depths, confidences, intrinsics: Intrinsics, cameras: list,
@@ -44,8 +44,7 @@ def object_boxes(planes: list[Plane], depths, confidences, intrinsics: Intrinsic
 
     depths/confidences: sequences of depth maps (metres) and confidence maps (or None); cameras:
     world_from_cv_cam per depth map in world units (None: no camera); m_per_unit: the depth's metres per world unit."""
-    have = [i for i, c in enumerate(cameras) if c is not None]
-    chosen = sorted({have[int(round(k))] for k in np.linspace(0, len(have) - 1, min(MAX_FRAMES, len(have)))}) if have else []
+    chosen = spread_frames(cameras)
     # supports with their normals up (+z: the scene is oriented), so heights above them are positive
     supports = [p if p.normal[2] > 0 else replace(p, normal=-p.normal, offset=-p.offset)
                 for p in planes if p.label in ("floor", "table")]

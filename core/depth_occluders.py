@@ -15,7 +15,7 @@ import numpy as np
 
 from scipy import ndimage
 
-from .depth_fusion import fuse_volume, lazy_maps
+from .depth_fusion import fuse_volume, lazy_maps, spread_frames
 from .errors import SidecarError
 from .occluders import OccluderMesh
 from .reconstruction import Reconstruction
@@ -34,9 +34,6 @@ MAX_BOX_VOXELS = 500_000
 #: Measured skins smaller than this (voxels, and cubic metres) are depth noise, not objects.
 MIN_SKIN_VOXELS = 8
 MIN_SKIN_M3 = 2e-6
-#: Depth frames fused per object, evenly spread over those with a camera: neighbouring frames of a clip see
-#: the same surface, so more frames add time, not coverage.
-MAX_FRAMES = 24
 
 
 def depth_cameras(depth: DepthFrames, alignment: Alignment, rec: Reconstruction) -> list[np.ndarray | None]:
@@ -81,8 +78,7 @@ def fused_object_occluders(depth: DepthFrames, cameras: list, bbox_world, suppor
         plane = (normal, float(support_plane[1]) * m_per_unit)
         if abs(normal[2]) > 0.9:  # the box reaches 2 cm below the plane the object stands on (world z up)
             lo[2] = min(lo[2], -plane[1] / normal[2] - 0.02)
-    have = [i for i, c in enumerate(cameras) if c is not None]
-    chosen = {have[int(round(k))] for k in np.linspace(0, len(have) - 1, min(MAX_FRAMES, len(have)))} if have else set()
+    chosen = set(spread_frames(cameras))
     scaled = [_metric_camera(cam, m_per_unit) if i in chosen else None for i, cam in enumerate(cameras)]
     depths, confidences = lazy_maps(depth)
     thin = [(np.asarray(n, float), float(d) * m_per_unit) for n, d in planes]

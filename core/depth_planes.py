@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 
 from .camera import Intrinsics
+from .depth_fusion import spread_frames
 from .occluders import plane_basis
 from .planes import Plane, plane_outline, robust_fit_plane
 
@@ -30,8 +31,7 @@ MAX_ROUNDS = 5
 MAX_SHIFT_M = 0.10
 MAX_TILT_DEG = 2.0
 MIN_POINTS = 500
-#: Depth frames used, evenly spread; points kept per plane (a fit needs no more).
-MAX_FRAMES = 24
+#: Points kept per plane (a fit needs no more).
 MAX_POINTS = 200_000
 #: ARKit confidence a pixel needs: flat interiors are high confidence, edges and far pixels are not.
 MIN_CONFIDENCE = 2
@@ -58,8 +58,7 @@ def refit_supports(planes: list[Plane], depths, confidences, intrinsics: Intrins
     depths/confidences: sequences of depth maps (metres, NaN = none) and confidence maps (or None);
     cameras: world_from_cv_cam per depth map in world units (None: no camera); m_per_unit: the depth's
     metres per world unit. Planes the depth does not measure well enough are returned unchanged."""
-    have = [i for i, c in enumerate(cameras) if c is not None]
-    chosen = sorted({have[int(round(k))] for k in np.linspace(0, len(have) - 1, min(MAX_FRAMES, len(have)))}) if have else []
+    chosen = spread_frames(cameras)
     supports = [i for i, p in enumerate(planes) if p.label in ("floor", "table")]
     if not chosen or not supports:
         return list(planes), []
