@@ -3,10 +3,10 @@
 Occluders for unknown objects start from the sparse cloud's clusters, and the tracker may put too few points
 on an object to make one (walk_320's 320 px frames: none of its four objects; orbit_960d: the meat can on
 the floor). A depth capture measures every object in every frame: points over a support's outline, between
-MIN_HEIGHT_M and MAX_HEIGHT_M above it, are binned in CELL_M cells; cells that at least MIN_FRAMES depth frames
-put a point in are grouped into connected parts, and each part's box is handed to depth fusion like a
-cluster's box. Points under another support's outline (a table's legs and underside, over the floor) and
-near a wall are left out.
+MIN_HEIGHT_M and MAX_HEIGHT_M above it, are binned in CELL_M cells; cells that at least MIN_FRAMES depth frames,
+and MIN_HIT_SHARE of the frames that see them, put a point in are grouped into connected parts, and the parts'
+boxes (nearby ones merged) are handed to depth fusion like a cluster's box. Points under another support's
+outline (a table's legs and underside, over the floor) and near a wall are left out.
 """
 from __future__ import annotations
 
