@@ -103,7 +103,7 @@ class TsdfVolume:
         rot, t = cam_from_world[:3, :3], cam_from_world[:3, 3]
         extent, hides = None, valid  # hides: pixels whose surface hides what lies behind it (not a thin plane)
         if self.support is not None or self.thin_planes:
-            pixels = _pixel_points(depth, valid, intr, world_from_cv_cam)
+            pixels = pixel_points(depth, valid, intr, world_from_cv_cam)
             extent = self._object_extent(pixels, intr, world_from_cv_cam)
             hides = valid.copy()
             v_px, u_px, pts = pixels
@@ -234,7 +234,7 @@ def _unit_plane(plane) -> tuple[np.ndarray, float]:
     return normal / scale, float(plane[1]) / scale
 
 
-def _pixel_points(depth: np.ndarray, valid: np.ndarray, intr: Intrinsics, world_from_cv_cam: np.ndarray):
+def pixel_points(depth: np.ndarray, valid: np.ndarray, intr: Intrinsics, world_from_cv_cam: np.ndarray):
     """(rows, columns, world points (N, 3)) of a depth map's valid pixels."""
     v, u = np.nonzero(valid)
     z = depth[v, u].astype(float)
@@ -317,7 +317,7 @@ def _auto_bounds(depths, intrinsics: Intrinsics, poses, confidences, min_confide
         ok[::4, ::4] = np.isfinite(d[::4, ::4]) & (d[::4, ::4] > 0)
         if confidences is not None and confidences[i] is not None:
             ok &= np.asarray(confidences[i]) >= min_confidence
-        pts.append(_pixel_points(d, ok, intrinsics, pose)[2])
+        pts.append(pixel_points(d, ok, intrinsics, pose)[2])
     if not pts or not sum(len(p) for p in pts):
         raise SidecarError("depth fusion: no valid depth measurement in any frame with a pose")
     pts = np.concatenate(pts)

@@ -53,10 +53,11 @@ def object_boxes(planes: list[Plane], depths, confidences, intrinsics: Intrinsic
         return []
     masks = {id(p): outline_mask(p, m_per_unit) for p in supports}
     cell = CELL_M / m_per_unit
+    maps = [np.asarray(depths[k], np.float32) for k in chosen]  # read once: the visibility test needs them again
+    views = [cameras[k] for k in chosen]
     seen = {id(p): [] for p in supports}  # per support: the cells each frame put a point in
-    for k in chosen:
-        pts = depth_world_points(depths[k], None if confidences is None else confidences[k], intrinsics, cameras[k],
-                                 m_per_unit)
+    for k, depth, cam in zip(chosen, maps, views):
+        pts = depth_world_points(depth, None if confidences is None else confidences[k], intrinsics, cam, m_per_unit)
         for p in supports:
             height_m = (pts @ p.normal + p.offset) * m_per_unit
             keep = (height_m > MIN_HEIGHT_M) & (height_m < MAX_HEIGHT_M)
@@ -72,9 +73,8 @@ def object_boxes(planes: list[Plane], depths, confidences, intrinsics: Intrinsic
     for p in supports:
         cells, counts = np.unique(np.concatenate(seen[id(p)]), axis=0, return_counts=True)
         cells, counts = cells[counts >= MIN_FRAMES], counts[counts >= MIN_FRAMES]
-        views = _views_seeing((cells + 0.5) * cell, [depths[k] for k in chosen], intrinsics,
-                              [cameras[k] for k in chosen], m_per_unit, CELL_M)
-        cells = cells[counts >= MIN_HIT_SHARE * views]
+        seen_by = _views_seeing((cells + 0.5) * cell, maps, intrinsics, views, m_per_unit, CELL_M)
+        cells = cells[counts >= MIN_HIT_SHARE * seen_by]
         for part in _connected_parts(cells):
             if len(part) >= MIN_CELLS:
                 boxes.append((p.label, part.min(axis=0) * cell, (part.max(axis=0) + 1) * cell))
@@ -106,7 +106,6 @@ def _views_seeing(points: np.ndarray, depths: list, intr: Intrinsics, cameras: l
     """How many of the depth maps see each point (N, 3): in the image and not behind what the map measured there."""
     count = np.zeros(len(points), np.int64)
     for depth, cam in zip(depths, cameras):
-        depth = np.asarray(depth, np.float32)
         cam_from_world = np.linalg.inv(np.asarray(cam, float))
         pc = points @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
         z_m = pc[:, 2] * m_per_unit

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from .camera import Intrinsics
-from .depth_fusion import spread_frames
+from .depth_fusion import pixel_points, spread_frames
 from .occluders import plane_basis
 from .planes import Plane, plane_outline, robust_fit_plane
 
@@ -110,11 +110,7 @@ def depth_world_points(depth, confidence, intr: Intrinsics, world_from_cv_cam, m
     valid = np.isfinite(depth) & (depth > 0)
     if confidence is not None:
         valid &= np.asarray(confidence) >= MIN_CONFIDENCE
-    v, u = np.nonzero(valid)
-    z = depth[v, u].astype(float) / m_per_unit
-    cam_pts = np.stack([(u - intr.cx) / intr.fx * z, (v - intr.cy) / intr.fy * z, z], axis=1)
-    camera = np.asarray(world_from_cv_cam, float)
-    return cam_pts @ camera[:3, :3].T + camera[:3, 3]
+    return pixel_points(depth.astype(np.float64) / m_per_unit, valid, intr, world_from_cv_cam)[2]
 
 
 def outline_mask(plane: Plane, m_per_unit: float, cell_m: float = 0.01):

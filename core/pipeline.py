@@ -168,7 +168,7 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
                                gravity=gravity)
     rec = rec.transformed(orientation.new_from_old)
     planes = relabel_planes([transform_plane(p, orientation.new_from_old) for p in detection])
-    lift, planes, refits = _supports_from_depth(result, rec, planes, [])
+    lift, planes, refits = _supports_from_depth(result, rec, planes)
     rec = rec.transformed(lift)
     world_from_recon = lift @ orientation.new_from_old @ phone_from_tracked
     # detection guesses up from the planes alone; orientation's own up (cameras, gravity) supersedes it
@@ -375,10 +375,11 @@ def _depth_cameras(result: CoreResult, rec: Reconstruction, reasons: list[str]):
     return cameras, m_per_unit
 
 
-def _supports_from_depth(result: CoreResult, rec: Reconstruction, planes: list, reasons: list[str]):
+def _supports_from_depth(result: CoreResult, rec: Reconstruction, planes: list):
     """Floor and table re-fitted to the capture's depth maps (core.depth_planes), then the scene moved along z
-    so the floor stays at z = 0: (new_from_old translation, planes, refits)."""
-    depth = _depth_cameras(result, rec, reasons)
+    so the floor stays at z = 0: (new_from_old translation, planes, refits). Why depth is unusable, if it is,
+    the occluder stage reports."""
+    depth = _depth_cameras(result, rec, [])
     if depth is None:
         return np.eye(4), planes, []
     cameras, m_per_unit = depth
