@@ -116,7 +116,7 @@ def bench_clip(name: str, seed: int = 0) -> dict:
     from core.camera import opencv_from_blender_cam
     from core.depth_fusion import depth_frame_poses, fuse_depth
     from core.sidecar_align import align_to_frames, align_track, angular_speed_from_gyro
-    from core.sidecar_use import gravity_from_imu, metric_scale_from_phone, refine_with_phone_priors
+    from core.sidecar_use import gravity_from_imu, metric_scale_from_phone, refine_with_phone_priors, sidecar_gravity
     from core.sidecars import load_capture, load_imu_csv, load_pose_file
     import trimesh
 
@@ -153,6 +153,9 @@ def bench_clip(name: str, seed: int = 0) -> dict:
         rec_from_clip_rot = align_rotations(clip_cv[rec.frames - 1], rec.world_from_cv_cam)
         true_down_rec = rec_from_clip_rot @ np.array([0.0, 0.0, -1.0])
         res["down_tracker_err_deg"] = _angle_deg(gravity_from_imu(cap.imu, al, rec=rec), true_down_rec)
+        down, res["gravity_source"] = sidecar_gravity(cap.track, cap.imu, al, refined)  # as process does
+        true_down_refined = align_rotations(clip_cv[refined.frames - 1], refined.world_from_cv_cam) @ [0.0, 0.0, -1.0]
+        res["down_product_err_deg"] = _angle_deg(down, true_down_refined)
         track = load_pose_file(out / "poses.csv", convention="arkit")
         naive = align_to_frames(track.timestamps_s, frame_times)
         found = align_track(track, frame_times, rec=rec)
@@ -241,11 +244,16 @@ def write_markdown(results: list[dict], path: Path) -> None:
              "the raw phone poses' ATE and <= the image-only track's. ATE: camera-centre RMSE after a Sim(3) "
              "alignment to the truth (shape). Refined: our track bundle-adjusted with the phone's centres as "
              "priors (`core.sidecar_use.refine_with_phone_priors`, as `process` does with a capture); its metric "
-             "RMSE is after a rigid alignment only, so it also measures the scale it took from the phone.", "",
+             "RMSE is after a rigid alignment only, so it also measures the scale it took from the phone. Up: the "
+             "product takes it from the capture's ARKit world (+Y against gravity, as the app's VIO estimates it; "
+             "the simulated phone's world is exactly gravity-aligned, so that column measures the mapping into "
+             "the tracker's world through drifting, jittered phone rotations); the accelerometer columns are "
+             "what a capture without a gravity-aligned world would get, and the generic IMU's gravity column.", "",
              "| clip | tracker | Stray offset (frame numbers) | pose-file offset err ms (start / rot. speed, r) | "
-             "IMU offset err ms | up err deg phone world | up err deg tracker world | up err deg (gravity column) | "
+             "IMU offset err ms | up err deg, product (source) | up err deg accelerometer, phone world | "
+             "up err deg accelerometer, tracker world | up err deg (gravity column) | "
              "scale err % | scale residual m | raw phone ATE mm | image-only ATE mm | refined ATE mm (÷ phone) | "
-             "refined metric RMSE mm |", "|" + "---|" * 14]
+             "refined metric RMSE mm |", "|" + "---|" * 15]
     for r in results:
         po = r.get("pose_offset_err_ms")
         lines.append("| " + " | ".join([
@@ -253,6 +261,7 @@ def write_markdown(results: list[dict], path: Path) -> None:
             f"{r['stray_alignment']['max_residual_ms']:.3f} ms",
             f"{po['start']:.1f} / {po['rotation_speed']:.1f} (r {po['correlation']:.2f})" if po else "-",
             f"{r['imu_offset_err_ms']:.2f}" if "imu_offset_err_ms" in r else "-",
+            f"{r['down_product_err_deg']:.3f} ({r['gravity_source']})" if "down_product_err_deg" in r else "-",
             f"{r['down_phone_err_deg']:.3f}",
             f"{r['down_tracker_err_deg']:.3f}" if "down_tracker_err_deg" in r else "-",
             f"{r['down_tracker_gravity_column_err_deg']:.3f}" if "down_tracker_gravity_column_err_deg" in r else "-",

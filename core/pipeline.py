@@ -31,7 +31,7 @@ from .occluders import dilate, gallery_occluder, plane_occluder, under_outline, 
 from .orient import ScaleHint, orient_scene, relabel_planes, transform_plane
 from .planes import detect_planes
 from .sidecar_align import Alignment, align_to_frames, align_track, angular_speed_from_gyro
-from .sidecar_use import gravity_from_imu, metric_scale_from_phone, refine_with_phone_priors, scale_hint_centres
+from .sidecar_use import metric_scale_from_phone, refine_with_phone_priors, scale_hint_centres, sidecar_gravity
 from .sidecars import DepthFrames, ImuLog, PhoneTrack, is_capture_folder, load_capture, load_sidecar
 from .tracking import TrackOptions, track
 
@@ -255,11 +255,10 @@ def _sidecar_hints(result: CoreResult, rec: Reconstruction, alignment):
         return None, None
     report: dict = dict(result.sidecar or {})
     report["alignment"] = alignment.to_report()
-    gravity = scale_hint = None
+    scale_hint = None
     if result.phone_track is not None:
         scale_hint = ScaleHint(sidecar_cam_centres_m=scale_hint_centres(result.phone_track, rec, alignment))
-    if result.imu is not None:
-        gravity = gravity_from_imu(result.imu, alignment, rec=rec)
+    gravity, report["gravity_source"] = sidecar_gravity(result.phone_track, result.imu, alignment, rec)
     report["gravity_used"] = gravity is not None
     report["scale_used"] = scale_hint is not None
     result.sidecar = report

@@ -1,9 +1,10 @@
 """What the phone's sidecars give the scene: gravity, metric scale and pose priors for the tracker.
 
 The phone's world (ARKit: metres, +Y up) and the tracker's (arbitrary scale and gauge) are related by a
-similarity found from camera centres matched by frame (Umeyama). Gravity comes from the accelerometer,
-expressed in either world through that world's camera rotations; orientation (`core.orient`) takes it
-as `orient_scene(..., gravity=down)` and the scale as `ScaleHint(sidecar_cam_centres_m=...)`.
+similarity found from camera centres matched by frame (Umeyama). Gravity comes from the phone's world when
+the app aligns it with gravity (ARKit, ARCore), else from the IMU, expressed in either world through that
+world's camera rotations (`sidecar_gravity` picks); orientation (`core.orient`) takes it as
+`orient_scene(..., gravity=down)` and the scale as `ScaleHint(sidecar_cam_centres_m=...)`.
 """
 from __future__ import annotations
 
@@ -79,6 +80,29 @@ def scale_hint_centres(track, rec, alignment: Alignment | None = None) -> np.nda
     Umeyama scale and frames the phone lost still count."""
     m, _, _ = phone_from_tracker(track, rec, alignment)
     return rec.world_from_cv_cam[:, :3, 3] @ m[:3, :3].T + m[:3, 3]
+
+
+def sidecar_gravity(track, imu, alignment: Alignment, rec) -> tuple[np.ndarray | None, str | None]:
+    """Down (tracker world, unit) from the best source the sidecars hold, and the source's name.
+
+    In order: the phone world's own gravity axis ("phone_world": ARKit/ARCore poses), the IMU's gravity
+    column ("imu_gravity"), the accelerometer ("accelerometer"). The apps' visual-inertial odometry
+    estimates gravity and the accelerometer's bias over the whole session; a clip's worth of raw
+    accelerometer samples cannot separate the two, and a bias of 0.02 m/s² per axis alone tilts it by
+    0.2-0.4 deg on a 40-frame orbit (bench/results/sidecars.md).
+    """
+    if track is not None and track.world_up is not None and alignment.world_from_cv_cam is not None:
+        return gravity_from_phone_world(track, alignment, rec), "phone_world"
+    if imu is not None:
+        return gravity_from_imu(imu, alignment, rec=rec), "accelerometer" if imu.gravity is None else "imu_gravity"
+    return None, None
+
+
+def gravity_from_phone_world(track, alignment: Alignment, rec) -> np.ndarray:
+    """Down in the tracker's world from a phone world with a gravity-aligned axis (`PhoneTrack.world_up`)."""
+    if track.world_up is None:
+        raise SidecarError(f"{track.source or 'pose sidecar'}: its world is not aligned with gravity")
+    return rotation_tracker_from_phone(alignment, rec) @ -_unit(track.world_up)
 
 
 def gravity_from_imu(imu, alignment: Alignment, rec=None, imu_offset_s: float = 0.0,

@@ -8,6 +8,7 @@ bias, and a pose file that starts 0.1 s after the video.
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +20,8 @@ from core.errors import SidecarError
 from core.orient import ScaleHint, orient_scene
 from core.reconstruction import Reconstruction
 from core.sidecar_align import align_to_frames, align_track, angular_speed_from_gyro
-from core.sidecar_use import gravity_from_imu, metric_scale_from_phone, phone_pose_prior, scale_hint_centres
+from core.sidecar_use import (gravity_from_imu, metric_scale_from_phone, phone_pose_prior, scale_hint_centres,
+                              sidecar_gravity)
 from core.sidecars import load_capture, load_imu_csv, load_pose_file
 
 DATA = Path(__file__).resolve().parents[1] / "data"
@@ -125,6 +127,24 @@ def test_gravity_from_imu_in_phone_and_tracker_worlds(capture, truth, frame_time
     orientation = orient_scene(np.zeros((0, 3)), [], rec.world_from_cv_cam, gravity=down_rec)
     assert orientation.up_source == "gravity"
     assert _angle_deg(orientation.new_from_old[:3, :3] @ true_down, [0, 0, -1]) < 0.5
+
+
+def test_gravity_source_prefers_the_phone_worlds_gravity_axis(capture, truth, frame_times, tracker):
+    rec, tracker_from_clip = tracker
+    true_down = tracker_from_clip[:3, :3] @ [0.0, 0.0, -1.0]
+    al = align_track(capture.track, frame_times)
+    down, source = sidecar_gravity(capture.track, capture.imu, al, rec)
+    assert source == "phone_world" and _angle_deg(down, true_down) < 0.05
+    # the fixture's accelerometer has a bias the clip cannot separate from gravity: it is worse than the
+    # phone's own axis, and what a world without one gets
+    down_acc, source = sidecar_gravity(replace(capture.track, world_up=None), capture.imu, al, rec)
+    assert source == "accelerometer" and 0.1 < _angle_deg(down_acc, true_down) < 0.5
+    imu = load_imu_csv(FIXTURE / "imu.csv")
+    al_imu = align_to_frames(imu.timestamps_s, frame_times, offset_s=truth["imu_offset_s"])
+    assert sidecar_gravity(None, imu, al_imu, rec)[1] == "imu_gravity"
+    assert sidecar_gravity(None, None, al_imu, rec) == (None, None)
+    opencv_world = load_pose_file(FIXTURE / "poses.csv", convention="opencv")  # no gravity axis is known
+    assert sidecar_gravity(opencv_world, None, align_track(opencv_world, frame_times), rec) == (None, None)
 
 
 def test_metric_scale_from_phone_poses(capture, frame_times, tracker):
