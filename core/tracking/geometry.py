@@ -144,16 +144,34 @@ def refine_pose(X, xy, K, R, t) -> tuple[np.ndarray, np.ndarray]:
     return cv2.Rodrigues(rvec)[0], tvec.ravel()
 
 
-def refine_points(K, R, t, X, obs_cam, obs_pt, xy, iterations: int = 3, loss_scale_px: float = 1.0) -> np.ndarray:
+def refine_points(K, R, t, X, obs_cam, obs_pt, xy, iterations: int = 3, loss_scale_px: float = 1.0,
+                  chunk_rows: int = 65536) -> np.ndarray:
     """Structure-only least squares (poses fixed): every point is independent, so Gauss-Newton runs
     on all of them at once with a 3x3 system per point; Cauchy weights as in the bundle adjustment.
 
     R (C, 3, 3), t (C, 3) cam_from_world; obs_cam/obs_pt index them and X (P, 3); xy (N, 2) pixels.
     Points whose system is singular or that go behind a camera keep their input position.
+    The points are worked in runs of about chunk_rows observations: a row's Jacobians take ~400 bytes,
+    which over a whole clip's observations would make the peak memory grow with its length.
     """
+    X = np.array(X, np.float64)
+    obs_pt = np.asarray(obs_pt)
+    if len(obs_pt) <= chunk_rows:
+        return _refine_points(K, R, t, X, obs_cam, obs_pt, xy, iterations, loss_scale_px)
+    order = np.argsort(obs_pt, kind="stable")
+    ends = np.cumsum(np.bincount(obs_pt, minlength=len(X)))  # rows of points 0..p end at ends[p]
+    cuts = np.unique(np.searchsorted(ends, np.arange(chunk_rows, ends[-1], chunk_rows)))
+    for lo, hi in zip(np.concatenate([[0], cuts + 1]), np.concatenate([cuts + 1, [len(X)]])):
+        rows = order[(ends[lo - 1] if lo else 0):ends[hi - 1]] if hi > lo else order[:0]
+        if len(rows):
+            X[lo:hi] = _refine_points(K, R, t, X[lo:hi], obs_cam[rows], obs_pt[rows] - lo, xy[rows],
+                                      iterations, loss_scale_px)
+    return X
+
+
+def _refine_points(K, R, t, X, obs_cam, obs_pt, xy, iterations: int, loss_scale_px: float) -> np.ndarray:
     f = np.array([K[0, 0], K[1, 1]])
     c = np.array([K[0, 2], K[1, 2]])
-    X = np.array(X, np.float64)
     n_pts = len(X)
     for _ in range(iterations):
         Rn = R[obs_cam]

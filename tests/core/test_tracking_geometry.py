@@ -133,6 +133,10 @@ def test_structure_refinement_moves_points_onto_their_rays_despite_outliers():
     assert np.percentile(after, 95) < 0.04
     err = reprojection_errors(CAM, R, t, X1, oc, op, uv)
     assert np.median(err) < 0.35
+    # in runs of points (bounded memory), in any row order, to the same result
+    shuffle = rng.permutation(len(oc))
+    chunked = geometry.refine_points(CAM.K, R, t, X0, oc[shuffle], op[shuffle], uv[shuffle], chunk_rows=97)
+    assert np.allclose(chunked, X1, atol=1e-9)
 
 
 def test_structure_refinement_keeps_points_it_cannot_solve():
