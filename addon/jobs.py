@@ -158,7 +158,8 @@ def save_outputs(result: pipeline.CoreResult, out_dir: str | Path, save_blend: b
         outputs["blend"] = "scene.blend"
     report = build_report(ReportInputs(
         footage=result.footage, intrinsics=rec.intrinsics if rec is not None else result.intrinsics,
-        intrinsics_source="solved" if rec is not None else result.intrinsics_source,
+        intrinsics_source=("solved" if rec is not None and result.intrinsics_source != "capture"
+                           else result.intrinsics_source),
         version=extension_version(), frame_range=result.frame_range, reconstruction=rec,
         points_file=outputs["points"], orientation=result.orientation, planes=result.planes_report(),
         objects=result.objects_report(), occluders=[o.to_report() for o in result.occluders], sidecar=result.sidecar,

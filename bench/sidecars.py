@@ -99,13 +99,14 @@ def _angle_deg(a, b) -> float:
     return float(np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1.0, 1.0))))
 
 
-def _tracker(clip: Path):
-    """Our tracker's Reconstruction of the clip (tracked afresh: it is the code under test), or None with the reason."""
+def _tracker(video: Path, intrinsics):
+    """Our tracker's Reconstruction of the capture's video with its camera matrix held, as `process` tracks a
+    capture (tracked afresh: it is the code under test), or None with the reason."""
     from core.footage import open_footage
-    from core.tracking import track
+    from core.tracking import TrackOptions, track
 
     try:
-        return track(open_footage(clip / "clip.mp4")), None
+        return track(open_footage(video), TrackOptions(intrinsics=intrinsics)), None
     except Exception as exc:  # the benchmark reports any tracker failure instead of stopping
         return None, f"{type(exc).__name__}: {exc}"
 
@@ -135,7 +136,7 @@ def bench_clip(name: str, seed: int = 0) -> dict:
     res["phone_ate_m"] = ate(cap.track.world_from_cam, clip_cv)["rmse_m"]
     res["down_phone_err_deg"] = _angle_deg(gravity_from_imu(cap.imu, al), truth["down_phone_world"])
 
-    rec, failure = _tracker(clip)
+    rec, failure = _tracker(out / "stray" / "rgb.mp4", cap.intrinsics)
     res["tracker"] = failure or f"{len(rec.frames)} frames, mode {rec.mode}"
     if rec is not None:
         clip_from_rec = bench_umeyama(rec.world_from_cv_cam[:, :3, 3], clip_cv[rec.frames - 1, :3, 3])
@@ -241,7 +242,9 @@ def write_markdown(results: list[dict], path: Path) -> None:
                  f"{k} {v}" for k, v in results[0]["noise"].items()) + ".", "",
              "Targets: up within 0.3 deg (IMU gravity), metric scale within 1 % (phone poses vs our tracker), "
              "occluder voxel IoU >= 0.85 (4 mm voxels) against the ground-truth meshes, refined-track ATE <= 1/3 of "
-             "the raw phone poses' ATE and <= the image-only track's. ATE: camera-centre RMSE after a Sim(3) "
+             "the raw phone poses' ATE and <= the image-only track's. Our tracker holds the capture's camera matrix, as "
+             "`process` does (the simulated capture's camera_matrix.csv is the true one; a phone's factory calibration "
+             "is good to a fraction of a percent). ATE: camera-centre RMSE after a Sim(3) "
              "alignment to the truth (shape). Refined: our track bundle-adjusted with the phone's centres as "
              "priors (`core.sidecar_use.refine_with_phone_priors`, as `process` does with a capture); its metric "
              "RMSE is after a rigid alignment only, so it also measures the scale it took from the phone. Up: the "

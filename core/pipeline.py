@@ -132,6 +132,7 @@ def run_tracking(result: CoreResult, options: ProcessOptions, progress: Progress
     if options.threads:
         cv2.setNumThreads(options.threads)
     track_options = TrackOptions(frame_start=a, frame_end=b, focal_mm=options.focal_mm,
+                                 intrinsics=result.intrinsics if result.intrinsics_source == "capture" else None,
                                  proxy_max_side=options.proxy_max_side)
     key = cache.tracking_key(result.footage.path, asdict(track_options)) if options.cache_dir else None
     rec = cache.load_reconstruction(options.cache_dir, key) if key else None
@@ -423,6 +424,8 @@ def prepare(footage_path: str | Path, options: ProcessOptions) -> CoreResult:
     frame_range = resolve_frame_range(info, options.frames)
     intrinsics = Intrinsics.phone_default(info.width, info.height, options.focal_mm)
     source = "user_focal_mm" if options.focal_mm else "phone_default"
+    if capture is not None and not options.focal_mm:  # the phone's calibration, unless the user overrides it
+        intrinsics, source = capture.intrinsics, "capture"
     result = CoreResult(info, intrinsics, source, frame_range)
     if capture is not None:
         result.phone_track, result.imu, result.depth = capture.track, capture.imu, capture.depth

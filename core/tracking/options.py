@@ -3,6 +3,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from ..camera import Intrinsics
+
 
 @dataclass
 class TrackOptions:
@@ -10,12 +12,14 @@ class TrackOptions:
 
     focal_mm is the 35 mm-equivalent prior (None: the 26 mm phone default); proxy_max_side is
     the longer side of the downscaled frames the tracker works on (poses and intrinsics are
-    reported for the full resolution).
+    reported for the full resolution). intrinsics: a calibrated camera (a phone capture's camera matrix):
+    its focal length and principal point are used as given and not self-calibrated.
     """
 
     frame_start: int | None = None
     frame_end: int | None = None
     focal_mm: float | None = None
+    intrinsics: Intrinsics | None = None
     refine_focal: bool = True
     refine_distortion: bool = True
     proxy_max_side: int = 960

@@ -35,6 +35,7 @@ def track(info: FootageInfo, options: TrackOptions | None = None, progress=no_pr
     if end - start + 1 < 3:
         raise TrackingError(f"only {end - start + 1} frame(s) in {start}..{end}: at least 3 are needed to track")
     scale = min(1.0, opt.proxy_max_side / max(info.width, info.height))
+    prior = _prior_intrinsics(opt, info).scaled(scale)
 
     t0 = time.perf_counter()
     proxy_w, proxy_h = round(info.width * scale), round(info.height * scale)
@@ -64,8 +65,9 @@ def track(info: FootageInfo, options: TrackOptions | None = None, progress=no_pr
     ids, obs_frames, xy = fe.tracks.arrays()
     obs = Observations(ids, obs_frames, xy, fe.tracks.next_id)
     del ids, obs_frames, xy
-    prior = Intrinsics.phone_default(info.width, info.height, opt.focal_mm).scaled(scale)
     cam = CameraModel(prior.fx, prior.cx, prior.cy, 0.0, proxy_w, proxy_h)
+    refine_focal = opt.refine_focal and opt.intrinsics is None  # a calibrated camera is held as given
+    refine_distortion = opt.refine_distortion and opt.intrinsics is None
     long_side = max(proxy_w, proxy_h)
     keyframes = select_keyframes(obs, frames, opt.min_keyframe_parallax_frac * long_side, opt.max_keyframe_gap)
     if len(keyframes) < 2:
@@ -81,7 +83,7 @@ def track(info: FootageInfo, options: TrackOptions | None = None, progress=no_pr
     solve_progress = sub_progress(progress, 0.5, 0.98)
     if init is not None:
         settings = MapperSettings(opt.max_reprojection_px, opt.min_triangulation_angle_deg, opt.min_init_angle_deg,
-                                  opt.refine_focal, opt.refine_distortion, bundle_all_frames=opt.bundle_all_frames)
+                                  refine_focal, refine_distortion, bundle_all_frames=opt.bundle_all_frames)
         m = solve_full(obs, cam, keyframes, init, settings, solve_progress, should_cancel, warnings)
         rec = _full_reconstruction(m, fe, scale, info)
         moving = moving_tracks(m.obs, m.poses, m.cam, m.point_of_track >= 0)
@@ -97,13 +99,13 @@ def track(info: FootageInfo, options: TrackOptions | None = None, progress=no_pr
         rec.quality["mode_reason"] = (f"parallax: initialised on frames {init.frame_a} and {init.frame_b} "
                                       f"(median triangulation angle {init.view.median_angle_deg:.1f} deg)")
     else:
-        sol = solve_tripod(obs, cam, keyframes, opt.refine_focal, opt.refine_distortion, solve_progress,
+        sol = solve_tripod(obs, cam, keyframes, refine_focal, refine_distortion, solve_progress,
                            should_cancel, opt.tripod_max_error_px)
         if sol is None:
             raise TrackingError(f"not enough parallax for a 3D solve (best triangulation angle {best_angle:.2f} deg "
                                 f"< {opt.min_init_angle_deg} deg) and the motion is not a pure rotation")
         rec = _tripod_reconstruction(sol, obs, fe, scale, info)
-        rec.quality["focal_refined"] = bool(opt.refine_focal)
+        rec.quality["focal_refined"] = bool(refine_focal)
         rec.quality["mode_reason"] = (f"tripod: no keyframe pair reaches {opt.min_init_angle_deg} deg of parallax "
                                       f"(best {best_angle:.2f} deg); a pure rotation fits to {sol.mean_error_px / scale:.2f} px")
         warnings.append("rotation-only (tripod) solve: points lie at unit depth, no 3D layout")
@@ -129,10 +131,23 @@ def track(info: FootageInfo, options: TrackOptions | None = None, progress=no_pr
     return rec
 
 
+def _prior_intrinsics(opt: TrackOptions, info: FootageInfo) -> Intrinsics:
+    """The given calibrated camera (resized to the footage if its aspect matches), else the phone default."""
+    known = opt.intrinsics
+    if known is None:
+        return Intrinsics.phone_default(info.width, info.height, opt.focal_mm)
+    if (known.width, known.height) == (info.width, info.height):
+        return known
+    if known.width <= 0 or abs(known.height / known.width - info.height / info.width) > 0.01:
+        raise TrackingError(f"the given intrinsics are for {known.width}x{known.height} images, "
+                            f"not the {info.width}x{info.height} footage")
+    return known.scaled(info.width / known.width)
+
+
 def _full_intrinsics(cam: CameraModel, scale: float, info: FootageInfo, distortion: bool) -> Intrinsics:
-    base = Intrinsics.phone_default(info.width, info.height)
     model = "radial_k1" if distortion else "pinhole"
-    return Intrinsics(cam.f / scale, cam.f / scale, base.cx, base.cy, info.width, info.height, model, [cam.k1])
+    return Intrinsics(cam.f / scale, cam.f / scale, (cam.cx + 0.5) / scale - 0.5, (cam.cy + 0.5) / scale - 0.5,
+                      info.width, info.height, model, [cam.k1])
 
 
 def _to_full_px(xy: np.ndarray, scale: float) -> np.ndarray:

@@ -126,6 +126,7 @@ def test_phone_capture_folder_gives_gravity_and_metric_scale(cli, tmp_path):
     assert report["sidecar"]["phone_priors"]["prior_frames"] == 40  # the phone's poses entered the adjustment
     assert report["up"]["source"] == "gravity" and report["scale"]["source"] == "sidecar_poses"
     assert report["sidecar"]["gravity_source"] == "phone_world"  # ARKit's world is gravity-aligned
+    assert report["intrinsics"]["source"] == "capture"  # its camera matrix, held by the tracker
     planes = {label: max((p for p in report["planes"] if p["label"] == label), key=lambda p: p["inliers"])
               for label in ("floor", "table")}  # the best supported: sparse strays can form a thin "table"
     x, y, _ = np.mean(planes["table"]["polygon"], axis=0)  # compare both planes under the table's centre

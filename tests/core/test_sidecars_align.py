@@ -225,14 +225,18 @@ def test_gallery_fits_that_contradict_the_phone_scale_do_not_rescale_the_scene(m
     assert 0.2 < np.ptp(centres, axis=0).max() < 5.0  # a room-sized orbit in metres, not 20 times smaller
 
 def test_a_capture_refits_its_supports_to_the_depth_and_keeps_the_floor_at_zero():
-    """The sparse table plane of this 320 px capture is a centimetre off what the LiDAR measured; orientation
-    re-fits the supports to the depth maps (core.depth_planes) and reports how far each moved."""
+    """The sparse floor of this 320 px capture is a centimetre off what the LiDAR measured; orientation re-fits
+    the supports to the depth maps (core.depth_planes), reports how far each moved, and the table top ends
+    where it truly is, 0.75 m above the floor."""
     import core.pipeline as pipeline
 
     result = pipeline.run_core(FIXTURE / "stray", pipeline.ProcessOptions())
     refits = {r["label"]: r for r in result.sidecar["supports_from_depth"]}
-    assert "table" in refits and refits["table"]["depth_points"] > 1000 and abs(refits["table"]["shift_m"]) > 0.005
+    assert {"floor", "table"} <= set(refits) and min(r["depth_points"] for r in refits.values()) > 1000
+    assert abs(refits["floor"]["shift_m"]) > 0.005
     floor = next(p for p in result.planes if p.label == "floor")
     assert abs(floor.offset / floor.normal[2]) < 1e-9  # still at z = 0 under the origin
     table = next(p for p in result.planes if p.label == "table")
     assert np.abs(table.polygon @ table.normal + table.offset).max() < 1e-9  # its outline moved with it
+    x, y, _ = table.polygon.mean(axis=0)
+    assert abs(-(table.offset + table.normal[0] * x + table.normal[1] * y) / table.normal[2] - 0.75) < 0.003

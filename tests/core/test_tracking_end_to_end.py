@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
+from core.camera import Intrinsics
 from core.errors import TrackingError
 from core.footage import open_footage
 from core.tracking import TrackOptions, track
@@ -61,12 +62,14 @@ def look_at(eye, target) -> np.ndarray:
     return m
 
 
-def render(quads, cam_from_world: np.ndarray, f_px: float = F_PX, w: int = W, h: int = H, ss: int = 2) -> np.ndarray:
-    """BGR image of the scene (ss x supersampled, area-downsampled)."""
+def render(quads, cam_from_world: np.ndarray, f_px: float = F_PX, w: int = W, h: int = H, ss: int = 2,
+           principal_point=None) -> np.ndarray:
+    """BGR image of the scene (ss x supersampled, area-downsampled); principal point centred unless given."""
     ws, hs = w * ss, h * ss
+    cx, cy = principal_point or ((w - 1) / 2, (h - 1) / 2)
     u, v = np.meshgrid((np.arange(ws, dtype=np.float32) + 0.5) / ss - 0.5,
                        (np.arange(hs, dtype=np.float32) + 0.5) / ss - 0.5)
-    d_cam = np.stack([(u - (w - 1) / 2) / f_px, (v - (h - 1) / 2) / f_px, np.ones_like(u)], axis=-1)
+    d_cam = np.stack([(u - cx) / f_px, (v - cy) / f_px, np.ones_like(u)], axis=-1)
     R, t = cam_from_world[:3, :3], cam_from_world[:3, 3]
     d = d_cam @ R.astype(np.float32)  # world ray directions
     c = (-R.T @ t).astype(np.float32)
@@ -158,6 +161,23 @@ def test_orbit_is_solved_with_self_calibrated_focal(orbit, tmp_path):
     assert rec.observations[:, 2].max() < W and rec.observations[:, 3].max() < H
     assert len(rec.points_xyz) > 200 and np.median(rec.points_error_px) < 0.5
     assert rec.quality["moving_tracks"] == 0 and len(rec.moving_observations) == 0  # a still room
+
+
+def test_a_calibrated_camera_is_held_as_given(scene, tmp_path):
+    """A phone capture's camera matrix (here for 2x the footage's size, off-centre principal point): the
+    tracker uses it as is instead of self-calibrating from the 26 mm default."""
+    pp = ((W - 1) / 2 + 7.0, (H - 1) / 2 - 5.0)
+    poses = orbit_poses(16)
+    info = open_footage(write_sequence(tmp_path / "pp", [render(scene, p, principal_point=pp) for p in poses]))
+    given = Intrinsics(2 * F_PX, 2 * F_PX, 2 * pp[0] + 0.5, 2 * pp[1] + 0.5, 2 * W, 2 * H)
+    rec = track(info, TrackOptions(proxy_max_side=W, intrinsics=given))
+    assert not rec.quality["focal_refined"] and rec.quality["k1"] == 0.0
+    assert rec.intrinsics.fx == pytest.approx(F_PX) and (rec.intrinsics.cx, rec.intrinsics.cy) == pytest.approx(pp)
+    assert rec.quality["mean_reprojection_error_px"] < 0.5 and len(rec.frames) == 16
+    gt_c = np.array([-p[:3, :3].T @ p[:3, 3] for p in poses])
+    assert umeyama_ate(rec.world_from_cv_cam[:, :3, 3], gt_c) < 0.0025 * _path_length(poses)
+    with pytest.raises(TrackingError, match="not the 320x180 footage"):  # a camera matrix of other footage
+        track(info, TrackOptions(proxy_max_side=W, intrinsics=Intrinsics(F_PX, F_PX, 159.5, 119.5, 320, 240)))
 
 
 def test_an_object_moving_across_the_view_is_reported_and_kept_out_of_the_solve(orbit, tmp_path):
