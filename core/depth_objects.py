@@ -5,8 +5,9 @@ on an object to make one (walk_320's 320 px frames: none of its four objects; or
 the floor). A depth capture measures every object in every frame: points over a support's outline, between
 MIN_HEIGHT_M and MAX_HEIGHT_M above it, are binned in CELL_M cells; cells that at least MIN_FRAMES depth frames,
 and MIN_HIT_SHARE of the frames that see them, put a point in are grouped into connected parts, and the parts'
-boxes (nearby ones merged) are handed to depth fusion like a cluster's box. Points under another support's
-outline (a table's legs and underside, over the floor) and near a wall are left out.
+boxes (nearby ones merged) are handed to depth fusion: as the crops of the sparse clusters they fall in
+(`fusion_crops`), or as objects of their own where no cluster or fit covers them. Points under another
+support's outline (a table's legs and underside, over the floor) and near a wall are left out.
 """
 from __future__ import annotations
 
@@ -142,3 +143,18 @@ def _connected_parts(cells: np.ndarray) -> list[np.ndarray]:
     graph = coo_matrix((np.ones(len(src)), (src, dst)), shape=(len(cells), len(cells)))
     n, labels = connected_components(graph, directed=False)
     return [cells[labels == k] for k in range(n)]
+
+
+def fusion_crops(cluster_box, support, found: list, used: set, supports: dict) -> list:
+    """(support plane, box) crops to fuse an unknown cluster's occluders in: the objects the depth measured
+    inside the cluster's box (`found`: (support label, lo, hi); their indices are added to `used`), each in
+    its own tight box, since a sparse cluster often spans neighbours and stray points (orbit_320: one 0.7 m
+    cluster for a 7 cm can and a 14 cm box); else the cluster's own box on its support."""
+    mine = [k for k, (_, lo, hi) in enumerate(found) if k not in used and boxes_overlap((lo, hi), cluster_box)]
+    used.update(mine)
+    return [(supports[found[k][0]], tuple(found[k][1:])) for k in mine] or [(support, cluster_box)]
+
+
+def boxes_overlap(a, b) -> bool:
+    """Whether boxes a and b, each (lo, hi), share a point."""
+    return bool(np.all(np.asarray(a[0]) <= b[1]) and np.all(np.asarray(a[1]) >= b[0]))

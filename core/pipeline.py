@@ -24,7 +24,7 @@ from .densify import boxes_above_supports, densify_regions, with_dense_points
 from .fitting import fit_gallery, scene_scale_m_per_unit
 from .gallery import Gallery
 from .depth_fusion import lazy_maps
-from .depth_objects import object_boxes
+from .depth_objects import boxes_overlap, fusion_crops, object_boxes
 from .depth_occluders import MAX_OBJECT_M, depth_cameras, fused_object_occluders
 from .depth_planes import refit_supports
 from .occluders import dilate, gallery_occluder, plane_occluder, under_outline, unknown_object_occluder
@@ -292,6 +292,8 @@ def run_occluders(result: CoreResult, options: ProcessOptions) -> None:
     points = result.reconstruction.points_xyz
     sight_lines = _sight_lines(result.reconstruction)
     depth = _depth_cameras(result, result.reconstruction, reasons)
+    found = _depth_objects(result, depth) if depth is not None else []  # (support label, lo, hi) per object
+    used: set[int] = set()
     for i, obj in enumerate(result.objects):
         if obj.gallery_id is not None:
             entry = result.gallery.get(obj.gallery_id)
@@ -303,10 +305,12 @@ def run_occluders(result: CoreResult, options: ProcessOptions) -> None:
             fused = []
             if depth is not None and obj.bbox_world is not None:
                 cameras, m_per_unit = depth
-                fused = fused_object_occluders(result.depth, cameras, obj.bbox_world,
-                                               None if support is None else (support.normal, support.offset),
-                                               m_per_unit, f"Unknown {i}", reasons,
-                                               [(p.normal, p.offset) for p in result.planes])
+                crops = fusion_crops(obj.bbox_world, support, found, used, supports)
+                for j, (on, box) in enumerate(crops):
+                    fused += fused_object_occluders(result.depth, cameras, box,
+                                                    None if on is None else (on.normal, on.offset), m_per_unit,
+                                                    f"Unknown {i}" + (f".{j}" if len(crops) > 1 else ""), reasons,
+                                                    [(p.normal, p.offset) for p in result.planes])
             occluders += [dilate(occ, dilation_m) for occ in fused]
             if not fused:
                 own = points[obj.point_indices]
@@ -320,7 +324,8 @@ def run_occluders(result: CoreResult, options: ProcessOptions) -> None:
                 if occ is not None:
                     occluders.append(occ)
     if depth is not None:
-        occluders += _depth_found_occluders(result, depth, occluders, dilation_m, reasons)
+        unused = [box for k, box in enumerate(found) if k not in used]
+        occluders += _depth_found_occluders(result, depth, unused, occluders, dilation_m, reasons)
     result.occluders = occluders
     status = "done" if occluders else "degraded"
     reason = "; ".join(reasons) if reasons else ("" if occluders else "nothing to occlude: no walls or objects found")
@@ -335,11 +340,18 @@ def _sight_lines(rec, max_lines: int = 40000) -> tuple[np.ndarray, np.ndarray]:
     return rec.world_from_cv_cam[index[ok], :3, 3], rec.points_xyz[obs[ok, 0].astype(np.int64)]
 
 
-def _depth_found_occluders(result: CoreResult, depth, built: list, dilation_m: float, reasons: list[str]) -> list:
-    """Occluders fused for the objects the depth maps show on a support that no cluster or fit covers
-    (core.depth_objects): the sparse cloud can miss an object the LiDAR measured in every frame."""
+def _depth_objects(result: CoreResult, depth) -> list:
+    """(support label, lo, hi) of each object the depth maps show standing on a floor or table (core.depth_objects)."""
     cameras, m_per_unit = depth
     depths, confidences = lazy_maps(result.depth)
+    return object_boxes(result.planes, depths, confidences, result.depth.intrinsics, cameras, m_per_unit)
+
+
+def _depth_found_occluders(result: CoreResult, depth, found: list, built: list, dilation_m: float,
+                           reasons: list[str]) -> list:
+    """Occluders fused for the objects the depth maps show (`found`, see _depth_objects) that no cluster or fit
+    covers: the sparse cloud can miss an object the LiDAR measured in every frame."""
+    cameras, m_per_unit = depth
     taken = [(o.vertices.min(axis=0), o.vertices.max(axis=0)) for o in built if o.kind != "plane" and len(o.vertices)]
     taken += [o.bbox_world for o in result.objects if o.bbox_world is not None]
     # a scatter of stray points clustered over metres is no object: it does not hide what depth found
@@ -347,9 +359,8 @@ def _depth_found_occluders(result: CoreResult, depth, built: list, dilation_m: f
     supports = {p.label: p for p in result.planes if p.label in ("floor", "table")}
     planes = [(p.normal, p.offset) for p in result.planes]
     out = []
-    for k, (label, lo, hi) in enumerate(object_boxes(result.planes, depths, confidences, result.depth.intrinsics,
-                                                     cameras, m_per_unit)):
-        if any(np.all(lo <= t_hi) and np.all(hi >= t_lo) for t_lo, t_hi in taken):
+    for k, (label, lo, hi) in enumerate(found):
+        if any(boxes_overlap((lo, hi), t) for t in taken):
             continue
         support = supports[label]
         for occ in fused_object_occluders(result.depth, cameras, (lo, hi), (support.normal, support.offset),

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.depth_objects import object_boxes
+from core.depth_objects import fusion_crops, object_boxes
 from core.planes import Plane
 from tests.core.test_depth_fusion import BOX_HI, BOX_LO, INTR, _look_at, _ray_cast
 
@@ -61,3 +61,20 @@ def test_range_noise_on_an_empty_floor_and_a_wall_finds_nothing():
     # the noise of a floor 3 m away (12 mm) puts points 1-4 cm above it in a few frames at every spot, never
     # in most of the frames that see the spot
     assert object_boxes([FLOOR, WALL], depths, None, INTR, poses, 1.0) == []
+
+
+def test_a_cluster_spanning_strays_is_fused_in_the_depth_boxes_inside_it():
+    """A sparse cluster's box often spans its neighbours and stray points: the occluder is fused in the tight
+    box of each object the depth measured inside it, each such box used once, else in the cluster's own box."""
+    rng = np.random.default_rng(6)
+    poses = _poses()
+    found = object_boxes([FLOOR], [_noisy(_ray_cast(p), rng) for p in poses], None, INTR, poses, 1.0)
+    cluster = (np.array([-0.6, -0.6, 0.0]), np.array([0.6, 0.6, 0.3]))  # the box and half a metre of strays
+    used: set[int] = set()
+    crops = fusion_crops(cluster, FLOOR, found, used, {"floor": FLOOR})
+    assert used == {0} and len(crops) == 1 and crops[0][0] is FLOOR
+    assert np.allclose(crops[0][1][0], found[0][1]) and np.allclose(crops[0][1][1], found[0][2])
+    # another cluster over the same spot does not fuse the same object twice; it keeps its own box
+    assert fusion_crops(cluster, FLOOR, found, used, {"floor": FLOOR}) == [(FLOOR, cluster)]
+    elsewhere = (np.array([2.0, 2.0, 0.0]), np.array([2.2, 2.2, 0.1]))
+    assert fusion_crops(elsewhere, None, found, set(), {"floor": FLOOR}) == [(None, elsewhere)]
