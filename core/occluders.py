@@ -384,6 +384,36 @@ def carve_seen_through(cells: np.ndarray, cell_height: np.ndarray, origin_xy: np
 MIN_BAND_POINTS = 6
 
 
+#: Footprint cells closer than this (metres) are one object's when its footprint is filled to a hull, which
+#: it is when its cells cover less than HOLLOW_SHARE of that hull.
+HULL_LINK_M = 0.03
+HOLLOW_SHARE = 0.5
+
+
+def _hull_filled(cells: np.ndarray, link: int) -> np.ndarray:
+    """Each hollow group of footprint cells (within `link` cells of each other) filled to its convex hull.
+
+    A sparse cloud puts an object's points on its silhouettes and texture edges, so its footprint can come
+    out as arcs around an empty middle (orbit_960d's capsule: 7 % of its volume), which closing cannot join
+    without merging neighbours: an occluder with holes leaks, and a virtual object dropped on it falls
+    through. Objects standing on a table are mostly convex in plan; a concave one gets a conservative
+    footprint, which the cameras' sight lines then carve (`carve_seen_through`). Solid footprints (a dense
+    cloud) are kept as they are."""
+    disk = np.hypot(*np.mgrid[-link:link + 1, -link:link + 1]) <= link
+    labels, parts = ndimage.label(ndimage.binary_dilation(cells, structure=disk))
+    filled = cells.copy()
+    canvas = np.zeros(cells.shape, np.uint8)
+    for part in range(1, parts + 1):
+        rc = np.argwhere(cells & (labels == part))
+        if len(rc) < 3:
+            continue
+        canvas[:] = 0
+        cv2.fillConvexPoly(canvas, cv2.convexHull(rc[:, ::-1].astype(np.int32)), 1)
+        if len(rc) < HOLLOW_SHARE * canvas.sum():
+            filled |= canvas.astype(bool)
+    return filled
+
+
 def _bands(cells: np.ndarray, depth_m: np.ndarray, count: np.ndarray, max_width_m: float, cell_m: float,
            min_points: int) -> np.ndarray:
     """The cells of a footprint that lie in a band: within max_width_m of its edge wherever they are, in a
@@ -561,7 +591,7 @@ def unknown_object_occluder(points_xyz: np.ndarray, support_plane, up: np.ndarra
     compensation = min(2.0 * noise_m, 0.5 * float(depth.max()))
     keep_depth = compensation + 0.5 * cell_m
     cells = cells & ((depth >= keep_depth) | _bands(cells, depth, count, 2.0 * keep_depth, cell_m, MIN_BAND_POINTS))
-    cells = _clear_diagonal_contacts(cells)
+    cells = _clear_diagonal_contacts(_hull_filled(cells, max(1, int(np.ceil(HULL_LINK_M / cell_m)))))
     # Heights everywhere from the nearest occupied cell, then a median wide enough to remove the plateau a
     # single stray point leaves after the maximum filter.
     _, (ni, nj) = ndimage.distance_transform_edt(~occupied, return_indices=True)

@@ -270,3 +270,20 @@ def test_columns_the_cameras_saw_through_are_cut_below_the_sight_lines():
     probes = np.array([[0.375, -0.1, 0.05], [0.375, -0.1, 0.02], [0.25, -0.1, 0.05]])
     assert inside(plain, probes).tolist() == [True, True, True]
     assert inside(cut, probes).tolist() == [False, True, True]
+
+
+def test_a_can_known_from_its_rim_and_a_few_edges_gets_a_solid_occluder():
+    """A sparse cloud sees a can's top rim and a few vertical texture edges, nothing of its middle: the
+    footprint's arcs are filled to their hull, so the occluder is a solid can, not a ring that leaks."""
+    rng = np.random.default_rng(3)
+    radius, height, centre = 0.05, 0.12, np.array([0.3, -0.1])
+    a = rng.uniform(0, 2 * np.pi, 80)
+    rim = np.column_stack([centre + radius * np.column_stack([np.cos(a), np.sin(a)]), np.full(80, height)])
+    edges = [np.column_stack([np.tile(centre + radius * np.array([np.cos(b), np.sin(b)]), (15, 1)),
+                              np.linspace(0.01, height, 15)]) for b in np.linspace(0, 2 * np.pi, 7)[:-1]]
+    points = np.concatenate([rim, *edges]) + rng.normal(0.0, 0.001, (80 + 6 * 15, 3))
+    occ = unknown_object_occluder(points, (UP, 0.0), UP, name="can")
+    mesh = assert_closed(occ)
+    true_volume = np.pi * radius ** 2 * height
+    assert 0.75 * true_volume < mesh.volume < 1.15 * true_volume  # a ring of its arcs alone holds under a third
+    assert inside(occ, np.array([[*centre, 0.5 * height]]))[0]
