@@ -28,12 +28,13 @@ PARENT = "orbit_960"
 
 
 def ping_pong(frames: int) -> Path:
-    """orbit_960 forwards, backwards, forwards... cut at `frames` frames (cached)."""
+    """orbit_960 forwards, backwards, forwards... cut at `frames` frames (cached until orbit_960 is re-rendered)."""
     out = CLIPS_DIR / f"{PARENT}_pingpong_{frames}" / "clip.mp4"
-    if out.exists():
-        return out
     source = ensure_clip(PARENT, FULL_CLIPS[PARENT]) / "clip.mp4"
+    if out.exists() and out.stat().st_mtime >= source.stat().st_mtime:
+        return out
     cap = cv2.VideoCapture(str(source))
+    fps = cap.get(cv2.CAP_PROP_FPS) or 30.0
     images = []
     while True:
         ok, img = cap.read()
@@ -45,7 +46,7 @@ def ping_pong(frames: int) -> Path:
     out.parent.mkdir(parents=True, exist_ok=True)
     h, w = images[0].shape[:2]
     tmp = out.with_suffix(".partial.mp4")
-    writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (w, h))
+    writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
     for k in range(frames):
         writer.write(there_and_back[k % len(there_and_back)])
     writer.release()
@@ -73,6 +74,11 @@ def main(argv=None) -> int:
     for i, (n, registered, wall, peak, error) in enumerate(rows):
         slope = "–" if i == 0 else f"{(peak - rows[i - 1][3]) / (n - rows[i - 1][0]):.3f}"
         lines.append(f"| {n} | {registered}{' (' + error + ')' if error else ''} | {wall:.1f} | {peak:.0f} | {slope} |")
+    if len(rows) > 1:
+        slope = (rows[-1][3] - rows[-2][3]) / (rows[-1][0] - rows[-2][0])
+        lines += ["", f"Between the last two lengths the peak grows by {slope:.3f} MB per frame: "
+                      + ("bounded (target met)." if slope < 0.01 else "not bounded (target missed): every observation "
+                         "is kept in memory for the whole clip.")]
     RESULTS.mkdir(parents=True, exist_ok=True)
     write_text(RESULTS / "tracking_memory.md", "\n".join(lines) + "\n")
     return 0

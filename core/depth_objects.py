@@ -146,13 +146,20 @@ def _connected_parts(cells: np.ndarray) -> list[np.ndarray]:
 
 
 def fusion_crops(cluster_box, support, found: list, used: set, supports: dict) -> list:
-    """(support plane, box) crops to fuse an unknown cluster's occluders in: the objects the depth measured
-    inside the cluster's box (`found`: (support label, lo, hi); their indices are added to `used`), each in
-    its own tight box, since a sparse cluster often spans neighbours and stray points (orbit_320: one 0.7 m
-    cluster for a 7 cm can and a 14 cm box); else the cluster's own box on its support."""
-    mine = [k for k, (_, lo, hi) in enumerate(found) if k not in used and boxes_overlap((lo, hi), cluster_box)]
+    """(support plane, box) crops to fuse an unknown cluster's occluders in.
+
+    The objects the depth measured inside the cluster's box (`found`: (support label, lo, hi)), each in its own
+    tight box, since a sparse cluster often spans neighbours and stray points (orbit_320: one 0.7 m cluster
+    for a 7 cm can and a 14 cm box); their indices are added to `used`, and boxes an earlier cluster took are
+    not fused again (an empty list: everything the depth found there has its occluder). Parts of the cluster
+    the depth found nothing at (an object under MIN_HEIGHT_M) get no crop. The cluster's own box on its
+    support when the depth found nothing inside it at all."""
+    inside = [k for k, (_, lo, hi) in enumerate(found) if boxes_overlap((lo, hi), cluster_box)]
+    if not inside:
+        return [(support, cluster_box)]
+    mine = [k for k in inside if k not in used]
     used.update(mine)
-    return [(supports[found[k][0]], tuple(found[k][1:])) for k in mine] or [(support, cluster_box)]
+    return [(supports[found[k][0]], tuple(found[k][1:])) for k in mine]
 
 
 def boxes_overlap(a, b) -> bool:

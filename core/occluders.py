@@ -384,14 +384,14 @@ def carve_seen_through(cells: np.ndarray, cell_height: np.ndarray, origin_xy: np
 MIN_BAND_POINTS = 6
 
 
-#: Footprint cells closer than this (metres) are one object's when its footprint is filled to a hull, which
-#: it is when its cells cover less than HOLLOW_SHARE of that hull.
+#: Each footprint cell's reach (metres) when its footprint is filled to a hull: cells up to twice this apart
+#: are one object's. A group is filled when its cells cover less than HOLLOW_SHARE of its hull.
 HULL_LINK_M = 0.03
 HOLLOW_SHARE = 0.5
 
 
 def _hull_filled(cells: np.ndarray, link: int) -> np.ndarray:
-    """Each hollow group of footprint cells (within `link` cells of each other) filled to its convex hull.
+    """Each hollow group of footprint cells (cells whose discs of `link` cells touch) filled to its convex hull.
 
     A sparse cloud puts an object's points on its silhouettes and texture edges, so its footprint can come
     out as arcs around an empty middle (orbit_960d's capsule: 7 % of its volume), which closing cannot join

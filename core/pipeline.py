@@ -25,7 +25,7 @@ from .fitting import fit_gallery, scene_scale_m_per_unit
 from .gallery import Gallery
 from .depth_fusion import lazy_maps
 from .depth_objects import boxes_overlap, fusion_crops, object_boxes
-from .depth_occluders import MAX_OBJECT_M, depth_cameras, fused_object_occluders
+from .depth_occluders import depth_cameras, fused_object_occluders
 from .depth_planes import refit_supports
 from .occluders import dilate, gallery_occluder, plane_occluder, under_outline, unknown_object_occluder
 from .orient import ScaleHint, orient_scene, relabel_planes, transform_plane
@@ -306,6 +306,8 @@ def run_occluders(result: CoreResult, options: ProcessOptions) -> None:
             if depth is not None and obj.bbox_world is not None:
                 cameras, m_per_unit = depth
                 crops = fusion_crops(obj.bbox_world, support, found, used, supports)
+                if not crops:
+                    continue  # what depth found inside it was fused for an earlier cluster
                 for j, (on, box) in enumerate(crops):
                     fused += fused_object_occluders(result.depth, cameras, box,
                                                     None if on is None else (on.normal, on.offset), m_per_unit,
@@ -324,7 +326,7 @@ def run_occluders(result: CoreResult, options: ProcessOptions) -> None:
                 if occ is not None:
                     occluders.append(occ)
     if depth is not None:
-        unused = [box for k, box in enumerate(found) if k not in used]
+        unused = {k: box for k, box in enumerate(found) if k not in used}
         occluders += _depth_found_occluders(result, depth, unused, occluders, dilation_m, reasons)
     result.occluders = occluders
     status = "done" if occluders else "degraded"
@@ -349,17 +351,15 @@ def _depth_objects(result: CoreResult, depth) -> list:
 
 def _depth_found_occluders(result: CoreResult, depth, found: list, built: list, dilation_m: float,
                            reasons: list[str]) -> list:
-    """Occluders fused for the objects the depth maps show (`found`, see _depth_objects) that no cluster or fit
-    covers: the sparse cloud can miss an object the LiDAR measured in every frame."""
+    """Occluders fused for the objects the depth maps show (`found`: index → box, see _depth_objects) that no
+    cluster or fit covers: the sparse cloud can miss an object the LiDAR measured in every frame."""
     cameras, m_per_unit = depth
+    # what a fitted object's occluder covers is that object (the clusters took the depth objects inside them)
     taken = [(o.vertices.min(axis=0), o.vertices.max(axis=0)) for o in built if o.kind != "plane" and len(o.vertices)]
-    taken += [o.bbox_world for o in result.objects if o.bbox_world is not None]
-    # a scatter of stray points clustered over metres is no object: it does not hide what depth found
-    taken = [(lo, hi) for lo, hi in taken if float(np.max(np.subtract(hi, lo))) * m_per_unit <= MAX_OBJECT_M]
     supports = {p.label: p for p in result.planes if p.label in ("floor", "table")}
     planes = [(p.normal, p.offset) for p in result.planes]
     out = []
-    for k, (label, lo, hi) in enumerate(found):
+    for k, (label, lo, hi) in found.items():
         if any(boxes_overlap((lo, hi), t) for t in taken):
             continue
         support = supports[label]

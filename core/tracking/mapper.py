@@ -345,7 +345,7 @@ def select_intrinsics(m: Map, prior: CameraModel, frames: list[int], focal_gain:
     rows = rows[np.isin(m.point_of_track[m.obs.track[rows]], subset)]
     cap = 3.0 * s.max_reprojection_px
     span = view_span_deg(m, frames)
-    candidates = [("prior", replace(prior, k1=0.0), False, False, 0.0)]
+    candidates = [("prior", prior, False, False, 0.0)]  # as given: k1 = 0 unless a calibrated camera holds one
     if s.refine_focal:
         candidates.append(("focal", replace(m.cam, k1=0.0), True, False, focal_gain))
         if s.refine_k1:

@@ -13,7 +13,8 @@ class TrackOptions:
     focal_mm is the 35 mm-equivalent prior (None: the 26 mm phone default); proxy_max_side is
     the longer side of the downscaled frames the tracker works on (poses and intrinsics are
     reported for the full resolution). intrinsics: a calibrated camera (a phone capture's camera matrix):
-    its focal length and principal point are used as given and not self-calibrated.
+    its focal length, principal point and radial_k1 term are used as given and not self-calibrated
+    (square pixels and pinhole or radial_k1 only: that is the tracker's camera model).
     """
 
     frame_start: int | None = None

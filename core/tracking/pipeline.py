@@ -36,6 +36,7 @@ def track(info: FootageInfo, options: TrackOptions | None = None, progress=no_pr
         raise TrackingError(f"only {end - start + 1} frame(s) in {start}..{end}: at least 3 are needed to track")
     scale = min(1.0, opt.proxy_max_side / max(info.width, info.height))
     prior = _prior_intrinsics(opt, info).scaled(scale)
+    k1 = _held_k1(prior)
 
     t0 = time.perf_counter()
     proxy_w, proxy_h = round(info.width * scale), round(info.height * scale)
@@ -65,7 +66,7 @@ def track(info: FootageInfo, options: TrackOptions | None = None, progress=no_pr
     ids, obs_frames, xy = fe.tracks.arrays()
     obs = Observations(ids, obs_frames, xy, fe.tracks.next_id)
     del ids, obs_frames, xy
-    cam = CameraModel(prior.fx, prior.cx, prior.cy, 0.0, proxy_w, proxy_h)
+    cam = CameraModel(prior.fx, prior.cx, prior.cy, k1, proxy_w, proxy_h)
     refine_focal = opt.refine_focal and opt.intrinsics is None  # a calibrated camera is held as given
     refine_distortion = opt.refine_distortion and opt.intrinsics is None
     long_side = max(proxy_w, proxy_h)
@@ -142,6 +143,19 @@ def _prior_intrinsics(opt: TrackOptions, info: FootageInfo) -> Intrinsics:
         raise TrackingError(f"the given intrinsics are for {known.width}x{known.height} images, "
                             f"not the {info.width}x{info.height} footage")
     return known.scaled(info.width / known.width)
+
+
+def _held_k1(intr: Intrinsics) -> float:
+    """The radial term of a calibrated camera the tracker can hold (pinhole or radial_k1, square pixels)."""
+    if abs(intr.fx / intr.fy - 1.0) > 0.01:
+        raise TrackingError(f"the given intrinsics have non-square pixels (fx {intr.fx:.1f}, fy {intr.fy:.1f} px): "
+                            "the tracker models one focal length")
+    if intr.distortion_model == "pinhole":
+        return 0.0
+    if intr.distortion_model == "radial_k1":
+        return float(intr.distortion_params[0])
+    raise TrackingError(f"the given intrinsics' {intr.distortion_model} distortion cannot be held "
+                        "(the tracker models pinhole or radial_k1)")
 
 
 def _full_intrinsics(cam: CameraModel, scale: float, info: FootageInfo, distortion: bool) -> Intrinsics:

@@ -74,7 +74,8 @@ def test_a_cluster_spanning_strays_is_fused_in_the_depth_boxes_inside_it():
     crops = fusion_crops(cluster, FLOOR, found, used, {"floor": FLOOR})
     assert used == {0} and len(crops) == 1 and crops[0][0] is FLOOR
     assert np.allclose(crops[0][1][0], found[0][1]) and np.allclose(crops[0][1][1], found[0][2])
-    # another cluster over the same spot does not fuse the same object twice; it keeps its own box
-    assert fusion_crops(cluster, FLOOR, found, used, {"floor": FLOOR}) == [(FLOOR, cluster)]
+    # another cluster over the same object does not fuse it twice: nothing is left for it to fuse
+    assert fusion_crops(cluster, FLOOR, found, used, {"floor": FLOOR}) == []
+    # a cluster where the depth found nothing keeps its own box
     elsewhere = (np.array([2.0, 2.0, 0.0]), np.array([2.2, 2.2, 0.1]))
     assert fusion_crops(elsewhere, None, found, set(), {"floor": FLOOR}) == [(None, elsewhere)]

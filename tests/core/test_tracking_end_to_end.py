@@ -178,6 +178,13 @@ def test_a_calibrated_camera_is_held_as_given(scene, tmp_path):
     assert umeyama_ate(rec.world_from_cv_cam[:, :3, 3], gt_c) < 0.0025 * _path_length(poses)
     with pytest.raises(TrackingError, match="not the 320x180 footage"):  # a camera matrix of other footage
         track(info, TrackOptions(proxy_max_side=W, intrinsics=Intrinsics(F_PX, F_PX, 159.5, 119.5, 320, 240)))
+    with pytest.raises(TrackingError, match="non-square pixels"):
+        track(info, TrackOptions(intrinsics=Intrinsics(F_PX, 1.05 * F_PX, *pp, W, H)))
+    with pytest.raises(TrackingError, match="radial_k1k2 distortion cannot be held"):
+        track(info, TrackOptions(intrinsics=Intrinsics(F_PX, F_PX, *pp, W, H, "radial_k1k2", [0.01, 0.0])))
+    # a radial term is held too (a small one: the renders have none)
+    held = track(info, TrackOptions(proxy_max_side=W, intrinsics=Intrinsics(F_PX, F_PX, *pp, W, H, "radial_k1", [0.002])))
+    assert held.intrinsics.distortion_model == "radial_k1" and held.quality["k1"] == pytest.approx(0.002)
 
 
 def test_an_object_moving_across_the_view_is_reported_and_kept_out_of_the_solve(orbit, tmp_path):

@@ -133,10 +133,17 @@ def test_structure_refinement_moves_points_onto_their_rays_despite_outliers():
     assert np.percentile(after, 95) < 0.04
     err = reprojection_errors(CAM, R, t, X1, oc, op, uv)
     assert np.median(err) < 0.35
-    # in runs of points (bounded memory), in any row order, to the same result
+    # in runs of points (bounded memory), in any row order, to the same result; points without rows (the first,
+    # the last, some between) stay where they are
     shuffle = rng.permutation(len(oc))
-    chunked = geometry.refine_points(CAM.K, R, t, X0, oc[shuffle], op[shuffle], uv[shuffle], chunk_rows=97)
-    assert np.allclose(chunked, X1, atol=1e-9)
+    for chunk_rows in (1, 97):
+        chunked = geometry.refine_points(CAM.K, R, t, X0, oc[shuffle], op[shuffle], uv[shuffle], chunk_rows=chunk_rows)
+        assert np.allclose(chunked, X1, atol=1e-9)
+    unseen = np.isin(op, [0, 7, 150, len(X) - 1])
+    sparse = geometry.refine_points(CAM.K, R, t, X0, oc[~unseen], op[~unseen], uv[~unseen], chunk_rows=50)
+    assert np.array_equal(sparse[[0, 7, 150, len(X) - 1]], X0[[0, 7, 150, len(X) - 1]])
+    assert np.allclose(np.delete(sparse, [0, 7, 150, len(X) - 1], axis=0), np.delete(X1, [0, 7, 150, len(X) - 1], axis=0),
+                       atol=1e-9)
 
 
 def test_structure_refinement_keeps_points_it_cannot_solve():
