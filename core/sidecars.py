@@ -370,6 +370,10 @@ def load_capture(folder) -> "Capture":
     if not is_capture_folder(folder):
         raise SidecarError(f"{folder}: not a capture folder (rgb.mp4 and odometry.csv are required)")
     info = open_footage(folder / "rgb.mp4")
+    if info.rotation_deg:
+        raise SidecarError(f"{folder / 'rgb.mp4'}: the video carries a {info.rotation_deg} deg rotation; the capture's "
+                           "poses and camera matrix are in the camera sensor's frame, and rotated captures are not "
+                           "supported (re-export the video unrotated)")
     size = (info.width, info.height)
     track = _track_from_table(read_table(folder / "odometry.csv"), "arkit", None, "s",
                               f"{folder / 'odometry.csv'} (Stray Scanner, ARKit)", size)

@@ -5,6 +5,8 @@ carries truth.json: the phone world's transform from the clip world and each fil
 """
 from __future__ import annotations
 
+from dataclasses import replace
+
 import json
 import shutil
 from pathlib import Path
@@ -170,8 +172,15 @@ def _copy_stray(tmp_path: Path) -> Path:
     return dst
 
 
-def test_bad_capture_folders(tmp_path):
+def test_bad_capture_folders(tmp_path, monkeypatch):
     folder = _copy_stray(tmp_path)
+    import core.footage
+
+    real_open = core.footage.open_footage
+    monkeypatch.setattr(core.footage, "open_footage", lambda path: replace(real_open(path), rotation_deg=90))
+    with pytest.raises(SidecarError, match="90 deg rotation.*sensor's frame"):  # a portrait phone video
+        load_capture(folder)
+    monkeypatch.setattr(core.footage, "open_footage", real_open)
     cv2.imwrite(str(folder / "depth" / "000002.png"), np.full((240, 320), 1000, np.uint16))
     with pytest.raises(SidecarError, match=r"000002.png: 320x240 depth map, the others are 256x192"):
         load_capture(folder)
