@@ -349,12 +349,12 @@ def _depth_objects(result: CoreResult, depth) -> list:
     return object_boxes(result.planes, depths, confidences, result.depth.intrinsics, cameras, m_per_unit)
 
 
-def _depth_found_occluders(result: CoreResult, depth, found: list, built: list, dilation_m: float,
+def _depth_found_occluders(result: CoreResult, depth, found: dict, built: list, dilation_m: float,
                            reasons: list[str]) -> list:
     """Occluders fused for the objects the depth maps show (`found`: index → box, see _depth_objects) that no
     cluster or fit covers: the sparse cloud can miss an object the LiDAR measured in every frame."""
     cameras, m_per_unit = depth
-    # what a fitted object's occluder covers is that object (the clusters took the depth objects inside them)
+    # what an occluder already covers (a fit's, a cluster's) is that object's
     taken = [(o.vertices.min(axis=0), o.vertices.max(axis=0)) for o in built if o.kind != "plane" and len(o.vertices)]
     supports = {p.label: p for p in result.planes if p.label in ("floor", "table")}
     planes = [(p.normal, p.offset) for p in result.planes]
