@@ -17,7 +17,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from .camera import Intrinsics
+from .camera import Intrinsics, project
 from .depth_fusion import spread_frames
 from .depth_planes import depth_world_points, outline_mask
 from .planes import Plane
@@ -92,7 +92,7 @@ def _merged(boxes: list, gap: float) -> list:
         for i in range(len(boxes)):
             for j in range(i + 1, len(boxes)):
                 (la, lo_a, hi_a), (lb, lo_b, hi_b) = boxes[i], boxes[j]
-                if la == lb and np.all(lo_a <= hi_b + gap) and np.all(lo_b <= hi_a + gap):
+                if la == lb and boxes_overlap((lo_a - gap, hi_a + gap), (lo_b, hi_b)):
                     boxes[i] = (la, np.minimum(lo_a, lo_b), np.maximum(hi_a, hi_b))
                     del boxes[j]
                     joined = True
@@ -108,13 +108,11 @@ def _views_seeing(points: np.ndarray, depths: list, intr: Intrinsics, cameras: l
     count = np.zeros(len(points), np.int64)
     for depth, cam in zip(depths, cameras):
         cam_from_world = np.linalg.inv(np.asarray(cam, float))
-        pc = points @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
-        z_m = pc[:, 2] * m_per_unit
-        front = z_m > 1e-6
-        u = np.full(len(points), -1)
-        v = np.full(len(points), -1)
-        u[front] = np.rint(intr.fx * pc[front, 0] / pc[front, 2] + intr.cx).astype(np.int64)
-        v[front] = np.rint(intr.fy * pc[front, 1] / pc[front, 2] + intr.cy).astype(np.int64)
+        z_m = (points @ cam_from_world[2, :3] + cam_from_world[2, 3]) * m_per_unit
+        uv = project(intr, cam_from_world, points)  # NaN behind the camera
+        front = np.isfinite(uv).all(axis=1)
+        u, v = np.full(len(points), -1), np.full(len(points), -1)
+        u[front], v[front] = np.rint(uv[front]).astype(np.int64).T
         inside = front & (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)
         measured = depth[v[inside], u[inside]]
         seen = np.zeros(len(points), bool)

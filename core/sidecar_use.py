@@ -92,17 +92,10 @@ def sidecar_gravity(track, imu, alignment: Alignment, rec) -> tuple[np.ndarray |
     0.2-0.4 deg on a 40-frame orbit (bench/results/sidecars.md).
     """
     if track is not None and track.world_up is not None and alignment.world_from_cv_cam is not None:
-        return gravity_from_phone_world(track, alignment, rec), "phone_world"
+        return rotation_tracker_from_phone(alignment, rec) @ -_unit(track.world_up), "phone_world"
     if imu is not None:
         return gravity_from_imu(imu, alignment, rec=rec), "accelerometer" if imu.gravity is None else "imu_gravity"
     return None, None
-
-
-def gravity_from_phone_world(track, alignment: Alignment, rec) -> np.ndarray:
-    """Down in the tracker's world from a phone world with a gravity-aligned axis (`PhoneTrack.world_up`)."""
-    if track.world_up is None:
-        raise SidecarError(f"{track.source or 'pose sidecar'}: its world is not aligned with gravity")
-    return rotation_tracker_from_phone(alignment, rec) @ -_unit(track.world_up)
 
 
 def gravity_from_imu(imu, alignment: Alignment, rec=None, imu_offset_s: float = 0.0,
