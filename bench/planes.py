@@ -15,7 +15,8 @@ Cases (ground-truth planes known exactly):
 For each case: planes found / missed / spurious (every true plane with >= 30 supporting points must be found),
 normal and offset errors in metres, the up direction from `orient_scene` (planes + cameras), the scale error when a
 user distance between two cloud points (about 2 m apart) sets it, and the detection time.
-Run: `python bench/planes.py [--quick]` (--quick: no clips).
+- COLMAP's sparse cloud on ANCHOR_CLIPS, scored the same way (third table): the anchor on the same footage.
+Run: `python bench/planes.py [--quick] [--no-anchor]` (--quick: no clips; --no-anchor: no COLMAP).
 """
 from __future__ import annotations
 
@@ -33,8 +34,9 @@ from scipy.spatial.transform import Rotation
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from bench.anchors import run_system  # noqa: E402
 from bench.metrics import align_poses, rotation_angle_deg  # noqa: E402
-from core.camera import blender_from_opencv_cam, invert_rigid  # noqa: E402
+from core.camera import PHONE_FOCAL_MM, blender_from_opencv_cam, invert_rigid  # noqa: E402
 from core.footage import open_footage  # noqa: E402
 from core.orient import ScaleHint, orient_scene  # noqa: E402
 from core.planes import detect_planes, fit_plane, label_planes  # noqa: E402
@@ -43,6 +45,9 @@ from core.tracking import TrackOptions, track  # noqa: E402
 RESULTS = REPO / "bench" / "results" / "planes.md"
 CLIPS = REPO / "bench" / "work" / "clips"
 MIN_SUPPORT = 30
+#: Clips whose cloud COLMAP (the tracking anchor) also makes, scored by the same detector and metrics: the
+#: two clips it registers fully in bench/results/tracking.md (it takes 1-2 min per clip).
+ANCHOR_CLIPS = ("orbit_960", "walk_960")
 TARGETS = {"normal_deg": 1.0, "offset_m": 0.01, "up_deg": 0.5, "scale": 0.02, "t20k_s": 1.0, "t300k_s": 3.0}
 
 
@@ -230,12 +235,19 @@ def true_planes(gt: dict) -> list[TruePlane]:
             for p in gt["planes"]]
 
 
-def track_clip(clip: Path):
-    """(reconstruction, ground truth, tracking seconds) for a generated clip, or None without a video."""
+def track_clip(clip: Path, system: str = "ours"):
+    """(reconstruction, ground truth, tracking seconds) for a generated clip, or None without a video (or
+    when the anchor fails). An anchor gets the phone-default focal guess our tracker starts from."""
     gt = json.loads((clip / "ground_truth.json").read_text())
     video = clip / (gt.get("video") or "clip.mp4")
     if not video.is_file():
         return None
+    if system != "ours":
+        run = run_system(system, video, PHONE_FOCAL_MM)
+        if run.reconstruction is None:
+            print(f"{system} on {clip.name}: {run.error}", flush=True)
+            return None
+        return run.reconstruction, gt, run.wall_s
     t0 = time.perf_counter()
     rec = track(open_footage(video), TrackOptions())
     return rec, gt, time.perf_counter() - t0
@@ -255,9 +267,10 @@ def save_fixture(clip: Path) -> None:
     print(f"wrote {clip / 'tracked_points.ply'} ({len(rec.points_xyz)} points) and tracked_points.npz")
 
 
-def tracked_case(clip: Path) -> dict | None:
-    """Track a clip, detect planes in its cloud and score them (see the module docstring)."""
-    tracked = track_clip(clip)
+def tracked_case(clip: Path, system: str = "ours") -> dict | None:
+    """Track a clip (with our tracker or an anchor), detect planes in its cloud and score them (see the module
+    docstring)."""
+    tracked = track_clip(clip, system)
     if tracked is None:
         return None
     rec, gt, track_s = tracked
@@ -284,7 +297,7 @@ def tracked_case(clip: Path) -> dict | None:
                 and votes[i] > owner.get(i, (None, 0))[1]):
             owner[i] = (j, votes[i])
     matched = {j for j, _ in owner.values()}
-    e2e_n, e2e_d, det_n, det_d, ref_n, ref_d, per_plane = [], [], [], [], [], [], []
+    e2e_n, e2e_d, det_n, det_d, ref_n, ref_d, per_plane, offsets_mm = [], [], [], [], [], [], [], []
     for i, (j, _) in owner.items():
         tp, p = truth[i], planes[j]
         seen = rec.points_xyz[labels == i]
@@ -301,6 +314,7 @@ def tracked_case(clip: Path) -> dict | None:
         ref_centre = centre - (ref_normal @ centre + ref_offset) * ref_normal
         det_n.append(np.degrees(np.arccos(min(1.0, abs(p.normal @ ref_normal)))))
         det_d.append(s * abs(p.normal @ ref_centre + p.offset))
+        offsets_mm.append((tp.label, e2e_d[-1] * 1000))
         per_plane.append(f"{tp.label} {len(p.inlier_indices)}/{len(seen)} pts: e2e {e2e_n[-1]:.2f} deg "
                          f"{e2e_d[-1] * 1000:.0f} mm, limit {ref_n[-1]:.2f} deg {ref_d[-1] * 1000:.0f} mm, "
                          f"detector {det_n[-1]:.2f} deg {det_d[-1] * 1000:.1f} mm")
@@ -313,8 +327,8 @@ def tracked_case(clip: Path) -> dict | None:
         ref_floor = _robust_plane(rec.points_xyz[labels == floor[0]])[0]
         up_det = float(np.degrees(np.arccos(min(1.0, abs(o.up @ ref_floor)))))
     return {
-        "name": f"tracked {clip.name} ({gt['width']}x{gt['height']}, {len(rec.frames)} frames, "
-                f"{gt['generator']['motion']})",
+        "name": f"{'tracked' if system == 'ours' else system} {clip.name} ({gt['width']}x{gt['height']}, "
+                f"{len(rec.frames)} frames, {gt['generator']['motion']})",
         "points": len(rec.points_xyz), "labelled": int(np.sum(labels >= 0)), "units": s,
         "true": len(wanted), "found": len(owner),
         "missed": [f"{truth[i].label}" for i in wanted if i not in owner],
@@ -324,12 +338,18 @@ def tracked_case(clip: Path) -> dict | None:
         "det_normal_deg": max(det_n, default=float("nan")), "det_offset_m": max(det_d, default=float("nan")),
         "up_deg": up_err, "up_det_deg": up_det, "band_m": planes.distance_threshold * s,
         "time_s": time_s, "cpu_s": cpu_s, "track_s": track_s,
-        "per_plane": per_plane,
+        "per_plane": per_plane, "offsets_mm": sorted(offsets_mm),
         "wrong_labels": [oriented[j].label for i, (j, _) in owner.items() if oriented[j].label != truth[i].label],
         "cloud_err_m": float(np.median(np.abs(np.sum(aligned[labels >= 0] * normals_l, axis=1) + offsets_l))),
         "cam_rot_deg": float(np.median(rotation_angle_deg(
             np.einsum("ij,njk,nlk->nil", rot, rec.world_from_cv_cam[:, :3, :3], true_cv[:, :3, :3])))),
     }
+
+
+TRACKED_HEADER = (
+    "| case | points (on a true plane) | true planes | found | spurious | normal err e2e / tracker limit / "
+    "detector (deg) | offset err e2e / tracker limit / detector (mm) | up err e2e / detector (deg) | band (mm) "
+    "| labels | cloud off its surfaces (mm) | camera rotation err (deg) | detect time (s) | track time (s) |")
 
 
 def render_tracked(rows: list[dict]) -> list[str]:
@@ -352,27 +372,46 @@ def render_tracked(rows: list[dict]) -> list[str]:
         "aligned and true camera orientations (both are tracker errors, not detector errors).", "",
         f"Targets (end to end): normal <= {t['normal_deg']} deg, offset <= {t['offset_m'] * 100:.0f} cm, no spurious "
         f"plane, up <= {t['up_deg']} deg.", "",
-        "| case | points (on a true plane) | true planes | found | spurious | normal err e2e / tracker limit / "
-        "detector (deg) | offset err e2e / tracker limit / detector (mm) | up err e2e / detector (deg) | band (mm) "
-        "| labels | cloud off its surfaces (mm) | camera rotation err (deg) | detect time (s) | track time (s) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        TRACKED_HEADER, "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for r in rows:
-        missed = f" (missed: {', '.join(r['missed'])})" if r["missed"] else ""
-        spur = f"{len(r['spurious'])}" + (f" {r['spurious']}" if r["spurious"] else "")
-        lines.append(
-            f"| {r['name']} | {r['points']:,} ({r['labelled']:,}) | {r['true']} | {r['found']}{missed} | {spur} "
-            f"| {r['e2e_normal_deg']:.2f} / {r['ref_normal_deg']:.2f} / {r['det_normal_deg']:.2f} "
-            f"| {r['e2e_offset_m'] * 1000:.0f} / {r['ref_offset_m'] * 1000:.0f} / {r['det_offset_m'] * 1000:.1f} "
-            f"| {r['up_deg']:.2f} / {r['up_det_deg']:.2f} | {r['band_m'] * 1000:.0f} "
-            f"| {'ok' if not r['wrong_labels'] else 'wrong: ' + ', '.join(r['wrong_labels'])} "
-            f"| {r['cloud_err_m'] * 1000:.0f} | {r['cam_rot_deg']:.2f} | {r['time_s']:.2f} | {r['track_s']:.1f} |")
+    lines += [_tracked_row(r) for r in rows]
     ok = [r for r in rows if r["found"] == r["true"] and not r["spurious"] and r["e2e_normal_deg"] <= t["normal_deg"]
           and r["e2e_offset_m"] <= t["offset_m"] and r["up_deg"] <= t["up_deg"]]
     found_all = [r for r in rows if r["found"] == r["true"] and not r["spurious"]]
     lines += ["", f"End-to-end targets met: {len(ok)}/{len(rows)} clips; all true planes found with no spurious "
               f"plane: {len(found_all)}/{len(rows)}. The end-to-end errors are bounded below by the tracker limit "
               "column: the tracked cloud is not a similarity of the true scene."]
+    return lines
+
+
+def _tracked_row(r: dict) -> str:
+    missed = f" (missed: {', '.join(r['missed'])})" if r["missed"] else ""
+    spur = f"{len(r['spurious'])}" + (f" {r['spurious']}" if r["spurious"] else "")
+    return (f"| {r['name']} | {r['points']:,} ({r['labelled']:,}) | {r['true']} | {r['found']}{missed} | {spur} "
+            f"| {r['e2e_normal_deg']:.2f} / {r['ref_normal_deg']:.2f} / {r['det_normal_deg']:.2f} "
+            f"| {r['e2e_offset_m'] * 1000:.0f} / {r['ref_offset_m'] * 1000:.0f} / {r['det_offset_m'] * 1000:.1f} "
+            f"| {r['up_deg']:.2f} / {r['up_det_deg']:.2f} | {r['band_m'] * 1000:.0f} "
+            f"| {'ok' if not r['wrong_labels'] else 'wrong: ' + ', '.join(r['wrong_labels'])} "
+            f"| {r['cloud_err_m'] * 1000:.0f} | {r['cam_rot_deg']:.2f} | {r['time_s']:.2f} | {r['track_s']:.1f} |")
+
+
+def render_anchor(ours: list[dict], anchor: list[dict]) -> list[str]:
+    """COLMAP's cloud next to ours on the same clips: what the footage allows a mature SfM, per plane."""
+    by_name = {r["name"].split(" ", 2)[1]: r for r in ours}
+    lines = ["", "## The same clips through COLMAP (anchor)", "",
+             "COLMAP (`bench/anchors.py`: SIFT, sequential matching, incremental mapping, from the same 26 mm focal "
+             "guess) on the clips it registers fully, its sparse cloud scored exactly as ours above: what the "
+             "footage allows a mature SfM. The end-to-end offset of each plane (mm) is listed under the table, "
+             "COLMAP's beside ours.", "",
+             TRACKED_HEADER, "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines += [_tracked_row(r) for r in anchor]
+    lines.append("")
+    for r in anchor:
+        clip = r["name"].split(" ", 2)[1]
+        mine = by_name.get(clip)
+        def offsets(row):
+            return ", ".join(f"{label} {mm:.0f}" for label, mm in row["offsets_mm"])
+        lines.append(f"- {clip}: COLMAP {offsets(r)}" + (f"; ours {offsets(mine)}" if mine else ""))
     return lines
 
 
@@ -459,7 +498,7 @@ def evaluate(case: Case, rng, repeats: int) -> dict:
     }
 
 
-def render(rows: list[tuple[str, dict]], quick: bool, tracked: list[dict] = ()) -> str:
+def render(rows: list[tuple[str, dict]], quick: bool, tracked: list[dict] = (), anchor: list[dict] = ()) -> str:
     t = TARGETS
     lines = [
         "# Planes benchmark", "",
@@ -503,12 +542,15 @@ def render(rows: list[tuple[str, dict]], quick: bool, tracked: list[dict] = ()) 
               " the report names its source so a user knows to give a distance."]
     if tracked:
         lines += render_tracked(list(tracked))
+    if anchor:
+        lines += render_anchor(list(tracked), list(anchor))
     return "\n".join(lines) + "\n"
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="one synthetic room of each density, no clips")
+    ap.add_argument("--no-anchor", action="store_true", help="skip COLMAP on ANCHOR_CLIPS (1-2 min per clip)")
     ap.add_argument("--save-fixture", metavar="CLIP_DIR", type=Path,
                     help="only track CLIP_DIR/clip.mp4 and save its cloud for the tests (see save_fixture)")
     args = ap.parse_args(argv)
@@ -553,8 +595,18 @@ def main(argv=None) -> int:
                       f"{r['up_deg']:.2f} (detector {r['up_det_deg']:.2f}) deg", flush=True)
                 for line in r["per_plane"]:
                     print("   ", line)
+    anchor = []
+    if not args.quick and not args.no_anchor:
+        for name in ANCHOR_CLIPS:
+            if (CLIPS / name / "ground_truth.json").is_file():
+                print(f"COLMAP on {name} ...", flush=True)
+                r = tracked_case(CLIPS / name, "colmap")
+                if r is not None:
+                    anchor.append(r)
+                    for line in r["per_plane"]:
+                        print("   ", line)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(render(rows, args.quick, tracked))
+    RESULTS.write_text(render(rows, args.quick, tracked, anchor))
     print(f"wrote {RESULTS}")
     return 0
 

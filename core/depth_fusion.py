@@ -39,8 +39,9 @@ _CHUNK = 1_000_000
 @dataclass
 class TsdfVolume:
     """Voxel (i, j, k) has its centre at origin + voxel_m·(i, j, k). tsdf is the signed distance to the
-    surface in units of trunc_m (positive in front), clipped to ±1; weight counts its observations;
-    behind counts the views that saw it hidden more than trunc_m behind the surface; depth_m is the farthest
+    surface in units of trunc_m (positive in front) over the views that placed it within trunc_m of the surface,
+    weight counts those views; free counts the views that saw it more than trunc_m in front of the surface (empty
+    space), behind the views that saw it hidden more than trunc_m behind it; depth_m is the farthest
     behind the object's nearest point (horizontally, along the view) any such view placed it, and width_m
     the widest the object looked across a view. support: (unit normal toward the object, offset) of the
     plane the cropped object stands on, or None (no object: no depth bound). is_object: which measured
@@ -53,6 +54,7 @@ class TsdfVolume:
     trunc_m: float
     tsdf: np.ndarray
     weight: np.ndarray
+    free: np.ndarray
     behind: np.ndarray
     depth_m: np.ndarray
     support: tuple[np.ndarray, float] | None = None
@@ -76,7 +78,8 @@ class TsdfVolume:
             thin = [(n, d) for n, d in thin if not (abs(n @ support[0]) > 0.95
                                                     and abs(d * np.sign(n @ support[0]) - support[1]) < 2.0 * trunc_m)]
         return cls(lo, float(voxel_m), float(trunc_m), np.ones(shape, np.float32), np.zeros(shape, np.float32),
-                   np.zeros(shape, np.uint16), np.full(shape, -np.inf, np.float32), support, is_object, tuple(thin))
+                   np.zeros(shape, np.uint16), np.zeros(shape, np.uint16), np.full(shape, -np.inf, np.float32), support,
+                   is_object, tuple(thin))
 
     @property
     def plane_band_m(self) -> float:
@@ -111,6 +114,7 @@ class TsdfVolume:
                 on_plane = np.abs(pts @ normal + offset) < self.plane_band_m
                 hides[v_px[on_plane], u_px[on_plane]] = False
         tsdf, weight, behind = self.tsdf.reshape(-1), self.weight.reshape(-1), self.behind.reshape(-1)
+        free = self.free.reshape(-1)
         depth_m = self.depth_m.reshape(-1)
         for start in range(0, tsdf.size, _CHUNK):
             idx = np.arange(start, min(start + _CHUNK, tsdf.size))
@@ -125,13 +129,15 @@ class TsdfVolume:
             seen[seen] = valid[v[seen], u[seen]]
             sel = np.flatnonzero(seen)
             sdf = depth[v[sel], u[sel]] - z[sel]
-            near = sdf >= -self.trunc_m
+            near = (sdf >= -self.trunc_m) & (sdf <= self.trunc_m)
             upd = idx[sel[near]]
-            val = np.minimum(sdf[near] / self.trunc_m, 1.0).astype(np.float32)
+            val = (sdf[near] / self.trunc_m).astype(np.float32)
             wt = weight[upd]
             tsdf[upd] = np.where(wt > 0, (tsdf[upd] * wt + val) / (wt + 1.0), val)
             weight[upd] = wt + 1.0
-            far = sel[~near]
+            empty = idx[sel[sdf > self.trunc_m]]
+            free[empty] = np.minimum(free[empty].astype(np.int64) + 1, np.iinfo(np.uint16).max)
+            far = sel[sdf < -self.trunc_m]
             hid = idx[far[hides[v[far], u[far]]]]
             behind[hid] = np.minimum(behind[hid].astype(np.int64) + 1, np.iinfo(np.uint16).max)
             if extent is not None:
@@ -175,7 +181,7 @@ class TsdfVolume:
         is cut out with the slab under it (TABLE_TOP_M): its sides are the table's. Without one, the box
         holds structure (a table's legs and edges), and the thin planes' own measured slabs are cut out of it."""
         hidden = (self.behind > 0) & (self.depth_m <= self.width_m + self.voxel_m)
-        f = np.where(self.weight > 0, self.tsdf, np.where(hidden, -1.0, 1.0)).astype(np.float32)
+        f = self._measured(np.where(hidden, -1.0, 1.0))
         f = self._cut_at_support(f)
         cuts = self._plane_cuts()
         if cuts:
@@ -215,16 +221,28 @@ class TsdfVolume:
     def measured_inside(self) -> np.ndarray:
         """Voxels measured just behind a surface (inside its truncation band) and above the support plane:
         the objects' visible skins, without the space hidden behind them."""
-        return self._cut_at_support(np.where(self.weight > 0, self.tsdf, 1.0).astype(np.float32)) < 0
+        return self._cut_at_support(self._measured(1.0)) < 0
 
-    def mesh(self, keep: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Closed mesh of the field; with `keep` (a voxel mask) only the inside components that touch it."""
+    def _measured(self, unmeasured) -> np.ndarray:
+        """The near-surface field where more views placed the voxel near the surface than saw empty space
+        through it, empty space (1) where fewer did, `unmeasured` where no view did either.
+
+        Views whose nearest depth pixel lies just off an object's outline see through the voxels just inside
+        it; averaged in as +1 (the truncated value of empty space), those few views would pull the zero level
+        in by about a depth pixel's footprint on every side (orbit_960d: 2 mm all round a 5 cm brick)."""
+        return np.where(self.weight > self.free, self.tsdf,
+                        np.where(self.free > 0, 1.0, unmeasured)).astype(np.float32)
+
+    def mesh(self, keep: np.ndarray | None = None, min_voxels: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """Closed mesh of the field: its inside components of at least min_voxels voxels, and with `keep` (a voxel
+        mask) only those that touch it."""
         field = self.closed_field()
-        if keep is not None:
-            labels, _ = ndimage.label(field[1:-1, 1:-1, 1:-1] < 0)
-            wanted = np.setdiff1d(np.unique(labels[keep]), [0])
+        if keep is not None or min_voxels > 1:
             inner = field[1:-1, 1:-1, 1:-1]
-            inner[(labels > 0) & ~np.isin(labels, wanted)] = 1.0
+            labels, _ = ndimage.label(inner < 0)
+            wanted = np.flatnonzero(np.bincount(labels.reshape(-1)) >= min_voxels)
+            wanted = np.intersect1d(wanted, np.unique(labels[keep]) if keep is not None else wanted)
+            inner[(labels > 0) & ~np.isin(labels, wanted[wanted > 0])] = 1.0
         return marching_tetrahedra(field, self.origin - self.voxel_m, self.voxel_m)
 
 

@@ -31,7 +31,7 @@ MAX_OBJECT_M = 1.5
 #: Voxel size for hand-sized objects (metres); larger boxes (furniture) get larger voxels, at most this many.
 VOXEL_M = 0.005
 MAX_BOX_VOXELS = 500_000
-#: Measured skins smaller than this (voxels, and cubic metres) are depth noise, not objects.
+#: Measured skins and fused solids smaller than this (voxels, and cubic metres) are depth noise, not objects.
 MIN_SKIN_VOXELS = 8
 MIN_SKIN_M3 = 2e-6
 
@@ -105,7 +105,7 @@ def fused_object_occluders(depth: DepthFrames, cameras: list, bbox_world, suppor
         return []
     out = []
     for vol, keep in parts:
-        vertices, faces = vol.mesh(keep)
+        vertices, faces = vol.mesh(keep, min_voxels=_min_voxels(vol))
         occ = OccluderMesh(name if len(parts) == 1 else f"{name}-{len(out) + 1}", "unknown", vertices / m_per_unit,
                            faces, {"method": "depth_fusion", "depth_frames": len(chosen), "voxel_m": vol.voxel_m})
         if len(faces) and occ.is_closed():
@@ -124,8 +124,12 @@ def _object_skins(volume) -> list[np.ndarray]:
     """Voxel masks of the objects' measured skins standing on the support plane, largest first."""
     labels, n = ndimage.label(volume.measured_inside(), structure=np.ones((3, 3, 3)))
     sizes = np.bincount(labels.reshape(-1), minlength=n + 1)[1:]
-    min_voxels = max(MIN_SKIN_VOXELS, int(np.ceil(MIN_SKIN_M3 / volume.voxel_m**3)))
-    return [labels == k + 1 for k in np.argsort(-sizes) if sizes[k] >= min_voxels]
+    return [labels == k + 1 for k in np.argsort(-sizes) if sizes[k] >= _min_voxels(volume)]
+
+
+def _min_voxels(volume) -> int:
+    """Solids (and measured skins) smaller than this many voxels are depth noise, not objects."""
+    return max(MIN_SKIN_VOXELS, int(np.ceil(MIN_SKIN_M3 / volume.voxel_m**3)))
 
 
 def _skin_box(volume, skin: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -543,7 +543,7 @@ def _accept(sub, free, inliers, normal, offset, sigma, min_points):
     n_comp, comp = _components(len(uv), pairs[:, 0], pairs[:, 1])
     sizes = np.bincount(comp, minlength=n_comp)
     # A piece narrower than the band is a line (a table leg, an edge) that happens to lie in the plane.
-    wide = np.array([sizes[c] >= 3 and np.sqrt(np.linalg.eigvalsh(np.cov(uv[comp == c].T))[0]) >= 3.0 * sigma
+    wide = np.array([sizes[c] >= 3 and np.sqrt(max(0.0, np.linalg.eigvalsh(np.cov(uv[comp == c].T))[0])) >= 3.0 * sigma
                      for c in range(n_comp)])
     sizes = np.where(wide, sizes, 0)
     if sizes.max() < min_points:
