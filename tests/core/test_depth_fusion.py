@@ -97,6 +97,19 @@ def _ray_cast_can(world_from_cam: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(depth), depth, np.nan).astype(np.float32)
 
 
+@pytest.mark.parametrize("measured, seen_through, inside", [(3, 1, True), (1, 3, False)])
+def test_views_that_see_through_a_voxel_vote_against_those_that_measured_it(measured, seen_through, inside):
+    """A voxel 5 mm behind a wall that some views measured and others saw through (their nearest depth pixel
+    was the background beyond an outline): the majority decides, and a minority of see-through views does
+    not pull a measured voxel out of the solid (averaged in as +1 it would: the field would read 0 here)."""
+    volume = TsdfVolume.empty([-0.02, -0.02, 0.99], [0.02, 0.02, 1.03], 0.005, 0.015)
+    for depth_m in [1.0] * measured + [2.0] * seen_through:
+        volume.integrate(np.full((INTR.height, INTR.width), depth_m, np.float32), INTR, np.eye(4))
+    i, j, k = 4, 4, 3  # the voxel at (0, 0, 1.005)
+    assert np.allclose(volume.centres(np.ravel_multi_index([[i], [j], [k]], volume.shape)), [[0.0, 0.0, 1.005]])
+    assert (volume.closed_field()[i + 1, j + 1, k + 1] < 0) == inside
+
+
 def test_unseen_back_of_a_can_is_bounded_by_its_width():
     """A 50° arc sees one side of the can only: its back stays within the width it showed, not the whole box."""
     poses = [_look_at(np.array([0.6 * np.cos(a), 0.6 * np.sin(a), 0.4]), np.array([0.0, 0.0, 0.05]))
