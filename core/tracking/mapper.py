@@ -274,21 +274,31 @@ class Map:
                 X = self.X[self.point_of_track[self.obs.track[rows]]]
                 self.poses[f] = geometry.refine_pose(X, self.xy_und[rows], self.cam.K, *self.poses[f])
 
-    def refine_structure(self, frames) -> None:
-        """Structure-only refinement of the live points on all good observations of frames (poses held)."""
-        rows = self.rows_with_points(frames)
-        pts = self.point_of_track[self.obs.track[rows]]
-        rows, pts = rows[self.alive[pts]], pts[self.alive[pts]]
-        if not len(rows):
+    def refine_structure(self, frames, rows_per_run: int = 131072) -> None:
+        """Structure-only refinement of the live points on all good observations of frames (poses held).
+
+        The points are independent, so they are worked in runs of consecutive ids with about rows_per_run
+        observations each: a whole clip's row indices, pixels and camera indices at once took ~60 bytes per
+        observation (30 MB on a 600-frame clip, the tracker's peak)."""
+        point = self.point_of_track[self.obs.track].astype(np.int32)
+        good = (point >= 0) & ~self.bad_obs & np.isin(self.obs.frame, np.asarray(frames))
+        good[good] = self.alive[point[good]]
+        if not good.any():
             return
-        point_ids, obs_pt = np.unique(pts, return_inverse=True)
+        ends = np.cumsum(np.bincount(point[good], minlength=len(self.X)))  # rows of points 0..p end at ends[p]
+        cuts = np.searchsorted(ends, np.arange(rows_per_run, ends[-1], rows_per_run), side="right")
         frames_arr = np.array(sorted(self.poses))
-        obs_cam = np.searchsorted(frames_arr, self.obs.frame[rows])
         R = np.stack([self.poses[int(f)][0] for f in frames_arr])
         t = np.stack([self.poses[int(f)][1] for f in frames_arr])
-        self.X[point_ids] = geometry.refine_points(self.cam.K, R, t, self.X[point_ids], obs_cam, obs_pt,
-                                                   self.xy_und[rows])
-        self.filter(rows, obs_cam, obs_pt, point_ids, R, t)
+        for lo, hi in zip(np.concatenate([[0], cuts]), np.concatenate([cuts, [len(self.X)]])):
+            rows = np.flatnonzero(good & (point >= lo) & (point < hi))
+            if not len(rows):
+                continue
+            point_ids, obs_pt = np.unique(point[rows], return_inverse=True)
+            obs_cam = np.searchsorted(frames_arr, self.obs.frame[rows])
+            self.X[point_ids] = geometry.refine_points(self.cam.K, R, t, self.X[point_ids], obs_cam, obs_pt,
+                                                       self.xy_und[rows])
+            self.filter(rows, obs_cam, obs_pt, point_ids, R, t)
 
     def registered(self) -> list[int]:
         return sorted(self.poses)

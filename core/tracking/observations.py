@@ -5,12 +5,15 @@ import numpy as np
 
 
 class Observations:
-    """Observations sorted by frame: (track id, frame, xy) with per-frame row ranges."""
+    """Observations sorted by frame: (track id, frame, xy) with per-frame row ranges.
+
+    Ids and frame numbers are int32 (a clip's whole observation table is held: 8 bytes a row less), xy float64
+    (the solver's precision)."""
 
     def __init__(self, track_ids: np.ndarray, frames: np.ndarray, xy: np.ndarray, n_tracks: int) -> None:
         order = np.lexsort((track_ids, frames))
-        self.track = np.asarray(track_ids, np.int64)[order]
-        self.frame = np.asarray(frames, np.int64)[order]
+        self.track = np.asarray(track_ids, np.int32)[order]
+        self.frame = np.asarray(frames, np.int32)[order]
         self.xy = np.asarray(xy, np.float64)[order]
         self.n_tracks = int(n_tracks)
         self.frames = np.unique(self.frame)

@@ -63,7 +63,7 @@ def track(info: FootageInfo, options: TrackOptions | None = None, progress=no_pr
                         "the tracks were not re-found")
 
     t0 = time.perf_counter()
-    ids, obs_frames, xy = fe.tracks.arrays()
+    ids, obs_frames, xy = fe.tracks.take_arrays()
     obs = Observations(ids, obs_frames, xy, fe.tracks.next_id)
     del ids, obs_frames, xy
     cam = CameraModel(prior.fx, prior.cx, prior.cy, k1, proxy_w, proxy_h)
@@ -169,16 +169,28 @@ def _to_full_px(xy: np.ndarray, scale: float) -> np.ndarray:
 
 
 def _assemble(intr, cam, frames, R, t, point_tracks, X, obs, rows_mask, fe, scale, mode) -> Reconstruction:
-    """Common output: per-frame/per-point errors and observations in full-resolution pixels (frames sorted)."""
-    point_of_track = np.full(obs.n_tracks, -1, np.int64)
+    """Common output: per-frame/per-point errors and observations in full-resolution pixels (frames sorted).
+
+    Built a column at a time and the errors in runs of rows: this is the tracker's peak, with every observation
+    of the clip held twice (the solver's and the output's), so temporaries per row are kept few."""
+    point_of_track = np.full(obs.n_tracks, -1, np.int32)
     point_of_track[point_tracks] = np.arange(len(point_tracks))
-    in_frames = np.isin(obs.frame, frames)
     pts = point_of_track[obs.track]
-    rows = np.flatnonzero(rows_mask & in_frames & (pts >= 0))
-    cam_i = np.searchsorted(frames, obs.frame[rows])
+    rows = np.flatnonzero(rows_mask & np.isin(obs.frame, frames) & (pts >= 0))
     pt_i = pts[rows]
-    err = reprojection_errors(cam, R, t, X, cam_i, pt_i, obs.xy[rows]) / scale
-    err = np.where(np.isfinite(err), err, 0.0)
+    del pts
+    observations = np.empty((len(rows), 4))
+    observations[:, 0] = pt_i
+    observations[:, 1] = obs.frame[rows]
+    cam_i = np.searchsorted(frames, obs.frame[rows])
+    err = np.empty(len(rows))
+    for lo in range(0, len(rows), 65536):
+        run = slice(lo, lo + 65536)
+        xy = obs.xy[rows[run]]
+        err[run] = reprojection_errors(cam, R, t, X, cam_i[run], pt_i[run], xy) / scale
+        observations[run, 2:] = _to_full_px(xy, scale)
+    del rows
+    err[~np.isfinite(err)] = 0.0
     n_f = len(frames)
     counts = np.bincount(cam_i, minlength=n_f)
     frame_err = np.bincount(cam_i, err, n_f) / np.maximum(counts, 1)
@@ -187,7 +199,6 @@ def _assemble(intr, cam, frames, R, t, point_tracks, X, obs, rows_mask, fe, scal
     world_from_cam = np.tile(np.eye(4), (n_f, 1, 1))
     world_from_cam[:, :3, :3] = np.transpose(R, (0, 2, 1))
     world_from_cam[:, :3, 3] = -np.einsum("nji,nj->ni", R, t)
-    observations = np.column_stack([pt_i, obs.frame[rows], _to_full_px(obs.xy[rows], scale)])
     rgb = fe.tracks.colors[point_tracks]
     rec = Reconstruction(intr, np.array(frames), world_from_cam, frame_err, counts, X, rgb, point_err,
                          observations, mode)

@@ -49,6 +49,13 @@ class TrackTable:
                 self._ids, self._frames, self._xy = [self._frozen[0]], [self._frozen[1]], [self._frozen[2]]
         return self._frozen
 
+    def take_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`arrays()`, handed over: the table keeps its colours and ids but no longer holds the observations
+        (the back end's copy is the only one, which keeps a long clip's peak memory down)."""
+        out = self.arrays()
+        self._ids, self._frames, self._xy, self._frozen = [], [], [], None
+        return out
+
     @property
     def colors(self) -> np.ndarray:
         return np.concatenate(self._rgb) if self._rgb else np.zeros((0, 3), np.uint8)
