@@ -102,3 +102,19 @@ def test_noise_is_measured_on_textured_images_and_picks_the_large_patch():
     clean.add_frame(1, smooth[:180].astype(np.uint8))
     noisy.add_frame(1, np.clip(smooth[:180] + rng.normal(0, 8.0, (180, 320)), 0, 255).astype(np.uint8))
     assert clean.patch_radius == 3 and noisy.patch_radius == 10
+
+
+def test_track_table_hands_its_observations_over():
+    """take_arrays gives the sorted, de-duplicated rows and keeps only the colours and ids (one copy in memory)."""
+    from core.tracking.tracks import TrackTable
+
+    table = TrackTable()
+    ids = table.new_tracks(np.array([[1, 2, 3], [4, 5, 6]]))
+    table.add(2, ids[::-1], np.array([[5.0, 6.0], [1.0, 2.0]]))
+    table.add(1, ids, np.array([[0.5, 0.5], [3.0, 4.0]]))
+    table.add(2, ids[:1], np.array([[1.0, 2.0]]))  # a re-found track written twice in one frame
+    got_ids, got_frames, got_xy = table.take_arrays()
+    assert got_frames.tolist() == [1, 1, 2, 2] and got_ids.tolist() == [0, 1, 0, 1]
+    assert got_xy.tolist() == [[0.5, 0.5], [3.0, 4.0], [1.0, 2.0], [5.0, 6.0]]
+    assert all(len(a) == 0 for a in table.arrays())
+    assert table.next_id == 2 and table.colors.tolist() == [[1, 2, 3], [4, 5, 6]]
