@@ -228,8 +228,8 @@ class TsdfVolume:
         through it, empty space (1) where fewer did, `unmeasured` where no view did either.
 
         Views whose nearest depth pixel lies just off an object's outline see through the voxels just inside
-        it; averaged in as +1 (the truncated value of empty space), those few views would pull the zero level
-        in by about a depth pixel's footprint on every side (orbit_960d: 2 mm all round a 5 cm brick)."""
+        it; averaged in as +1 (the truncated value of empty space), those few views pull the zero level in on
+        every side (orbit_960d's foam brick, exact poses: voxel IoU 0.768 averaged, 0.806 counted)."""
         return np.where(self.weight > self.free, self.tsdf,
                         np.where(self.free > 0, 1.0, unmeasured)).astype(np.float32)
 
