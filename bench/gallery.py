@@ -4,7 +4,11 @@ Scenes: 3–6 YCB objects from a 10-entry gallery (all ten scans) plus procedura
 gallery, resting on a floor plane in random stable poses and yaws. Each object contributes points on the part of
 its surface the cameras of an orbit can see (ray-cast against its closed occluder), with Gaussian noise, plus
 noise points scattered in its bounding box; the floor contributes plane points (its inliers).
-Run: `python bench/gallery.py [--scenes N] [--quick] [--cases 0123]` (the gallery is built once, see CACHE).
+Second table: the product end to end on the generated clips under bench/work/clips that hold YCB objects
+(`tracked_clip`): the tracker's cloud, planes, orientation, densification and the fit, as `process --gallery`
+runs them with the same ten-entry gallery, scored after a Sim(3) of the cameras onto the true ones.
+Run: `python bench/gallery.py [--scenes N] [--quick] [--cases 0123] [--no-clips]` (the gallery is built once,
+see CACHE).
 
 YCB scans: Calli et al., "The YCB Object and Model Set", CC BY 4.0.
 """
@@ -253,12 +257,88 @@ def run(gallery: Gallery, n_scenes: int, scale_known: bool, points_per_object, s
     }
 
 
+#: Clips whose objects the cameras circle (pans and rotations have no 3D; photo sets and ping-pong copies repeat).
+TRACKED_CLIPS = ("demo_480", "orbit_320", "orbit_640d", "orbit_960", "orbit_960d", "orbit_1080", "quick_orbit_640",
+                 "walk_320", "walk_960", "shake_960")
+
+
+def tracked_clip(gallery: Gallery, clip: Path) -> list[dict]:
+    """Every true object of a generated clip against what `run_core` (tracking → planes → orientation →
+    densification → gallery fit) made of it: the fit whose centre lies within 5 cm of it (horizontally), its pose
+    errors in true metres, and how many cloud points lie within 1 cm of its true surface."""
+    import json
+
+    from bench.metrics import align_poses
+    from core.camera import opencv_from_blender_cam
+    from core.pipeline import ProcessOptions, run_core
+    from scipy.spatial import cKDTree
+
+    gt = json.loads((clip / "ground_truth.json").read_text())
+    t0 = time.perf_counter()
+    result = run_core(clip / (gt.get("video") or "clip.mp4"), ProcessOptions(gallery_dir=str(gallery.root)))
+    seconds = time.perf_counter() - t0
+    rec = result.reconstruction
+    true_cv = opencv_from_blender_cam(np.array([f["world_from_cam"] for f in gt["frames"]]))
+    true_from_scene = align_poses(rec.world_from_cv_cam, true_cv[rec.frames - 1])
+    cloud = cKDTree(trimesh.transform_points(rec.points_xyz, true_from_scene))
+    fits = [(f, true_from_scene @ f.world_from_object) for f in result.objects if f.gallery_id is not None]
+    boxes = [trimesh.transform_points(np.array(f.bbox_world), true_from_scene) for f in result.objects
+             if f.gallery_id is None and f.bbox_world is not None]
+    rows, used = [], set()
+    for obj in gt["objects"]:
+        mesh = trimesh.load(clip / obj["mesh_world"], process=False)
+        samples = trimesh.sample.sample_surface(mesh, 20000, seed=0)[0]
+        near = cloud.query_ball_point(samples[::10], 0.01)
+        points = len(set(i for hits in near for i in hits))
+        centre = (mesh.bounds[0] + mesh.bounds[1]) / 2.0
+        entry = (obj.get("gallery_id") or "").lower() or None
+        best, best_d = None, 0.05
+        for k, (f, true_from_object) in enumerate(fits):
+            if k in used:
+                continue
+            model = gallery.load_model(f.gallery_id)
+            c = trimesh.transform_points(model.center[None], true_from_object)[0]
+            d = float(np.linalg.norm((c - centre)[:2]))
+            if d < best_d:
+                best, best_d = k, d
+        row = {"clip": clip.name, "truth": entry or obj["name"], "distractor": entry is None, "points": points,
+               "fit": None, "errors": None, "unknown_box": any(np.all(b.min(0) < mesh.bounds[1]) and
+                                                                 np.all(b.max(0) > mesh.bounds[0]) for b in boxes)}
+        if best is not None:
+            used.add(best)
+            f, true_from_object = fits[best]
+            row["fit"] = f.gallery_id
+            if f.gallery_id == entry:
+                model = gallery.load_model(entry)
+                e = gallery.get(entry)
+                world_from_mesh = np.asarray(obj["world_from_object"]) @ np.linalg.inv(np.asarray(e.mesh_from_source))
+                truth = TruthObject(entry, world_from_mesh, model.points, model.center,
+                                    combine_symmetry(e.symmetry, e.detected_symmetry), points)
+                row["errors"] = pose_errors(truth, true_from_object, 1.0)
+        rows.append(row)
+    for r in rows:
+        r["seconds"] = seconds
+    return rows
+
+
+def summarise_tracked(rows: list[dict]) -> dict:
+    gal = [r for r in rows if not r["distractor"]]
+    correct = [r for r in gal if r["fit"] == r["truth"]]
+    within = [r for r in correct if r["errors"]["rot_deg"] <= 5 and r["errors"]["trans_m"] <= 0.01
+              and r["errors"]["adds_m"] <= 0.01]
+    return {"objects": len(gal), "identified": len(correct), "within": len(within),
+            "wrong": sum(r["fit"] not in (None, r["truth"]) for r in gal),
+            "distractors": sum(r["distractor"] for r in rows),
+            "false_fits": sum(r["distractor"] and r["fit"] is not None for r in rows)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenes", type=int, default=12)
     ap.add_argument("--quick", action="store_true", help="3 scenes per case")
     ap.add_argument("--cases", default="0123", help="which cases to run (digits, see `cases` below)")
     ap.add_argument("--out", default=str(REPO / "bench" / "results" / "gallery.md"))
+    ap.add_argument("--no-clips", action="store_true", help="skip the tracked clips (second table)")
     args = ap.parse_args()
     n = 3 if args.quick else args.scenes
     gallery = build_ycb_gallery(CACHE)
@@ -272,10 +352,17 @@ def main() -> None:
         results.append((name, r))
         print(name, {k: v for k, v in r.items() if k not in ("failures", "outliers")}, flush=True)
         print("  failures:", r["failures"], "\n  outliers:", r["outliers"], flush=True)
-    write_report(Path(args.out), results, n)
+    tracked = []
+    clips = REPO / "bench" / "work" / "clips"
+    for name in () if args.no_clips or args.quick else TRACKED_CLIPS:
+        if (clips / name / "ground_truth.json").is_file():
+            rows = tracked_clip(gallery, clips / name)
+            tracked += rows
+            print(name, [(r["truth"], r["fit"], r["points"]) for r in rows], flush=True)
+    write_report(Path(args.out), results, n, tracked)
 
 
-def write_report(path: Path, results: list, n_scenes: int) -> None:
+def write_report(path: Path, results: list, n_scenes: int, tracked: list[dict] = ()) -> None:
     lines = [
         "# Gallery fitting benchmark", "",
         f"`python bench/gallery.py` — {n_scenes} simulated scenes per case, each with 3–6 of the ten YCB objects "
@@ -311,8 +398,36 @@ def write_report(path: Path, results: list, n_scenes: int) -> None:
         if r["failures"] or r["outliers"]:
             lines.append(f"- {name}: misses/wrong (truth, fit, surface points): {r['failures']}; "
                          f"over a target: {r['outliers']}")
+    if tracked:
+        lines += render_tracked(list(tracked))
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+
+
+def render_tracked(rows: list[dict]) -> list[str]:
+    t = summarise_tracked(rows)
+    lines = ["", "## Tracked clips (the product end to end)", "",
+             "`core.pipeline.run_core` on each generated clip with YCB objects, with the same ten-entry gallery: the "
+             "tracker's sparse cloud, planes and orientation, points densified over the table tops, then the fit, as "
+             "`process --gallery` runs them. Errors are in true metres after the Sim(3) that maps the solved cameras "
+             "onto the true ones; a true object is matched to the fit whose centre lies within 5 cm of its own "
+             "(horizontally). *Cloud points*: points of the final cloud within 1 cm of the object's true surface "
+             "(what the fitter had). *Unknown box*: no fit, but an unknown object's box overlaps it (it still gets "
+             "an occluder).", "",
+             "| clip | object | cloud points | fit | rot (°) | trans (mm) | ADD-S (mm) | unknown box | clip s |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        e = r["errors"]
+        errs = (f"{e['rot_deg']:.1f} | {1000 * e['trans_m']:.1f} | {1000 * e['adds_m']:.1f}" if e else "– | – | –")
+        fit = r["fit"] or "–"
+        if r["distractor"]:
+            fit += " (distractor: false fit)" if r["fit"] else " (distractor)"
+        lines.append(f"| {r['clip']} | {r['truth']} | {r['points']} | {fit} | {errs} | "
+                     f"{'yes' if r['unknown_box'] else 'no'} | {r['seconds']:.1f} |")
+    lines += ["", f"Identified {t['identified']} of {t['objects']} gallery objects ({t['within']} within 5° / 1 cm / "
+              f"1 cm), {t['wrong']} fitted to a wrong entry; {t['false_fits']} false fits on {t['distractors']} "
+              "distractors. Targets as above (≥ 95 % identified of those with enough points)."]
+    return lines
 
 
 if __name__ == "__main__":

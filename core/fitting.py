@@ -53,6 +53,10 @@ class FitOptions:
     n_refine: int = 3
     max_cluster_points: int = 500  # larger clusters are subsampled for speed
     entries: list[str] | None = None  # restrict to these gallery ids
+    # with a free scale, the scene units per metre a fit may imply: (lo, hi), None for any. An oriented scene is
+    # in metres up to its scale guess; without the bound one wrong fit of a look-alike at another size (a gelatin
+    # box for a cracker box, 2.7x) rescaled the whole scene
+    scale_range: tuple[float, float] | None = None
     seed: int = 0
 
 
@@ -174,11 +178,17 @@ class _ClusterFitter:
         for entry_id, model in self.models.items():
             check_cancel(should_cancel)
             fit = fit_on_plane(model, view.data, scale, self.opts.inlier_m, self.opts.yaw_step_deg,
-                               self.opts.n_refine, rng=self.rng, cams_plane=view.cams_plane)
-            if fit is not None:
+                               self.opts.n_refine, rng=self.rng, cams_plane=view.cams_plane,
+                               scale_range=None if scale is not None else self.opts.scale_range)
+            if fit is not None and (scale is not None or self.plausible(fit.scale)):
                 found.append(_Candidate(entry_id, fit))
         found.sort(key=lambda c: -c.rank)
         return view, found
+
+    def plausible(self, units_per_m: float) -> bool:
+        """Whether a free-scale fit's size is one the scene allows (`FitOptions.scale_range`)."""
+        r = self.opts.scale_range
+        return r is None or r[0] <= units_per_m <= r[1]
 
     def decide(self, cluster: Cluster, view: _View, found: list[_Candidate], free_scale: bool) -> FittedObject:
         o = self.opts
@@ -206,8 +216,9 @@ class _ClusterFitter:
             return _unknown(self.points, cluster.indices, cluster, [why])
         model = self.models[best.entry_id]
         # Near-symmetric objects: try the pose turned about the vertical; keep the best, report the ties.
-        poses = [(0.0, f)] + turned_alternatives(model, view.data, f, o.inlier_m, free_scale,
-                                                 cams_plane=view.cams_plane)
+        poses = [(0.0, f)] + [(deg, alt) for deg, alt in turned_alternatives(model, view.data, f, o.inlier_m, free_scale,
+                                                                            cams_plane=view.cams_plane)
+                              if not free_scale or self.plausible(alt.scale)]
         turn, f = max(poses, key=lambda p: p[1].score)
         ties = sorted({round((deg - turn) % 360.0) for deg, alt in poses
                        if alt is not f and alt.score >= f.score - o.turn_margin})

@@ -175,8 +175,10 @@ def icp_on_plane(model: GalleryModel, data: np.ndarray, rest: np.ndarray, yaw: f
 def fit_on_plane(model: GalleryModel, data_plane: np.ndarray, scale: float | None, tau_m: float,
                  yaw_step_deg: float = 15.0, n_refine: int = 4, icp_iterations: int = 12,
                  max_coarse_points: int = 100, max_icp_points: int = 250, min_coarse_score: float = 0.12,
-                 rng: np.random.Generator | None = None, cams_plane: list | None = None) -> PlaneFit | None:
-    """Best resting pose of `model` for the cluster `data_plane` (plane frame); `scale=None` also fits the scale.
+                 rng: np.random.Generator | None = None, cams_plane: list | None = None,
+                 scale_range: tuple[float, float] | None = None) -> PlaneFit | None:
+    """Best resting pose of `model` for the cluster `data_plane` (plane frame); `scale=None` also fits the scale,
+    within `scale_range` (scene units per metre; None: any).
 
     cams_plane: (cam_from_plane 4×4, Intrinsics) per camera, to measure coverage on the surface they saw.
     """
@@ -195,6 +197,8 @@ def fit_on_plane(model: GalleryModel, data_plane: np.ndarray, scale: float | Non
         if scale is None:
             # Stray points above an object lift the cluster's top more often than a hidden top lowers it.
             scales = [top / height * f for f in (0.65, 0.75, 0.85, 0.95, 1.05)]
+            if scale_range is not None:
+                scales = [x for x in scales if scale_range[0] <= x <= scale_range[1]]
         else:
             if abs(top - scale * height) > 0.35 * scale * height + scale * 0.015:
                 continue  # the cluster is not as tall as the object lying this way
@@ -227,6 +231,8 @@ def fit_on_plane(model: GalleryModel, data_plane: np.ndarray, scale: float | Non
         k, yaw, t_xy, s = starts[i]
         yaw, t_xy, s = icp_on_plane(model, icp_data, model.stable_transforms[k], yaw, t_xy, s, scale is None,
                                     tau_m, icp_iterations)
+        if scale_range is not None and not scale_range[0] <= s <= scale_range[1]:
+            continue  # the free scale wandered off the plausible sizes
         fit = evaluate_fit(model, data_plane, k, yaw, t_xy, s, tau_m, ref_scale, cams_plane)
         if best is None or fit.score > best.score:
             best = fit

@@ -21,7 +21,7 @@ from .progress import CancelFn, ProgressFn, check_cancel, never_cancel, no_progr
 from .reconstruction import Reconstruction
 from .report import STAGE_NAMES, StageStatus
 from .densify import boxes_above_supports, densify_regions, with_dense_points
-from .fitting import fit_gallery, scene_scale_m_per_unit
+from .fitting import FitOptions, fit_gallery, scene_scale_m_per_unit
 from .gallery import Gallery
 from .depth_fusion import lazy_maps
 from .depth_objects import boxes_overlap, fusion_crops, object_boxes
@@ -40,6 +40,9 @@ from .tracking import TrackOptions, track
 #: Scale sources measured in the scene (not a default): gallery fits that disagree with one by more than
 #: SCALE_AGREEMENT are refitted at it rather than rescaling the scene.
 MEASURED_SCALES = ("user_distance", "plane_size", "sidecar_poses")
+#: How far off the oriented scene's metres may be (its scale from the default camera height assumes a phone held
+#: 1.4 m up: 0.7–2.8 m covers table-top to overhead shots); a gallery fit implying more is a look-alike's.
+SCENE_SCALE_SLACK = 2.0
 SCALE_AGREEMENT = 0.1
 
 
@@ -193,8 +196,10 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
         for frame, pose in zip(rec.frames, rec.world_from_cv_cam):
             cameras[frame - 1] = (pose, rec.intrinsics)
         def fit(scale_known: bool, prog):
+            options = FitOptions(scale_range=(1.0 / SCENE_SCALE_SLACK, SCENE_SCALE_SLACK))  # the scene is in metres
             return fit_gallery(rec.points_xyz, planes, gallery, cameras, rec.observations, scale_known=scale_known,
-                               progress=prog, should_cancel=should_cancel, moving_observations=rec.moving_observations)
+                               options=options, progress=prog, should_cancel=should_cancel,
+                               moving_observations=rec.moving_observations)
 
         objects = fit(False, sub_progress(progress, 0.35, 0.9))
         factor = scene_scale_m_per_unit(objects)

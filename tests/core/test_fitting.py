@@ -140,6 +140,23 @@ def test_unknown_scale_recovers_the_scene_scale(gallery):
     assert scene_scale_m_per_unit(fits) == pytest.approx(1 / units, rel=0.02)
 
 
+def test_a_look_alike_of_another_size_is_not_fitted_outside_the_scale_range(gallery):
+    """A box shaped like the gelatin box but 2.4x its size, in a scene in metres: a free scale fits the gelatin
+    box to it (and would rescale the scene by 2.4); with the oriented scene's plausible range it stays unknown."""
+    rng = np.random.default_rng(4)
+    gel = gallery.load_model("ycbgelatinbox")
+    big = _pose(gel, 0, 30.0, (0.1, 0.1))
+    big[:3, :3] *= 2.4
+    points, planes = _scene([(gel.points, big, 300)], rng)
+    options = FitOptions(entries=["ycbgelatinbox"])
+    free = fit_gallery(points, planes, gallery, scale_known=False, options=options)
+    assert [f.gallery_id for f in free] == ["ycbgelatinbox"]
+    assert free[0].scale_m_per_unit == pytest.approx(1 / 2.4, rel=0.1)  # the look-alike sets the scene 2.4x off
+    options.scale_range = (1 / 1.6, 1.6)
+    bounded = fit_gallery(points, planes, gallery, scale_known=False, options=options)
+    assert [f.gallery_id for f in bounded] == [None]
+
+
 def test_symmetric_can_reports_undetermined_yaw(gallery):
     rng = np.random.default_rng(3)
     can = gallery.load_model("ycbtomatosoupcan")
