@@ -326,7 +326,9 @@ def summarise_tracked(rows: list[dict]) -> dict:
     correct = [r for r in gal if r["fit"] == r["truth"]]
     within = [r for r in correct if r["errors"]["rot_deg"] <= 5 and r["errors"]["trans_m"] <= 0.01
               and r["errors"]["adds_m"] <= 0.01]
-    return {"objects": len(gal), "identified": len(correct), "within": len(within),
+    enough = [r for r in gal if r["points"] >= 30]  # the simulated thin case's floor
+    return {"objects": len(gal), "identified": len(correct), "within": len(within), "enough": len(enough),
+            "enough_identified": sum(r["fit"] == r["truth"] for r in enough),
             "wrong": sum(r["fit"] not in (None, r["truth"]) for r in gal),
             "distractors": sum(r["distractor"] for r in rows),
             "false_fits": sum(r["distractor"] and r["fit"] is not None for r in rows)}
@@ -425,8 +427,9 @@ def render_tracked(rows: list[dict]) -> list[str]:
         lines.append(f"| {r['clip']} | {r['truth']} | {r['points']} | {fit} | {errs} | "
                      f"{'yes' if r['unknown_box'] else 'no'} | {r['seconds']:.1f} |")
     lines += ["", f"Identified {t['identified']} of {t['objects']} gallery objects ({t['within']} within 5° / 1 cm / "
-              f"1 cm), {t['wrong']} fitted to a wrong entry; {t['false_fits']} false fits on {t['distractors']} "
-              "distractors. Targets as above (≥ 95 % identified of those with enough points)."]
+              f"1 cm); of the {t['enough']} with at least 30 cloud points (the simulated thin case's floor), "
+              f"{t['enough_identified']}. {t['wrong']} fitted to a wrong entry; {t['false_fits']} false fits on "
+              f"{t['distractors']} distractors. Targets as above (≥ 95 % identified of those with enough points)."]
     return lines
 
 
