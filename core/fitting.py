@@ -180,13 +180,14 @@ class _ClusterFitter:
             fit = fit_on_plane(model, view.data, scale, self.opts.inlier_m, self.opts.yaw_step_deg,
                                self.opts.n_refine, rng=self.rng, cams_plane=view.cams_plane,
                                scale_range=None if scale is not None else self.opts.scale_range)
-            if fit is not None and (scale is not None or self.plausible(fit.scale)):
+            if fit is not None:
                 found.append(_Candidate(entry_id, fit))
         found.sort(key=lambda c: -c.rank)
         return view, found
 
     def plausible(self, units_per_m: float) -> bool:
-        """Whether a free-scale fit's size is one the scene allows (`FitOptions.scale_range`)."""
+        """Whether a free-scale fit's size is one the scene allows (`FitOptions.scale_range`; fit_on_plane keeps
+        to it, the turned alternatives are refitted here)."""
         r = self.opts.scale_range
         return r is None or r[0] <= units_per_m <= r[1]
 
@@ -216,9 +217,8 @@ class _ClusterFitter:
             return _unknown(self.points, cluster.indices, cluster, [why])
         model = self.models[best.entry_id]
         # Near-symmetric objects: try the pose turned about the vertical; keep the best, report the ties.
-        poses = [(0.0, f)] + [(deg, alt) for deg, alt in turned_alternatives(model, view.data, f, o.inlier_m, free_scale,
-                                                                            cams_plane=view.cams_plane)
-                              if not free_scale or self.plausible(alt.scale)]
+        turned = turned_alternatives(model, view.data, f, o.inlier_m, free_scale, cams_plane=view.cams_plane)
+        poses = [(0.0, f)] + [(deg, alt) for deg, alt in turned if not free_scale or self.plausible(alt.scale)]
         turn, f = max(poses, key=lambda p: p[1].score)
         ties = sorted({round((deg - turn) % 360.0) for deg, alt in poses
                        if alt is not f and alt.score >= f.score - o.turn_margin})

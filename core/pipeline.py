@@ -40,10 +40,10 @@ from .tracking import TrackOptions, track
 #: Scale sources measured in the scene (not a default): gallery fits that disagree with one by more than
 #: SCALE_AGREEMENT are refitted at it rather than rescaling the scene.
 MEASURED_SCALES = ("user_distance", "plane_size", "sidecar_poses")
+SCALE_AGREEMENT = 0.1
 #: How far off the oriented scene's metres may be (its scale from the default camera height assumes a phone held
 #: 1.4 m up: 0.7–2.8 m covers table-top to overhead shots); a gallery fit implying more is a look-alike's.
 SCENE_SCALE_SLACK = 2.0
-SCALE_AGREEMENT = 0.1
 
 
 @dataclass
@@ -196,9 +196,9 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
         for frame, pose in zip(rec.frames, rec.world_from_cv_cam):
             cameras[frame - 1] = (pose, rec.intrinsics)
         def fit(scale_known: bool, prog):
-            options = FitOptions(scale_range=(1.0 / SCENE_SCALE_SLACK, SCENE_SCALE_SLACK))  # the scene is in metres
+            fit_options = FitOptions(scale_range=(1.0 / SCENE_SCALE_SLACK, SCENE_SCALE_SLACK))  # the scene is in metres
             return fit_gallery(rec.points_xyz, planes, gallery, cameras, rec.observations, scale_known=scale_known,
-                               options=options, progress=prog, should_cancel=should_cancel,
+                               options=fit_options, progress=prog, should_cancel=should_cancel,
                                moving_observations=rec.moving_observations)
 
         objects = fit(False, sub_progress(progress, 0.35, 0.9))
