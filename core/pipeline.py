@@ -220,7 +220,11 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
                 if obj.bbox_world is not None:
                     obj.bbox_world = (obj.bbox_world[0] * factor, obj.bbox_world[1] * factor)
             world_from_recon = rescale @ world_from_recon
-            report["scale"] = {"value": float(orientation.scale_m_per_unit * factor), "source": "gallery_object"}
+            # which fits set it, and what they replaced: one wrong fit sets a wrong scene scale, so a user can check
+            report["scale"] = {"value": float(orientation.scale_m_per_unit * factor), "source": "gallery_object",
+                               "objects": sorted({o.gallery_id for o in objects
+                                                  if o.gallery_id is not None and o.scale_m_per_unit}),
+                               "replaced": dict(report["scale"])}
         fitted = sum(o.gallery_id is not None for o in objects)
         result.stages["gallery_fit"] = StageStatus("done", f"{fitted} fitted, {len(objects) - fitted} unknown{note}",
                                                    time.perf_counter() - t1)

@@ -154,3 +154,7 @@ def test_the_demo_monkey_stands_behind_the_object_and_stays_put(bpy, tmp_path):
     corners = np.array([fitted.matrix_world @ v.co for v in fitted.data.vertices])
     gap = np.linalg.norm(end[:2] - corners[:, :2].mean(axis=0)) - np.max(np.linalg.norm(corners[:, :2] - corners[:, :2].mean(axis=0), axis=1))
     assert gap > 0.0  # clear of the fitted object's proxy
+    scale = json.loads((tmp_path / "out" / "report.json").read_text())["scale"]
+    # the scene's scale is the cracker box's, and the report says so and what it replaced
+    assert scale["source"] == "gallery_object" and scale["objects"] == ["ycbcrackerbox"]
+    assert scale["replaced"]["source"] == "default_camera_height" and scale["replaced"]["value"] != scale["value"]
