@@ -241,7 +241,8 @@ class TsdfVolume:
             inner = field[1:-1, 1:-1, 1:-1]
             labels, _ = ndimage.label(inner < 0)
             wanted = np.flatnonzero(np.bincount(labels.reshape(-1)) >= min_voxels)
-            wanted = np.intersect1d(wanted, np.unique(labels[keep]) if keep is not None else wanted)
+            if keep is not None:
+                wanted = np.intersect1d(wanted, labels[keep])
             inner[(labels > 0) & ~np.isin(labels, wanted[wanted > 0])] = 1.0
         return marching_tetrahedra(field, self.origin - self.voxel_m, self.voxel_m)
 

@@ -160,13 +160,20 @@ def refine_points(K, R, t, X, obs_cam, obs_pt, xy, iterations: int = 3, loss_sca
         return _refine_points(K, R, t, X, obs_cam, obs_pt, xy, iterations, loss_scale_px)
     order = np.argsort(obs_pt, kind="stable")
     ends = np.cumsum(np.bincount(obs_pt, minlength=len(X)))  # rows of points 0..p end at ends[p]
-    cuts = np.unique(np.searchsorted(ends, np.arange(chunk_rows, ends[-1], chunk_rows)))
-    for lo, hi in zip(np.concatenate([[0], cuts + 1]), np.concatenate([cuts + 1, [len(X)]])):
-        rows = order[(ends[lo - 1] if lo else 0):ends[hi - 1]] if hi > lo else order[:0]
+    for lo, hi in point_runs(ends, chunk_rows):
+        rows = order[(ends[lo - 1] if lo else 0):ends[hi - 1]]
         if len(rows):
             X[lo:hi] = _refine_points(K, R, t, X[lo:hi], obs_cam[rows], obs_pt[rows] - lo, xy[rows],
                                       iterations, loss_scale_px)
     return X
+
+
+def point_runs(ends: np.ndarray, rows_per_run: int) -> list[tuple[int, int]]:
+    """(lo, hi) ranges of consecutive point ids with about rows_per_run observations each, no point split;
+    ends[p] is where point p's rows end when sorted by point (the cumulative count)."""
+    cuts = np.searchsorted(ends, np.arange(rows_per_run, ends[-1] if len(ends) else 0, rows_per_run), side="right")
+    bounds = np.unique(np.concatenate([[0], cuts, [len(ends)]]))
+    return [(int(lo), int(hi)) for lo, hi in zip(bounds[:-1], bounds[1:])]
 
 
 def _refine_points(K, R, t, X, obs_cam, obs_pt, xy, iterations: int, loss_scale_px: float) -> np.ndarray:

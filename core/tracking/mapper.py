@@ -285,12 +285,11 @@ class Map:
         good[good] = self.alive[point[good]]
         if not good.any():
             return
-        ends = np.cumsum(np.bincount(point[good], minlength=len(self.X)))  # rows of points 0..p end at ends[p]
-        cuts = np.searchsorted(ends, np.arange(rows_per_run, ends[-1], rows_per_run), side="right")
+        ends = np.cumsum(np.bincount(point[good], minlength=len(self.X)))
         frames_arr = np.array(sorted(self.poses))
         R = np.stack([self.poses[int(f)][0] for f in frames_arr])
         t = np.stack([self.poses[int(f)][1] for f in frames_arr])
-        for lo, hi in zip(np.concatenate([[0], cuts]), np.concatenate([cuts, [len(self.X)]])):
+        for lo, hi in geometry.point_runs(ends, rows_per_run):
             rows = np.flatnonzero(good & (point >= lo) & (point < hi))
             if not len(rows):
                 continue
