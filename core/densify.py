@@ -74,6 +74,13 @@ class DenseResult:
     def __len__(self) -> int:
         return len(self.points_xyz)
 
+    def above(self, floor_z: float) -> "DenseResult":
+        """The points higher than `floor_z` (Z-up world)."""
+        keep = self.points_xyz[:, 2] > floor_z
+        return DenseResult(self.points_xyz[keep], self.points_rgb[keep], self.points_error_px[keep],
+                           self.n_views[keep], self.triangulation_angle_deg[keep], self.reference_frames,
+                           self.frames_used)
+
 
 @dataclass
 class _Cameras:
@@ -137,7 +144,7 @@ def with_dense_points(rec: Reconstruction, results: list[DenseResult]) -> Recons
         np.concatenate([rec.points_xyz] + [r.points_xyz for r in parts]),
         np.concatenate([rec.points_rgb] + [r.points_rgb for r in parts]),
         np.concatenate([rec.points_error_px] + [r.points_error_px for r in parts]),
-        rec.observations, rec.mode, dict(rec.quality, dense_points=int(sum(len(r) for r in parts))),
+        rec.observations, rec.mode, dict(rec.quality, dense_points=int(rec.quality.get("dense_points", 0) + sum(len(r) for r in parts))),
         rec.moving_observations)
 
 

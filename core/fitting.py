@@ -55,7 +55,9 @@ class FitOptions:
     entries: list[str] | None = None  # restrict to these gallery ids
     # with a free scale, the scene units per metre a fit may imply: (lo, hi), None for any. An oriented scene is
     # in metres up to its scale guess; without the bound one wrong fit of a look-alike at another size (a gelatin
-    # box for a cracker box, 2.7x) rescaled the whole scene
+    # box for a cracker box, 2.7x) rescaled the whole scene. Free-scale residuals are then read at the range's
+    # geometric centre (the scene's nominal units per metre): at its own scale a wrong entry grown larger would see
+    # the same noise as smaller distances, and win for that reason
     scale_range: tuple[float, float] | None = None
     seed: int = 0
 
@@ -179,7 +181,9 @@ class _ClusterFitter:
             check_cancel(should_cancel)
             fit = fit_on_plane(model, view.data, scale, self.opts.inlier_m, self.opts.yaw_step_deg,
                                self.opts.n_refine, rng=self.rng, cams_plane=view.cams_plane,
-                               scale_range=None if scale is not None else self.opts.scale_range)
+                               scale_range=None if scale is not None else self.opts.scale_range,
+                               ref_scale=None if scale is not None or self.opts.scale_range is None
+                               else float(np.sqrt(np.prod(self.opts.scale_range))))
             if fit is not None:
                 found.append(_Candidate(entry_id, fit))
         found.sort(key=lambda c: -c.rank)

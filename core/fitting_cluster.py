@@ -227,6 +227,22 @@ def find_clusters(points: np.ndarray, planes: list, up: np.ndarray, metric: bool
     return clusters
 
 
+def cluster_boxes(points: np.ndarray, planes: list, up: np.ndarray, metric: bool, min_points: int,
+                  max_boxes: int = 12) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Axis-aligned boxes (lo, hi) around the largest clusters that rest on a support, over their points above
+    the support's band (1st–99th percentiles): where a second, finer densification pays."""
+    boxes = []
+    for c in find_clusters(points, planes, up, metric, min_points):
+        if c.support is None:
+            continue
+        p = points[c.indices]
+        p = p[c.support.height(p) > c.support.tolerance]
+        if len(p) >= min_points:
+            lo, hi = np.percentile(p, [1, 99], axis=0)
+            boxes.append((lo, hi))
+    return sorted(boxes, key=lambda b: -float(np.prod(b[1] - b[0])))[:max_boxes]
+
+
 def _cuts_through(cluster_points: np.ndarray, support: SupportPlane, horizontal: list[SupportPlane]) -> bool:
     """Whether another horizontal plane lies inside the cluster, above its support and below its top, within
     the plane's footprint: a table standing on the floor with objects on its top is one cluster until the

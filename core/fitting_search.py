@@ -176,7 +176,7 @@ def fit_on_plane(model: GalleryModel, data_plane: np.ndarray, scale: float | Non
                  yaw_step_deg: float = 15.0, n_refine: int = 4, icp_iterations: int = 12,
                  max_coarse_points: int = 100, max_icp_points: int = 250, min_coarse_score: float = 0.12,
                  rng: np.random.Generator | None = None, cams_plane: list | None = None,
-                 scale_range: tuple[float, float] | None = None) -> PlaneFit | None:
+                 scale_range: tuple[float, float] | None = None, ref_scale: float | None = None) -> PlaneFit | None:
     """Best resting pose of `model` for the cluster `data_plane` (plane frame); `scale=None` also fits the scale,
     within `scale_range` (scene units per metre; None: any).
 
@@ -226,7 +226,7 @@ def fit_on_plane(model: GalleryModel, data_plane: np.ndarray, scale: float | Non
         icp_data = icp_data[rng.choice(len(icp_data), max_icp_points, replace=False)]
     best: PlaneFit | None = None
     order = np.argsort(-coarse_scores)
-    ref_scale = starts[order[0]][3]
+    ref_scale = ref_scale or starts[order[0]][3]
     for i in order[:n_refine]:
         k, yaw, t_xy, s = starts[i]
         yaw, t_xy, s = icp_on_plane(model, icp_data, model.stable_transforms[k], yaw, t_xy, s, scale is None,

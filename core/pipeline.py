@@ -22,6 +22,7 @@ from .reconstruction import Reconstruction
 from .report import STAGE_NAMES, StageStatus
 from .densify import boxes_above_supports, densify_regions, with_dense_points
 from .fitting import FitOptions, fit_gallery, scene_scale_m_per_unit
+from .fitting_cluster import cluster_boxes
 from .gallery import Gallery
 from .depth_fusion import lazy_maps
 from .depth_objects import boxes_overlap, fusion_crops, object_boxes
@@ -192,6 +193,12 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
         dense = densify_regions(result.footage, rec, boxes_above_supports(planes),
                                 progress=sub_progress(progress, 0.3, 0.35), should_cancel=should_cancel)
         rec = with_dense_points(rec, dense)
+        # that pass spreads its budget over the whole table; a second one over each object cluster's box gives
+        # the objects several times more points (for the fit, and for the occluders of unknown objects)
+        boxes = cluster_boxes(rec.points_xyz, planes, np.array([0.0, 0.0, 1.0]), False, FitOptions().min_cluster_points)
+        objects_dense = densify_regions(result.footage, rec, boxes, progress=sub_progress(progress, 0.35, 0.4),
+                                        should_cancel=should_cancel)
+        rec = with_dense_points(rec, [d.above(lo[2]) for d, (lo, _) in zip(objects_dense, boxes)])
         cameras = [None] * result.footage.frame_count
         for frame, pose in zip(rec.frames, rec.world_from_cv_cam):
             cameras[frame - 1] = (pose, rec.intrinsics)
@@ -201,7 +208,7 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
                                options=fit_options, progress=prog, should_cancel=should_cancel,
                                moving_observations=rec.moving_observations)
 
-        objects = fit(False, sub_progress(progress, 0.35, 0.9))
+        objects = fit(False, sub_progress(progress, 0.4, 0.9))
         factor = scene_scale_m_per_unit(objects)
         note = ""
         if factor and orientation.scale_source in MEASURED_SCALES and abs(np.log(factor)) > np.log(1 + SCALE_AGREEMENT):

@@ -185,6 +185,17 @@ def test_dense_points_are_appended_after_the_tracked_ones(textured):
     assert with_dense_points(tracked, []) is tracked
 
 
+def test_above_keeps_the_points_over_a_height(textured):
+    info, rec = textured
+    dense = densify_region(info, rec, (BOX_LO, BOX_HI), DensifyOptions(max_references=1))
+    floor_z = float(np.median(dense.points_xyz[:, 2]))
+    high = dense.above(floor_z)
+    assert 0 < len(high) < len(dense) and np.all(high.points_xyz[:, 2] > floor_z)
+    keep = dense.points_xyz[:, 2] > floor_z
+    assert np.array_equal(high.points_error_px, dense.points_error_px[keep])
+    assert np.array_equal(high.n_views, dense.n_views[keep]) and len(high.points_rgb) == len(high)
+
+
 def test_boxes_above_supports_cover_a_table_not_the_floor():
     def plane(label, half_x, half_y, z):
         polygon = np.array([[-half_x, -half_y, z], [half_x, -half_y, z], [half_x, half_y, z], [-half_x, half_y, z]])

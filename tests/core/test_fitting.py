@@ -157,6 +157,22 @@ def test_a_look_alike_of_another_size_is_not_fitted_outside_the_scale_range(gall
     assert [f.gallery_id for f in bounded] == [None]
 
 
+def test_free_scale_fits_in_a_range_measure_residuals_at_its_nominal_scale(gallery):
+    """With a scale range (an oriented scene, in metres up to its guess) every free-scale fit's residuals are read
+    at the range's centre: a look-alike grown to a larger scale must not see the same noise as smaller distances."""
+    rng = np.random.default_rng(5)
+    can = gallery.load_model("ycbtomatosoupcan")
+    points, planes = _scene([(can.points, _pose(can, 0, 0.0, (0.05, 0.0)), 150)], rng, units_per_m=1.2)
+    options = FitOptions(entries=["ycbtomatosoupcan"], scale_range=(1.2 / 1.5, 1.2 * 1.5))
+    fit = fit_gallery(points, planes, gallery, scale_known=False, options=options)[0]
+    assert fit.gallery_id == "ycbtomatosoupcan" and fit.scale_m_per_unit == pytest.approx(1 / 1.2, rel=0.05)
+    cluster = [c for c in find_clusters(points, planes, np.array([0.0, 0.0, 1.0]), False, 20) if c.support][0]
+    from core.fitting import _ClusterFitter
+    view, found = _ClusterFitter(points, gallery, ["ycbtomatosoupcan"], options, None, None).candidates(
+        cluster, None, lambda: False)
+    assert np.allclose(found[0].fit.dist_m, found[0].fit.dist_units / 1.2)
+
+
 def test_symmetric_can_reports_undetermined_yaw(gallery):
     rng = np.random.default_rng(3)
     can = gallery.load_model("ycbtomatosoupcan")

@@ -5,7 +5,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.fitting_cluster import find_clusters
+from core.fitting_cluster import cluster_boxes, find_clusters
 
 
 @dataclass
@@ -42,6 +42,18 @@ def test_an_object_at_a_table_edge_rests_on_the_table():
     assert len(on_table) == 1
     got = on_table[0].indices
     assert np.isin(box, got).mean() > 0.9 and np.isin(got, box).mean() > 0.9
+
+
+def test_cluster_boxes_hold_the_objects_above_their_support():
+    """The box on the table gets a box for a second densification, over its points above the table's band (the
+    cabinet side, an object-sized face standing on the floor, gets its own)."""
+    points, planes, box = _scene(np.random.default_rng(0))
+    boxes = cluster_boxes(points, planes, np.array([0, 0, 1.0]), metric=True, min_points=20)
+    assert len(boxes) == 2
+    lo, hi = [b for b in boxes if b[0][2] > 0.5][0]
+    assert 0.752 < lo[2] < 0.77 and 0.84 < hi[2] <= 0.86  # not the table top, up to the box's top
+    assert np.all(lo[:2] < [-0.09, -0.28]) and np.all(hi[:2] > [0.09, -0.16])
+    assert np.all(lo[:2] > [-0.12, -0.32]) and np.all(hi[:2] < [0.12, -0.13])
 
 
 def test_a_small_plane_cuts_no_slab_beyond_its_edges():
