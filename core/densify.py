@@ -481,7 +481,8 @@ def _triangulate_robust(cams: _Cameras, views: list[int], uv: np.ndarray, opts: 
         sub_valid = sub_valid.copy()
         sub_valid[np.flatnonzero(drop), worst[drop]] = False
     points[enough] = x
-    err_max[enough] = np.nanmax(np.where(sub_valid, err, np.nan), axis=1)
+    worst_err = np.where(sub_valid & np.isfinite(err), err, -np.inf).max(axis=1)
+    err_max[enough] = np.where(np.isfinite(worst_err), worst_err, np.inf)  # no finite error: unusable
     rays = cams.centres[views][None] - x[:, None]
     rays /= np.linalg.norm(rays, axis=2, keepdims=True)
     cos = np.einsum("nvi,nwi->nvw", rays, rays)
