@@ -45,6 +45,7 @@ class FitOptions:
     min_coverage: float = 0.7  # of the model's exposed surface the cameras saw, the fraction with inliers nearby
     min_concentration: float = 4.0  # points must pile up on the surface, in shells scaled to the measured noise
     max_above_ratio: float = 0.05  # of the cluster, at most this fraction may stand 1.5 cm above the model's top
+    max_outside_ratio: float = 0.1  # ... and this fraction outside it beyond the noise, in groups
     ambiguity_margin: float = 0.04  # the best entry must beat the runner-up by this score
     turn_margin: float = 0.02  # a turned pose scoring within this of the best makes the yaw ambiguous
     max_blocked_ratio: float = 0.1  # of the sight lines passing the object, at most this many may go through it
@@ -214,6 +215,9 @@ class _ClusterFitter:
         elif f.above_ratio > o.max_above_ratio:
             why = (f"best match {best.entry_id} is too short: {f.above_ratio:.0%} of the points stand more than "
                    "1.5 cm above its top")
+        elif f.outside_ratio > o.max_outside_ratio:
+            why = (f"best match {best.entry_id} is too small or the wrong shape: {f.outside_ratio:.0%} of the points "
+                   "stand outside it in groups")
         elif len(found) > 1 and best.rank - found[1].rank < o.ambiguity_margin:
             why = (f"ambiguous: {best.entry_id} (rank {best.rank:.2f}) and {found[1].entry_id} "
                    f"({found[1].rank:.2f}) fit equally well")
@@ -344,7 +348,8 @@ def _consensus_scales(per_cluster: list[list[_Candidate]], opts: FitOptions, win
         for c in found[:3]:
             f = c.fit
             if (f.score >= opts.min_score and f.coverage >= opts.min_coverage
-                    and f.concentration >= opts.min_concentration and f.above_ratio <= opts.max_above_ratio):
+                    and f.concentration >= opts.min_concentration and f.above_ratio <= opts.max_above_ratio
+                    and f.outside_ratio <= opts.max_outside_ratio):
                 votes.append((k, np.log(f.scale), c.rank))
     if not votes:
         return []

@@ -31,6 +31,7 @@ class PlaneFit:
     coverage: float  # of the exposed model surface the cameras saw, the fraction with inliers nearby
     concentration: float  # point density within τ/2 of the surface over the density τ/2–2τ from it
     above_ratio: float  # fraction of the cluster standing clearly above the model's top (a taller real object)
+    outside_ratio: float  # fraction of the cluster outside the model in groups, beyond its stray points
     dist_m: np.ndarray  # per cluster point, distance to the model surface (metres at the reference scale)
     dist_units: np.ndarray  # the same distances in scene units (comparable across scale hypotheses)
     plane_from_object: np.ndarray  # 4×4 (with scale)
@@ -259,8 +260,9 @@ def evaluate_fit(model: GalleryModel, data_plane: np.ndarray, k: int, yaw: float
     return PlaneFit(k, yaw, np.asarray(t_xy), scale, truncated_score(dist, tau_m), float(inl.mean()),
                     float(np.sqrt(np.mean(dist[inl] ** 2))) if inl.any() else float("nan"),
                     surface_coverage(model, rest, data_mesh[near], p_from_o, cams_plane, min_radius_m=max(0.008, noise_tau)),
-                    surface_concentration(dist, noise_tau), above_top_ratio(model, rest, data_plane, scale), dist,
-                    dist_mesh * scale, p_from_o, noise_tau)
+                    surface_concentration(dist, noise_tau), above_top_ratio(model, rest, data_plane, scale),
+                    grouped_outside_ratio(model, data_mesh, dist_mesh, noise_tau), dist, dist_mesh * scale, p_from_o,
+                    noise_tau)
 
 
 def above_top_ratio(model: GalleryModel, rest_from_mesh: np.ndarray, data_plane: np.ndarray, scale: float,
@@ -269,6 +271,31 @@ def above_top_ratio(model: GalleryModel, rest_from_mesh: np.ndarray, data_plane:
     the top of a taller look-alike (a longer cylinder on a can) does."""
     top = float(np.max(model.coarse_points @ rest_from_mesh[2, :3]) + rest_from_mesh[2, 3])
     return float(np.mean(data_plane[:, 2] > scale * (top + clearance_m)))
+
+
+def grouped_outside_ratio(model: GalleryModel, data_mesh: np.ndarray, dist_mesh: np.ndarray, tau_m: float,
+                          radius_m: float = 0.015, min_neighbours: int = 3) -> float:
+    """Fraction of the cluster standing outside the model beyond `tau_m` in groups (`min_neighbours` such points
+    within `radius_m`; mesh frame, metres), beyond what its stray points explain: part of a real surface the
+    model does not reach, as a can fitted to a capsule leaves at the capsule's rounded ends.
+
+    Stray points fill the cluster's box evenly, inside the model as well: their density is the lower of the
+    densities deep inside the model and outside it (real surface raises the one it lies in: outside for a model
+    too small, inside for one too big), and the outside points it accounts for are discounted. A model too thin
+    to have an inside deeper than the noise gives no such measure and is not tested (0)."""
+    interior = model.solid.interior(tau_m)
+    inner_volume = interior.volume_m3
+    if inner_volume < 0.1 * model.solid.volume_m3:
+        return 0.0
+    out = ~model.solid.contains(data_mesh) & (dist_mesh > tau_m)
+    if out.sum() <= min_neighbours:
+        return 0.0
+    xo = data_mesh[out]
+    grouped = np.sum(cKDTree(xo).query_ball_point(xo, radius_m, return_length=True) - 1 >= min_neighbours)
+    outside_volume = max(float(np.prod(np.ptp(data_mesh, axis=0))) - model.solid.volume_m3, 0.0)
+    density = min(np.sum(interior.contains(data_mesh)) / inner_volume, len(xo) / max(outside_volume, 1e-12))
+    stray = density * outside_volume
+    return float(max(grouped - stray, 0.0) / len(data_mesh))
 
 
 def surface_concentration(dist_m: np.ndarray, tau_m: float) -> float:

@@ -207,6 +207,16 @@ class SolidGrid:
     def centres(self) -> np.ndarray:
         return np.argwhere(self.occupied) * self.pitch + self.origin + 0.5 * self.pitch
 
+    @property
+    def volume_m3(self) -> float:
+        return float(self.occupied.sum()) * self.pitch**3
+
+    def interior(self, depth_m: float) -> "SolidGrid":
+        """The voxels at least `depth_m` inside the surface (the solid eroded by that many voxels)."""
+        steps = int(np.ceil(depth_m / self.pitch))
+        inner = ndimage.binary_erosion(self.occupied, iterations=steps) if steps > 0 else self.occupied
+        return SolidGrid(inner, self.origin, self.pitch)
+
     def contains(self, points: np.ndarray) -> np.ndarray:
         ijk = np.floor((np.asarray(points) - self.origin) / self.pitch).astype(np.int64)
         inside = np.all((ijk >= 0) & (ijk < np.array(self.occupied.shape)), axis=-1)

@@ -186,6 +186,27 @@ def test_symmetric_can_reports_undetermined_yaw(gallery):
     assert any("yaw not determined" in w for w in fit.warnings)
 
 
+def test_a_capsule_is_not_taken_for_a_can_lying_on_its_side(gallery):
+    """A capsule as wide as the soup can and longer by its rounded ends, densely sampled as the densified cloud
+    samples the real one (σ = 3 mm, 5 % stray points): the can fits its middle well, but the ends stand outside
+    the can in dense groups, which stray points do not make."""
+    rng = np.random.default_rng(6)
+    capsule = trimesh.creation.capsule(height=0.095, radius=0.034)  # along z, 16.3 cm long
+    capsule.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [0, 1, 0]))
+    capsule.apply_translation([0.05, 0.02, 0.034])
+    surface = trimesh.sample.sample_surface(capsule, 20000, seed=1)[0]
+    surface = surface[surface[:, 2] > 0.004]
+    seen = surface[rng.choice(len(surface), 700, replace=False)] + rng.normal(0.0, 0.003, (700, 3))
+    stray = rng.uniform(capsule.bounds[0] - 0.01, capsule.bounds[1] + 0.01, (35, 3))
+    floor, planes = _scene([], rng)
+    points = np.concatenate([floor, seen, stray])
+    lenient = FitOptions(entries=["ycbtomatosoupcan"], max_outside_ratio=1.0)
+    assert [f.gallery_id for f in fit_gallery(points, planes, gallery, scale_known=True, options=lenient)] == \
+        ["ycbtomatosoupcan"]  # every other test passes it
+    (obj,) = fit_gallery(points, planes, gallery, scale_known=True, options=FitOptions(entries=["ycbtomatosoupcan"]))
+    assert obj.gallery_id is None and "stand outside it in groups" in obj.warnings[0]
+
+
 def test_distractor_is_kept_as_unknown_object(gallery):
     rng = np.random.default_rng(4)
     cone = trimesh.creation.cone(0.06, 0.12, sections=48)
@@ -290,7 +311,7 @@ def _candidate(entry, scale, rank, dist_units=None):
     from core.fitting_search import PlaneFit
     d = np.zeros(10) if dist_units is None else np.asarray(dist_units, float)
     fit = PlaneFit(0, 0.0, np.zeros(2), scale, score=rank, inlier_ratio=1.0, residual_m=0.0, coverage=1.0,
-                   concentration=10.0, above_ratio=0.0, dist_m=d / scale, dist_units=d,
+                   concentration=10.0, above_ratio=0.0, outside_ratio=0.0, dist_m=d / scale, dist_units=d,
                    plane_from_object=np.eye(4), noise_tau_m=0.006)
     return _Candidate(entry, fit)
 

@@ -233,3 +233,15 @@ def test_symmetry_encoding():
     assert rotation_error_deg(rz, np.eye(3), "rotational:Z") < 0.6
     with pytest.raises(GalleryError):
         parse_symmetry("n-fold:Z:1")
+
+
+def test_solid_interior_is_the_solid_eroded_by_a_depth():
+    from core.gallery_mesh import SolidGrid
+    occupied = np.zeros((12, 12, 12), bool)
+    occupied[1:11, 1:11, 1:11] = True  # a 10-voxel cube, 1 cm voxels
+    solid = SolidGrid(occupied, np.zeros(3), 0.01)
+    assert solid.volume_m3 == pytest.approx(1e-3)
+    inner = solid.interior(0.015)  # 1.5 cm: two voxels
+    assert inner.volume_m3 == pytest.approx(6**3 * 1e-6)
+    assert inner.contains(np.array([[0.06, 0.06, 0.06]]))[0] and not inner.contains(np.array([[0.025, 0.06, 0.06]]))[0]
+    assert solid.interior(0.0).volume_m3 == solid.volume_m3
