@@ -2,8 +2,8 @@
 
 Pipeline: points off the planes → Euclidean clusters above their support plane → for every gallery entry a
 search over its stable rest poses × yaw (× scale) with robust ICP on the plane (`fitting_search`) → the best entry
-is accepted only if it explains enough of the cluster, clearly beats the other entries, and does not block
-sight lines the cameras had (`fitting_verify`). Anything else stays an *unknown* object with a bounding box,
+is accepted only if it explains enough of the cluster, leaves no part of the real surface outside it, clearly
+beats the other entries, and does not block sight lines the cameras had (`fitting_verify`). Anything else stays an *unknown* object with a bounding box,
 unless it is a piece of a sparsely seen object: unfitted neighbours and nearby leftover points are fitted as one
 (`fitting_regroup`).
 
