@@ -144,7 +144,8 @@ def with_dense_points(rec: Reconstruction, results: list[DenseResult]) -> Recons
         np.concatenate([rec.points_xyz] + [r.points_xyz for r in parts]),
         np.concatenate([rec.points_rgb] + [r.points_rgb for r in parts]),
         np.concatenate([rec.points_error_px] + [r.points_error_px for r in parts]),
-        rec.observations, rec.mode, dict(rec.quality, dense_points=int(rec.quality.get("dense_points", 0) + sum(len(r) for r in parts))),
+        rec.observations, rec.mode,
+        dict(rec.quality, dense_points=int(rec.quality.get("dense_points", 0) + sum(len(r) for r in parts))),
         rec.moving_observations)
 
 

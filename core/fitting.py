@@ -3,9 +3,9 @@
 Pipeline: points off the planes → Euclidean clusters above their support plane → for every gallery entry a
 search over its stable rest poses × yaw (× scale) with robust ICP on the plane (`fitting_search`) → the best entry
 is accepted only if it explains enough of the cluster, leaves no part of the real surface outside it, clearly
-beats the other entries, and does not block sight lines the cameras had (`fitting_verify`). Anything else stays an *unknown* object with a bounding box,
-unless it is a piece of a sparsely seen object: unfitted neighbours and nearby leftover points are fitted as one
-(`fitting_regroup`).
+beats the other entries, and does not block sight lines the cameras had (`fitting_verify`). Anything else stays
+an *unknown* object with a bounding box, unless it is a piece of a sparsely seen object: unfitted neighbours and
+nearby leftover points are fitted as one (`fitting_regroup`).
 
 Scale: with `scale_known=False` each cluster is first fitted with a free scale; every cluster's plausible
 entries vote for the scale they imply and the scene's scale is the one most clusters agree on (wrong entries

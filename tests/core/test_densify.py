@@ -183,6 +183,8 @@ def test_dense_points_are_appended_after_the_tracked_ones(textured):
     assert np.array_equal(both.points_xyz[:2], tracked.points_xyz) and np.array_equal(both.points_xyz[2:], dense.points_xyz)
     assert np.array_equal(both.observations, tracked.observations)
     assert with_dense_points(tracked, []) is tracked
+    twice = with_dense_points(both, [dense])  # a second pass adds to the count
+    assert twice.quality["dense_points"] == 2 * len(dense) == both.quality["dense_points"] * 2
 
 
 def test_above_keeps_the_points_over_a_height(textured):
