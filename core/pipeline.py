@@ -42,6 +42,8 @@ from .tracking import TrackOptions, track
 #: SCALE_AGREEMENT are refitted at it rather than rescaling the scene.
 MEASURED_SCALES = ("user_distance", "plane_size", "sidecar_poses")
 SCALE_AGREEMENT = 0.1
+#: One object alone rescaling the scene by more than this is flagged for the user to check.
+LONE_RESCALE_WARNING = 1.5
 #: How far off the oriented scene's metres may be (its scale from the default camera height assumes a phone held
 #: 1.4 m up: 0.7–2.8 m covers table-top to overhead shots); a gallery fit implying more is a look-alike's.
 SCENE_SCALE_SLACK = 2.0
@@ -227,6 +229,7 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
                 if obj.bbox_world is not None:
                     obj.bbox_world = (obj.bbox_world[0] * factor, obj.bbox_world[1] * factor)
             world_from_recon = rescale @ world_from_recon
+            note += lone_rescale_note(objects, factor)
             # which fits set it, and what they replaced: one wrong fit sets a wrong scene scale, so a user can check
             report["scale"] = {"value": float(orientation.scale_m_per_unit * factor), "source": "gallery_object",
                                "objects": sorted({o.gallery_id for o in objects
@@ -243,6 +246,16 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
     result.orientation = report
     result.world_from_recon = world_from_recon
     progress(1.0, "Oriented")
+
+
+def lone_rescale_note(objects: list, factor: float) -> str:
+    """The gallery stage's warning when a single fit rescaled the scene a lot: a look-alike fitted at the wrong
+    size does exactly that, and no other object in the scene confirms it."""
+    setters = [o.gallery_id for o in objects if o.gallery_id is not None and o.scale_m_per_unit]
+    if len(setters) != 1 or abs(np.log(factor)) <= np.log(LONE_RESCALE_WARNING):
+        return ""
+    return (f"; one object alone ({setters[0]}) rescaled the scene by {factor:.3g}×: check that fit, or set the "
+            "scale from a known distance (Set Scale)")
 
 
 def _sidecar_alignment(result: CoreResult, rec: Reconstruction):
