@@ -96,9 +96,14 @@ class FittedObject:
         return d
 
 
+def scale_setting_fits(objects: list[FittedObject]) -> list[FittedObject]:
+    """The accepted fits that imply a scale for the scene (those fitted with a free scale)."""
+    return [o for o in objects if o.gallery_id is not None and o.scale_m_per_unit]
+
+
 def scene_scale_m_per_unit(objects: list[FittedObject]) -> float | None:
     """Score-weighted median of the scales the accepted fits imply (None if no fit carries one)."""
-    fits = [o for o in objects if o.gallery_id is not None and o.scale_m_per_unit]
+    fits = scale_setting_fits(objects)
     if not fits:
         return None
     return _weighted_median(np.array([o.scale_m_per_unit for o in fits]), np.array([o.score for o in fits]))

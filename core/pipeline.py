@@ -21,7 +21,7 @@ from .progress import CancelFn, ProgressFn, check_cancel, never_cancel, no_progr
 from .reconstruction import Reconstruction
 from .report import STAGE_NAMES, StageStatus
 from .densify import boxes_above_supports, densify_regions, with_dense_points
-from .fitting import FitOptions, fit_gallery, scene_scale_m_per_unit
+from .fitting import FitOptions, fit_gallery, scale_setting_fits, scene_scale_m_per_unit
 from .fitting_cluster import cluster_boxes
 from .gallery import Gallery
 from .depth_fusion import lazy_maps
@@ -197,7 +197,8 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
         rec = with_dense_points(rec, dense)
         # that pass spreads its budget over the whole table; a second one over each object cluster's box gives
         # the objects several times more points (for the fit, and for the occluders of unknown objects)
-        boxes = cluster_boxes(rec.points_xyz, planes, np.array([0.0, 0.0, 1.0]), False, FitOptions().min_cluster_points)
+        fit_options = FitOptions(scale_range=(1.0 / SCENE_SCALE_SLACK, SCENE_SCALE_SLACK))  # the scene is in metres
+        boxes = cluster_boxes(rec.points_xyz, planes, np.array([0.0, 0.0, 1.0]), False, fit_options.min_cluster_points)
         objects_dense = densify_regions(result.footage, rec, boxes, progress=sub_progress(progress, 0.35, 0.4),
                                         should_cancel=should_cancel)
         rec = with_dense_points(rec, [d.above(lo[2]) for d, (lo, _) in zip(objects_dense, boxes)])
@@ -205,7 +206,6 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
         for frame, pose in zip(rec.frames, rec.world_from_cv_cam):
             cameras[frame - 1] = (pose, rec.intrinsics)
         def fit(scale_known: bool, prog):
-            fit_options = FitOptions(scale_range=(1.0 / SCENE_SCALE_SLACK, SCENE_SCALE_SLACK))  # the scene is in metres
             return fit_gallery(rec.points_xyz, planes, gallery, cameras, rec.observations, scale_known=scale_known,
                                options=fit_options, progress=prog, should_cancel=should_cancel,
                                moving_observations=rec.moving_observations)
@@ -232,8 +232,7 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
             note += lone_rescale_note(objects, factor)
             # which fits set it, and what they replaced: one wrong fit sets a wrong scene scale, so a user can check
             report["scale"] = {"value": float(orientation.scale_m_per_unit * factor), "source": "gallery_object",
-                               "objects": sorted({o.gallery_id for o in objects
-                                                  if o.gallery_id is not None and o.scale_m_per_unit}),
+                               "objects": sorted({o.gallery_id for o in scale_setting_fits(objects)}),
                                "replaced": dict(report["scale"])}
         fitted = sum(o.gallery_id is not None for o in objects)
         result.stages["gallery_fit"] = StageStatus("done", f"{fitted} fitted, {len(objects) - fitted} unknown{note}",
@@ -251,11 +250,11 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
 def lone_rescale_note(objects: list, factor: float) -> str:
     """The gallery stage's warning when a single fit rescaled the scene a lot: a look-alike fitted at the wrong
     size does exactly that, and no other object in the scene confirms it."""
-    setters = [o.gallery_id for o in objects if o.gallery_id is not None and o.scale_m_per_unit]
+    setters = scale_setting_fits(objects)
     if len(setters) != 1 or abs(np.log(factor)) <= np.log(LONE_RESCALE_WARNING):
         return ""
-    return (f"; one object alone ({setters[0]}) rescaled the scene by {factor:.3g}×: check that fit, or set the "
-            "scale from a known distance (Set Scale)")
+    return (f"; one object alone ({setters[0].gallery_id}) rescaled the scene by {factor:.3g}×: check that fit, "
+            "or set the scale from a known distance (Set Scale)")
 
 
 def _sidecar_alignment(result: CoreResult, rec: Reconstruction):
