@@ -13,6 +13,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -56,24 +57,25 @@ def run_system(system: str, video: Path, focal_guess_mm: float, tripod: bool = F
     t0 = time.perf_counter()
     with open(work / "log.txt", "w") as log:
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
-        deadline, timed_out = t0 + timeout_s, False
-        while True:
-            pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
-            if pid:
-                break
-            if time.perf_counter() > deadline:
-                proc.kill()
-                timed_out = True
-                pid, status, usage = os.wait4(proc.pid, 0)
-                break
-            time.sleep(0.2)
+        timed_out = threading.Event()
+
+        def kill() -> None:
+            timed_out.set()
+            proc.kill()
+
+        # a blocking wait: its return marks the end exactly (polling added up to the poll period to
+        # every wall time), and wait4 hands back the child's peak RSS
+        timer = threading.Timer(timeout_s, kill)
+        timer.start()
+        _, status, usage = os.wait4(proc.pid, 0)
+        timer.cancel()
     proc.returncode = os.waitstatus_to_exitcode(status)
     wall = time.perf_counter() - t0
     peak_mb = usage.ru_maxrss / 1024.0  # Linux reports KiB
     rec, error = None, None
     if proc.returncode == 0 and out.exists():
         rec = Reconstruction.load_npz(out)
-    elif timed_out:
+    elif timed_out.is_set():
         error = f"timed out after {timeout_s:.0f} s"
     else:
         lines = (work / "log.txt").read_text(errors="replace").strip().splitlines() or ["no output"]

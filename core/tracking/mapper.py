@@ -45,22 +45,34 @@ class InitPair:
 
 def find_init_pair(obs: Observations, keyframes: list[int], K: np.ndarray, min_angle_deg: float,
                    max_candidates: int = 6) -> tuple[InitPair | None, float]:
-    """The first keyframe pair with a clear 6-DoF signal; also returns the best angle seen."""
+    """The first keyframe pair with a clear 6-DoF signal; also returns the best angle seen.
+
+    Each start keyframe's farthest candidate is tried first: parallax grows with the baseline, so
+    when it is degenerate, sees less than half the angle needed, or a homography explains it (a
+    rotation, or a plane), the nearer candidates are not tried: a tripod clip then costs one
+    two-view solve per start keyframe instead of max_candidates."""
     best_angle = 0.0
     for i, a in enumerate(keyframes[:-1]):
-        best = None
+        candidates = []
         for b in keyframes[i + 1: i + 1 + max_candidates]:
             ra, rb = obs.common(a, b)
             if len(ra) < 50:
                 break
+            candidates.append((b, ra, rb))
+        best = None
+        for j, (b, ra, rb) in enumerate(reversed(candidates)):
             view = geometry.two_view(obs.xy[ra], obs.xy[rb], K)
+            if j == 0 and (view is None or view.median_angle_deg < 0.5 * min_angle_deg
+                           or view.homography_ratio > 0.95):
+                best_angle = max(best_angle, view.median_angle_deg if view else 0.0)
+                break
             if view is None:
                 continue
             best_angle = max(best_angle, view.median_angle_deg)
             if view.median_angle_deg < min_angle_deg or view.inliers.sum() < 50 or view.homography_ratio > 0.95:
                 continue
             score = view.inliers.sum() * min(view.median_angle_deg, 2 * min_angle_deg)
-            if best is None or score > best[0]:
+            if best is None or score > best[0] or score == best[0] and b < best[1].frame_b:
                 best = (score, InitPair(a, b, view, ra, rb))
         if best is not None:
             return best[1], best_angle
