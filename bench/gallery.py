@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import sys
 import tempfile
 import time
@@ -260,12 +261,16 @@ def run(gallery: Gallery, n_scenes: int, scale_known: bool, points_per_object, s
 #: Clips whose objects the cameras circle (pans and rotations have no 3D; photo sets and ping-pong copies repeat).
 TRACKED_CLIPS = ("demo_480", "orbit_320", "orbit_640d", "orbit_960", "orbit_960d", "orbit_1080", "quick_orbit_640",
                  "walk_320", "walk_960", "shake_960")
+#: The tracked clips are fitted again with these RANSAC seeds: how far the table's counts move with the seed alone.
+OTHER_SEEDS = (1, 2)
+SOLVE_CACHE = REPO / "bench" / "work" / "gallery_solves"
 
 
-def tracked_clip(gallery: Gallery, clip: Path) -> list[dict]:
+def tracked_clip(gallery: Gallery, clip: Path, seed: int = 0) -> list[dict]:
     """Every true object of a generated clip against what `run_core` (tracking → planes → orientation →
-    densification → gallery fit) made of it: the fit whose centre lies within 5 cm of it (horizontally), its pose
-    errors in true metres, and how many cloud points lie within 1 cm of its true surface."""
+    densification → gallery fit with RANSAC seed `seed`) made of it: the fit whose centre lies within 5 cm of it
+    (horizontally), its pose errors in true metres, and how many cloud points lie within 1 cm of its true
+    surface. The camera solve is cached across seeds (it does not depend on them)."""
     import json
 
     from bench.metrics import align_poses
@@ -275,7 +280,8 @@ def tracked_clip(gallery: Gallery, clip: Path) -> list[dict]:
 
     gt = json.loads((clip / "ground_truth.json").read_text())
     t0 = time.perf_counter()
-    result = run_core(clip / (gt.get("video") or "clip.mp4"), ProcessOptions(gallery_dir=str(gallery.root)))
+    result = run_core(clip / (gt.get("video") or "clip.mp4"),
+                      ProcessOptions(gallery_dir=str(gallery.root), fit_seed=seed, cache_dir=str(SOLVE_CACHE)))
     seconds = time.perf_counter() - t0
     rec = result.reconstruction
     true_cv = opencv_from_blender_cam(np.array([f["world_from_cam"] for f in gt["frames"]]))
@@ -354,17 +360,21 @@ def main() -> None:
         results.append((name, r))
         print(name, {k: v for k, v in r.items() if k not in ("failures", "outliers")}, flush=True)
         print("  failures:", r["failures"], "\n  outliers:", r["outliers"], flush=True)
-    tracked = []
+    tracked, other_seeds = [], {seed: [] for seed in OTHER_SEEDS}
     clips = REPO / "bench" / "work" / "clips"
+    shutil.rmtree(SOLVE_CACHE, ignore_errors=True)  # solves are shared by this run's seeds only, never reused later
     for name in () if args.no_clips or args.quick else TRACKED_CLIPS:
         if (clips / name / "ground_truth.json").is_file():
             rows = tracked_clip(gallery, clips / name)
             tracked += rows
             print(name, [(r["truth"], r["fit"], r["points"]) for r in rows], flush=True)
-    write_report(Path(args.out), results, n, tracked)
+            for seed in OTHER_SEEDS:
+                other_seeds[seed] += tracked_clip(gallery, clips / name, seed)
+    write_report(Path(args.out), results, n, tracked, other_seeds)
 
 
-def write_report(path: Path, results: list, n_scenes: int, tracked: list[dict] = ()) -> None:
+def write_report(path: Path, results: list, n_scenes: int, tracked: list[dict] = (),
+                 other_seeds: dict | None = None) -> None:
     lines = [
         "# Gallery fitting benchmark", "",
         f"`python bench/gallery.py` — {n_scenes} simulated scenes per case, each with 3–6 of the ten YCB objects "
@@ -401,12 +411,12 @@ def write_report(path: Path, results: list, n_scenes: int, tracked: list[dict] =
             lines.append(f"- {name}: misses/wrong (truth, fit, surface points): {r['failures']}; "
                          f"over a target: {r['outliers']}")
     if tracked:
-        lines += render_tracked(list(tracked))
+        lines += render_tracked(list(tracked), other_seeds or {})
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
 
 
-def render_tracked(rows: list[dict]) -> list[str]:
+def render_tracked(rows: list[dict], other_seeds: dict) -> list[str]:
     t = summarise_tracked(rows)
     lines = ["", "## Tracked clips (the product end to end)", "",
              "`core.pipeline.run_core` on each generated clip with YCB objects, with the same ten-entry gallery: the "
@@ -430,6 +440,12 @@ def render_tracked(rows: list[dict]) -> list[str]:
               f"1 cm); of the {t['enough']} with at least 30 cloud points (the simulated thin case's floor), "
               f"{t['enough_identified']}. {t['wrong']} fitted to a wrong entry; {t['false_fits']} false fits on "
               f"{t['distractors']} distractors. Targets as above (≥ 95 % identified of those with enough points)."]
+    if other_seeds:
+        per_seed = [(0, t)] + [(seed, summarise_tracked(r)) for seed, r in sorted(other_seeds.items())]
+        lines += ["", "The same clips fitted with other RANSAC seeds (same cameras and points): "
+                  + "; ".join(f"seed {seed}: {s['enough_identified']} of {s['enough']} identified, {s['wrong']} wrong, "
+                              f"{s['false_fits']} false" for seed, s in per_seed)
+                  + ". A difference within that spread is the fit's randomness, not a change."]
     return lines
 
 

@@ -167,7 +167,8 @@ def _probe_video(path: Path) -> FootageInfo:
 def _packet_stamps(path: Path) -> list[float] | None:
     """Exact per-frame timestamps (s) from the demuxed packets, without decoding them (variable frame
     rate, truncated files): a tenth of a decoding walk's time on 1080p. Packets come in decode order,
-    so B-frames are put back in presentation order. None where raw packets are not available."""
+    so B-frames are put back in presentation order. None where raw packets are not available or carry no
+    usable times (repeated stamps: a stream without presentation times)."""
     cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
     try:
         if not cap.isOpened() or not cap.set(cv2.CAP_PROP_FORMAT, -1):
@@ -177,7 +178,8 @@ def _packet_stamps(path: Path) -> list[float] | None:
             stamps.append(cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0)
     finally:
         cap.release()
-    return sorted(stamps) or None
+    stamps.sort()
+    return stamps if stamps and len(set(stamps)) == len(stamps) else None
 
 
 def _nominal_fps(stamps: list[float]) -> float | None:

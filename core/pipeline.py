@@ -62,6 +62,7 @@ class ProcessOptions:
     preview: bool = False
     simulate: bool = False
     track_only: bool = False
+    fit_seed: int = 0  # the gallery fit's RANSAC seed (the benchmark measures how much a result depends on it)
 
 
 @dataclass
@@ -197,7 +198,8 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
         rec = with_dense_points(rec, dense)
         # that pass spreads its budget over the whole table; a second one over each object cluster's box gives
         # the objects several times more points (for the fit, and for the occluders of unknown objects)
-        fit_options = FitOptions(scale_range=(1.0 / SCENE_SCALE_SLACK, SCENE_SCALE_SLACK))  # the scene is in metres
+        fit_options = FitOptions(scale_range=(1.0 / SCENE_SCALE_SLACK, SCENE_SCALE_SLACK),  # the scene is in metres
+                                 seed=options.fit_seed)
         boxes = cluster_boxes(rec.points_xyz, planes, np.array([0.0, 0.0, 1.0]), False, fit_options.min_cluster_points)
         objects_dense = densify_regions(result.footage, rec, boxes, progress=sub_progress(progress, 0.35, 0.4),
                                         should_cancel=should_cancel)

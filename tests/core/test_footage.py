@@ -25,6 +25,17 @@ def test_probe_video(name, codec):
     assert len(info.timestamps_s) == 12
 
 
+@pytest.mark.parametrize("name", ["h264.mp4", "hevc.mp4", "vfr.mp4", "portrait_rot90.mov"])
+def test_timestamps_read_from_packets_match_decoding_every_frame(name):
+    # the probe reads the demuxed packets' times without decoding them; decoding each frame is the reference
+    cap = cv2.VideoCapture(str(DATA / name), cv2.CAP_FFMPEG)
+    decoded = []
+    while cap.grab():
+        decoded.append(cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0)
+    cap.release()
+    assert open_footage(DATA / name).timestamps_s == pytest.approx(decoded, abs=1e-6)
+
+
 def test_frames_stream_in_order_with_their_content():
     info = open_footage(DATA / "h264.mp4")
     seen = list(iter_frames(info, gray=True))
