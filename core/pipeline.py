@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 
 from . import cache
+from .blas import one_blas_thread
 from .camera import Intrinsics
 from .errors import FootageError
 from .footage import FootageInfo, open_footage
@@ -157,6 +158,7 @@ def run_tracking(result: CoreResult, options: ProcessOptions, progress: Progress
         result.stages["tracking"] = StageStatus("done", seconds=time.perf_counter() - t0)
 
 
+@one_blas_thread
 def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: ProgressFn = no_progress,
                        should_cancel: CancelFn = never_cancel) -> None:
     """Planes → Z-up metric world → gallery fits; a fitted known-size object sets the final scale.

@@ -5,8 +5,8 @@ import time
 from contextlib import closing
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
+from ..blas import one_blas_thread
 from ..camera import Intrinsics
 from ..errors import TrackingError
 from ..footage import FootageInfo, iter_frames
@@ -23,19 +23,11 @@ from .options import TrackOptions
 from .tripod import solve_tripod
 
 
+@one_blas_thread
 def track(info: FootageInfo, options: TrackOptions | None = None, progress=no_progress,
           should_cancel=never_cancel) -> Reconstruction:
-    """Solve the camera of a clip; raises TrackingError when the footage cannot give a trustworthy track.
-
-    numpy's BLAS is held to one thread meanwhile: the tracker's matrix products are small, and the idle BLAS
-    threads busy-wait, taking CPU from OpenCV's KLT workers and the decoding thread (0.7-1.5 s of system time
-    per 60-frame clip on 2 cores, and the slowest of repeated runs).
-    """
-    with threadpool_limits(limits=1, user_api="blas"):
-        return _track(info, options or TrackOptions(), progress, should_cancel)
-
-
-def _track(info: FootageInfo, opt: TrackOptions, progress, should_cancel) -> Reconstruction:
+    """Solve the camera of a clip; raises TrackingError when the footage cannot give a trustworthy track."""
+    opt = options or TrackOptions()
     timings: dict[str, float] = {}
     warnings: list[str] = []
     start = opt.frame_start or 1
