@@ -151,9 +151,7 @@ def _probe_video(path: Path) -> FootageInfo:
         height, width = frame.shape[:2]
         stamps = _packet_stamps(path)
         if stamps is None:  # the backend cannot hand out raw packets: decode the stream once instead
-            stamps = [cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0]
-            while cap.grab():
-                stamps.append(cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0)
+            stamps = [cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0] + _remaining_stamps(cap)
     finally:
         cap.release()
     if declared > 1 and len(stamps) < declared * 0.98:
@@ -173,13 +171,18 @@ def _packet_stamps(path: Path) -> list[float] | None:
     try:
         if not cap.isOpened() or not cap.set(cv2.CAP_PROP_FORMAT, -1):
             return None
-        stamps = []
-        while cap.grab():
-            stamps.append(cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0)
+        stamps = sorted(_remaining_stamps(cap))
     finally:
         cap.release()
-    stamps.sort()
     return stamps if stamps and len(set(stamps)) == len(stamps) else None
+
+
+def _remaining_stamps(cap: cv2.VideoCapture) -> list[float]:
+    """The timestamps (s) of the frames (or packets) the capture has left."""
+    stamps = []
+    while cap.grab():
+        stamps.append(cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0)
+    return stamps
 
 
 def _nominal_fps(stamps: list[float]) -> float | None:

@@ -62,13 +62,13 @@ def find_init_pair(obs: Observations, keyframes: list[int], K: np.ndarray, min_a
         best = None
         for j, (b, ra, rb) in enumerate(reversed(candidates)):
             view = geometry.two_view(obs.xy[ra], obs.xy[rb], K)
+            if view is not None:
+                best_angle = max(best_angle, view.median_angle_deg)
             if j == 0 and (view is None or view.median_angle_deg < 0.5 * min_angle_deg
                            or view.homography_ratio > 0.95):
-                best_angle = max(best_angle, view.median_angle_deg if view else 0.0)
                 break
             if view is None:
                 continue
-            best_angle = max(best_angle, view.median_angle_deg)
             if view.median_angle_deg < min_angle_deg or view.inliers.sum() < 50 or view.homography_ratio > 0.95:
                 continue
             score = view.inliers.sum() * min(view.median_angle_deg, 2 * min_angle_deg)
