@@ -77,23 +77,70 @@ def frames_registered_pct(frames: np.ndarray, frame_count: int) -> float:
     return 100.0 * len(np.unique(frames)) / frame_count
 
 
-def ar_sliding(points_world: np.ndarray, est_intr: Intrinsics, est_world_from_cam: np.ndarray,
-               true_intr: Intrinsics, true_world_from_cam: np.ndarray) -> dict:
+def pinned_points(points_world: np.ndarray, true_intr: Intrinsics, true_world_from_cam: np.ndarray,
+                  est_intr: Intrinsics, est_world_from_cam: np.ndarray) -> np.ndarray:
+    """Where the estimate puts each true surface point: its true image track triangulated with the estimated
+    cameras (least squares on reprojection error), in the estimate's own world.
+
+    This is the point an artist pins a virtual object to (the surface as the solve reconstructs it), and it
+    needs no alignment between the two worlds. A Sim(3) fitted to camera centres instead leaves the rotation
+    about a near-straight camera path loosely tied: on shake_960, whose centres lie near a line, it turned the
+    estimate by 0.8 deg, which showed as 1.4 px of sliding that no viewer of the solve sees.
+    Points seen in fewer than two frames (or not in front of the cameras) come back as NaN."""
+    from scipy.optimize import least_squares
+
+    true_cams = [invert_rigid(m) for m in true_world_from_cam]
+    est_cams = [invert_rigid(m) for m in est_world_from_cam]
+    out = np.full((len(points_world), 3), np.nan)
+    for p, point in enumerate(np.asarray(points_world, float)):
+        uv = np.array([project(true_intr, c, point[None])[0] for c in true_cams])
+        seen = np.flatnonzero(_inside(uv, true_intr))
+        if len(seen) < 2:
+            continue
+        guess = _triangulate_linear(est_intr, [est_cams[i] for i in seen], uv[seen])
+
+        def residuals(x):
+            return np.concatenate([project(est_intr, est_cams[i], x[None])[0] - uv[i] for i in seen])
+
+        fit = least_squares(residuals, guess, method="lm")
+        if np.all(np.isfinite(fit.fun)):
+            out[p] = fit.x
+    return out
+
+
+def _inside(uv: np.ndarray, intr: Intrinsics) -> np.ndarray:
+    return np.isfinite(uv).all(axis=1) & (uv[:, 0] >= 0) & (uv[:, 0] <= intr.width - 1) & \
+        (uv[:, 1] >= 0) & (uv[:, 1] <= intr.height - 1)
+
+
+def _triangulate_linear(intr: Intrinsics, cams_from_world: list, uv: np.ndarray) -> np.ndarray:
+    """DLT on undistorted pixels: the start for the least-squares triangulation."""
+    import cv2
+
+    und = cv2.undistortPoints(uv.reshape(-1, 1, 2), intr.K, intr.opencv_dist(), P=intr.K).reshape(-1, 2)
+    rows = []
+    for cam, (u, v) in zip(cams_from_world, und):
+        P = intr.K @ cam[:3]
+        rows += [u * P[2] - P[0], v * P[2] - P[1]]
+    h = np.linalg.svd(np.array(rows))[2][-1]
+    return h[:3] / h[3]
+
+
+def ar_sliding(est_points: np.ndarray, est_intr: Intrinsics, est_world_from_cam: np.ndarray,
+               true_points: np.ndarray, true_intr: Intrinsics, true_world_from_cam: np.ndarray) -> dict:
     """How much a virtual object pinned to real surface points slides against the real image.
 
-    Projects the true points with the (aligned) estimated cameras and the true cameras; the per-frame
-    pixel error vector of each point gives drift = RMS spread about its own mean over the clip (a
-    constant offset is invisible to the viewer) and jitter = RMS of its frame-to-frame change.
-    Points outside the true image or behind a camera in a frame are left out of that frame.
+    Projects each pinned point with the estimated cameras (`est_points`, in the estimate's world) and the
+    true one with the true cameras; the per-frame pixel error vector of each point gives drift = RMS spread
+    about its own mean over the clip (a constant offset is invisible to the viewer) and jitter = RMS of its
+    frame-to-frame change. Points outside the true image, behind a camera or not pinned (NaN) are left out.
     """
     errs = []
     for est, true in zip(est_world_from_cam, true_world_from_cam):
-        uv_est = project(est_intr, invert_rigid(est), points_world)
-        uv_true = project(true_intr, invert_rigid(true), points_world)
-        inside = (uv_true[:, 0] >= 0) & (uv_true[:, 0] <= true_intr.width - 1) & \
-                 (uv_true[:, 1] >= 0) & (uv_true[:, 1] <= true_intr.height - 1)
+        uv_est = project(est_intr, invert_rigid(est), est_points)
+        uv_true = project(true_intr, invert_rigid(true), true_points)
         e = uv_est - uv_true
-        e[~inside] = np.nan
+        e[~_inside(uv_true, true_intr)] = np.nan
         errs.append(e)
     errs = np.asarray(errs)  # (F, P, 2)
     spread, steps = [], []
@@ -118,9 +165,10 @@ def evaluate(frames: np.ndarray, est_world_from_cam: np.ndarray, est_intr: Intri
              anchor_points_world: np.ndarray, tripod: bool) -> dict:
     """Every tracking metric of one solve against the truth.
 
-    Full clips: Sim(3)-align the estimated camera centres to the truth (ATE), then apply that alignment
-    to the cameras for the AR sliding metric. Tripod clips (the true centre never moves): align only
-    the rotations and put the estimated cameras at the true centres; report rotation error instead of ATE.
+    Full clips: Sim(3)-align the estimated camera centres to the truth (ATE); the AR sliding metric pins each
+    anchor where the estimate reconstructs it (`pinned_points`), with no alignment. Tripod clips (the true
+    centre never moves, so nothing can be triangulated): align only the rotations, put the estimated cameras
+    at the true centres and pin the true points; report rotation error instead of ATE.
     """
     frame_count = len(true_frames)
     out = {"frames_registered_pct": frames_registered_pct(frames, frame_count) if len(frames) else 0.0,
@@ -134,15 +182,15 @@ def evaluate(frames: np.ndarray, est_world_from_cam: np.ndarray, est_intr: Intri
     est = np.asarray(est_world_from_cam)[[i for i, _ in common]]
     true = np.asarray(true_world_from_cam)[[j for _, j in common]]
     if tripod:
-        rot = align_rotations(est, true)
-        aligned = true.copy()
-        aligned[:, :3, :3] = rot[None] @ est[:, :3, :3]
         rel = relative_rotation_error_deg(est, true)
         out["rotation_median_deg"], out["rotation_max_deg"] = rel["median_deg"], rel["max_deg"]
+        at_true_centres = true.copy()
+        at_true_centres[:, :3, :3] = align_rotations(est, true)[None] @ est[:, :3, :3]
+        est, pinned = at_true_centres, anchor_points_world
     else:
         a = ate(est, true)
         out["ate_pct"], out["ate_m"] = a["ate_pct"], a["rmse_m"]
-        aligned = apply_similarity(a["true_from_est"], est)
-    slide = ar_sliding(anchor_points_world, est_intr, aligned, true_intr, true)
+        pinned = pinned_points(anchor_points_world, true_intr, true, est_intr, est)
+    slide = ar_sliding(pinned, est_intr, est, anchor_points_world, true_intr, true)
     out["drift_px"], out["jitter_px"] = slide["drift_px"], slide["jitter_px"]
     return out

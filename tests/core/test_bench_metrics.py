@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from bench.metrics import (align_rotations, apply_similarity, ar_sliding, ate, evaluate, relative_rotation_error_deg,
-                           umeyama)
+from bench.metrics import (align_rotations, apply_similarity, ar_sliding, ate, evaluate, pinned_points,
+                           relative_rotation_error_deg, umeyama)
 from core.camera import Intrinsics
 
 
@@ -61,6 +61,46 @@ def test_similarity_of_the_estimate_is_undone():
     assert res["drift_px"] == pytest.approx(0.0, abs=1e-6)
 
 
+def _straight_shake(n=40):
+    """Cameras on a straight line looking along +y with a small shake in orientation (centres exactly collinear)."""
+    rng = np.random.default_rng(5)
+    poses = []
+    for i, x in enumerate(np.linspace(-0.5, 0.5, n)):
+        m = np.eye(4)
+        base = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])  # cam x, y, z columns: looking along +y
+        m[:3, :3] = Rotation.from_rotvec(rng.normal(0, 0.01, 3)).as_matrix() @ base
+        m[:3, 3] = [x, -2.0, 1.2]
+        poses.append(m)
+    return np.array(poses)
+
+
+STRAIGHT_POINTS = np.array([[0.2, 0.0, 0.7], [-0.3, 0.3, 0.7], [0.0, -0.2, 0.7]])
+
+
+def test_pinned_points_are_where_the_estimate_puts_the_surface():
+    true = _straight_shake()
+    np.testing.assert_allclose(pinned_points(STRAIGHT_POINTS, INTR, true, INTR, true), STRAIGHT_POINTS, atol=1e-9)
+    m = _similarity()
+    est = apply_similarity(m, true)
+    expected = STRAIGHT_POINTS @ m[:3, :3].T + m[:3, 3]
+    np.testing.assert_allclose(pinned_points(STRAIGHT_POINTS, INTR, true, INTR, est), expected, atol=1e-6)
+    far = np.array([[0.0, 50.0, -40.0]])  # never in view: not pinned
+    assert np.isnan(pinned_points(far, INTR, true, INTR, true)).all()
+
+
+def test_sliding_needs_no_alignment_on_a_straight_path():
+    """Collinear centres leave a Sim(3) on them free to turn about the line; an exact similarity of the
+    truth must still show no sliding."""
+    true = _straight_shake()
+    est = apply_similarity(_similarity(seed=4), true)
+    res = evaluate(np.arange(1, 41), est, INTR, np.arange(1, 41), true, INTR, STRAIGHT_POINTS, tripod=False)
+    assert res["drift_px"] == pytest.approx(0.0, abs=1e-6) and res["jitter_px"] == pytest.approx(0.0, abs=1e-6)
+    wobble = est.copy()
+    wobble[::2, :3, :3] = wobble[::2, :3, :3] @ Rotation.from_rotvec([0.0, 0.002, 0.0]).as_matrix()
+    res = evaluate(np.arange(1, 41), wobble, INTR, np.arange(1, 41), true, INTR, STRAIGHT_POINTS, tripod=False)
+    assert res["jitter_px"] > 0.5 * INTR.fx * 0.002
+
+
 def test_ate_is_a_fraction_of_path_length():
     true = _orbit()
     est = true.copy()
@@ -75,12 +115,12 @@ def test_constant_offset_gives_zero_drift_but_a_wobble_does_not():
     true = _orbit()
     # A constant pixel offset: shift the principal point of the estimate.
     shifted = Intrinsics(INTR.fx, INTR.fy, INTR.cx + 7.0, INTR.cy - 3.0, INTR.width, INTR.height)
-    s = ar_sliding(POINTS, shifted, true, INTR, true)
+    s = ar_sliding(POINTS, shifted, true, POINTS, INTR, true)
     assert s["drift_px"] == pytest.approx(0.0, abs=1e-9) and s["jitter_px"] == pytest.approx(0.0, abs=1e-9)
     wobble = true.copy()
     for i in range(len(wobble)):
         wobble[i, :3, :3] = wobble[i, :3, :3] @ Rotation.from_rotvec([0.0, 0.002 * (-1) ** i, 0.0]).as_matrix()
-    s = ar_sliding(POINTS, INTR, wobble, INTR, true)
+    s = ar_sliding(POINTS, INTR, wobble, POINTS, INTR, true)
     expected_px = INTR.fx * 0.002  # a 2 mrad yaw moves the image by about fx · angle
     assert s["drift_px"] == pytest.approx(expected_px, rel=0.1)
     assert s["jitter_px"] == pytest.approx(2 * expected_px, rel=0.1)
