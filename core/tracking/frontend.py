@@ -2,6 +2,11 @@
 (affine, gain/bias invariant), a forward-backward check where the two disagree, grid re-detection and
 descriptor re-finding of lost tracks. Streams frames; keeps one remembered view.
 
+A blurred frame (a jerk of a hand-held phone) loses many tracks at once; they are retried in the next few
+frames from their last good view and re-confirmed on their reference patches, so a track spans the blur
+instead of restarting after it (shake_960: ATE 0.115 -> 0.069 % of the path, as long tracks are what tie
+distant frames together).
+
 Frame-to-frame KLT accumulates its per-frame error as a random walk (about 0.1 px per frame on
 rendered or sensor-noisy footage, 0.5 px after 20 frames, enough to bias rotations by a few per
 cent), and a translation-only match against an older view drifts with the patch's perspective
@@ -31,6 +36,19 @@ class FrontEndResult:
     lost_frames: list[int] = field(default_factory=list)  # tracking broke and nothing was re-found
 
 
+@dataclass
+class _Suspended:
+    """Tracks lost at one frame (motion blur, a failed forward-backward check), kept for a retry: their
+    last good positions, that frame's image and their reference patches."""
+
+    frame: int
+    gray: np.ndarray
+    xy: np.ndarray
+    ids: np.ndarray
+    patches: patch_align.Patches
+    next_id: int  # tracks with this id or larger started after the loss
+
+
 class FrontEnd:
     """Feeds frames one at a time; `finish()` returns the track table."""
 
@@ -42,6 +60,12 @@ class FrontEnd:
     MAX_PATCH_SCALE = 1.6
     #: Sensor noise (grey levels) above which footage gets the large reference patch whatever its size.
     NOISY_SIGMA = 2.0
+    #: When a frame loses this fraction of the live tracks at once (motion blur, a jerk: a cause the whole frame
+    #: shares), its lost tracks are retried in the next RETRY_FRAMES frames from their last good view before they
+    #: end. Ordinary losses are local (occlusion, a patch across a depth edge) and end at once: clean clips lose
+    #: 1-4 % of their tracks a frame, shake_960's blurred frames 5-70 % (median 16 %).
+    FRAME_WIDE_LOSS = 0.08
+    RETRY_FRAMES = 4
 
     def __init__(self, width: int, height: int, max_tracks: int = 900, cells_long_side: int = 20,
                  fb_max_px: float = 0.7, relocalize_frames: int = 30, agree_px: float = 1.0,
@@ -72,6 +96,7 @@ class FrontEnd:
         self.remembered: relocalize.View | None = None  # last good view while tracking is broken
         self.described: list[relocalize.View] = []  # the last few frames described for re-finding
         self.described_views = described_views
+        self.suspended: list[_Suspended] = []
 
     def add_frame(self, frame: int, bgr: np.ndarray) -> None:
         gray = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY) if bgr.ndim == 3 else bgr
@@ -82,6 +107,8 @@ class FrontEnd:
             self._choose_patch(gray)
         if self.prev_gray is not None and len(self.pts):
             self._flow(gray)
+        if self.suspended:
+            self._retry(frame, gray)
         broken = self.prev_count >= 40 and len(self.pts) < 0.4 * self.prev_count
         cur_view = None
         if broken or self.remembered is not None:
@@ -111,7 +138,9 @@ class FrontEnd:
         p1, st, _ = cv2.calcOpticalFlowPyrLK(self.prev_gray, gray, self.pts.reshape(-1, 1, 2), None, **_LK)
         p1 = p1.reshape(-1, 2)
         w, h = self.size
-        ok = (st.ravel() == 1) & (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= h - 1)
+        inside = (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= h - 1)
+        ok = (st.ravel() == 1) & inside
+        n_before, lost = len(self.pts), [self._lost(~ok & inside, self.pts)]
         p0 = self.pts[ok]
         self.pts, self.ids = p1[ok].astype(np.float32), self.ids[ok]
         if not ok.all():
@@ -127,8 +156,59 @@ class FrontEnd:
             if len(restart):  # appearance changed: continue from here with a new reference patch
                 self.patches.put(restart, patch_align.make(self.gray_f, self.pts[restart], self.patch_grid))
         if not keep.all():
+            failed = np.zeros(len(self.pts), bool)
+            failed[check[~keep[check]]] = True
+            lost.append(self._lost(failed, p0))
             self.pts, self.ids = self.pts[keep], self.ids[keep]
             self.patches = self.patches.take(keep)
+        if sum(len(b.ids) for b in lost) >= self.FRAME_WIDE_LOSS * n_before:
+            self.suspended += [b for b in lost if len(b.ids)]
+
+    def _lost(self, mask: np.ndarray, last_xy: np.ndarray) -> _Suspended:
+        """The live tracks in mask, with their positions in the previous frame (last_xy), as a batch `_retry`
+        can continue."""
+        return _Suspended(self.prev_frame, self.prev_gray, last_xy[mask].copy(), self.ids[mask].copy(),
+                          self.patches.take(mask), self.table.next_id)
+
+    def _retry(self, frame: int, gray: np.ndarray) -> None:
+        """Track each suspended batch from its last good view into this frame and re-confirm it against its
+        reference patches, as a live track is confirmed (`_align_patches`); the confirmed ones continue
+        their ids here (their lost frames stay a gap), replacing any newer track started on the same spot.
+        The others wait for the next frame, until RETRY_FRAMES have passed."""
+        w, h = self.size
+        waiting = []
+        for batch in self.suspended:
+            if frame - batch.frame > self.RETRY_FRAMES + 1 or batch.frame == self.prev_frame:
+                if batch.frame == self.prev_frame:
+                    waiting.append(batch)  # lost just now: tried from the next frame on
+                continue
+            p1, st, _ = cv2.calcOpticalFlowPyrLK(batch.gray, gray, batch.xy.reshape(-1, 1, 2), None, **_LK)
+            p1 = p1.reshape(-1, 2)
+            xy, linear, zncc = patch_align.align(self.gray_f, batch.patches, p1, self.patch_grid)
+            scale = np.linalg.svd(linear, compute_uv=False)
+            found = ((st.ravel() == 1) & (zncc >= self.MIN_ZNCC) & (np.linalg.norm(xy - p1, axis=1) < self.agree_px)
+                     & (scale.max(axis=1) < self.MAX_PATCH_SCALE) & (scale.min(axis=1) > 1 / self.MAX_PATCH_SCALE)
+                     & (xy[:, 0] >= 0) & (xy[:, 0] <= w - 1) & (xy[:, 1] >= 0) & (xy[:, 1] <= h - 1))
+            if found.any():
+                self._rejoin(xy[found], batch.ids[found], batch.patches.take(found), linear[found], batch.next_id)
+            if not found.all():
+                rest = ~found
+                waiting.append(_Suspended(batch.frame, batch.gray, batch.xy[rest], batch.ids[rest],
+                                          batch.patches.take(rest), batch.next_id))
+        self.suspended = waiting
+
+    def _rejoin(self, xy, ids, patches, linear, started_after: int) -> None:
+        """Live tracks again; a track started since the loss within 1.5 px of one is the same point and ends."""
+        if len(self.pts):
+            near = np.linalg.norm(self.pts[:, None] - xy[None], axis=2).min(axis=1) < 1.5
+            dup = near & (self.ids >= started_after)
+            if dup.any():
+                self.pts, self.ids = self.pts[~dup], self.ids[~dup]
+                self.patches = self.patches.take(~dup)
+        patches.linear[:] = linear
+        self.pts = np.vstack([self.pts, np.asarray(xy, np.float32)])
+        self.ids = np.concatenate([self.ids, ids])
+        self.patches = self.patches.extend(patches)
 
     def _align_patches(self) -> np.ndarray:
         """Align every live track's reference patch, starting from its frame-to-frame position: the

@@ -118,3 +118,53 @@ def test_track_table_hands_its_observations_over():
     assert got_xy.tolist() == [[0.5, 0.5], [3.0, 4.0], [1.0, 2.0], [5.0, 6.0]]
     assert all(len(a) == 0 for a in table.arrays())
     assert table.next_id == 2 and table.colors.tolist() == [[1, 2, 3], [4, 5, 6]]
+
+
+def _blur_clip(frontend: FrontEnd, blurred: int = 10, n_frames: int = 16, occlude: int | None = None):
+    """A textured pan with frame `blurred` smeared by a 21 px motion blur (or, with `occlude`, a grey box over
+    a corner in that frame instead); returns the track table's arrays and each frame's true shift."""
+    tex = _texture(np.random.default_rng(0), 640)
+    rng = np.random.default_rng(2)
+    for i in range(n_frames):
+        img = cv2.warpAffine(tex, _shift(i), (320, 180), flags=cv2.INTER_CUBIC).astype(np.float32)
+        if i + 1 == blurred and occlude is None:
+            img = cv2.filter2D(img, -1, np.full((1, 21), 1 / 21, np.float32))
+        if i + 1 == blurred and occlude is not None:
+            img[:occlude, :occlude] = 128
+        frontend.add_frame(i + 1, np.clip(img + rng.normal(0, 2.0, img.shape), 0, 255).astype(np.uint8))
+    return frontend.table.arrays()
+
+
+def _continued(ids, frames, before: int, after: int) -> float:
+    """Fraction of the tracks seen in frame `before` that are seen again in frame `after`."""
+    seen = set(ids[frames == before].tolist())
+    return len(seen & set(ids[frames == after].tolist())) / len(seen)
+
+
+class _NoRetry(FrontEnd):
+    RETRY_FRAMES = 0
+
+
+def test_tracks_lost_to_a_blurred_frame_continue_after_it():
+    ids, frames, xy = _blur_clip(FrontEnd(320, 180, 300, 10))
+    plain_ids, plain_frames, _ = _blur_clip(_NoRetry(320, 180, 300, 10))
+    assert _continued(plain_ids, plain_frames, 9, 11) < 0.6  # the blurred frame really breaks tracks
+    assert _continued(ids, frames, 9, 11) > 0.85  # (33 % without the retry)
+    assert _continued(ids, frames, 9, 11) > _continued(ids, frames, 9, 10) + 0.3  # a gap, not a guess, at 10
+    # continued tracks are where the texture is: the pan's known shift since frame 9
+    start = {int(t): p for t, p in zip(ids[frames == 9], xy[frames == 9])}
+    moved = _shift(10)[:, 2] - _shift(8)[:, 2]
+    err = [np.linalg.norm(p - start[int(t)] - moved) for t, p in zip(ids[frames == 11], xy[frames == 11])
+           if int(t) in start]
+    assert np.median(err) < 0.2 and np.percentile(err, 95) < 1.0
+    assert len(np.unique(np.round(xy[frames == 11]), axis=0)) == np.sum(frames == 11)  # no doubled points
+
+
+def test_a_local_loss_ends_its_tracks():
+    """Tracks hidden in one frame by something in front (a few per cent of them) end there: a local cause
+    (occlusion, a depth edge) is not waited out."""
+    ids, frames, _ = _blur_clip(FrontEnd(320, 180, 300, 10), occlude=30)
+    before = set(ids[frames == 9].tolist())
+    lost = before - set(ids[frames == 10].tolist())
+    assert 0 < len(lost) < FrontEnd.FRAME_WIDE_LOSS * len(before)
+    assert not lost & set(ids[frames == 11].tolist())
