@@ -98,12 +98,17 @@ def pinned_points(points_world: np.ndarray, true_intr: Intrinsics, true_world_fr
         if len(seen) < 2:
             continue
         guess = _triangulate_linear(est_intr, [est_cams[i] for i in seen], uv[seen])
+        # a badly wrong solve can put the point behind some of its cameras: those frames cannot pin it
+        seen = [i for i in seen if np.isfinite(project(est_intr, est_cams[i], guess[None])).all()]
+        if len(seen) < 2:
+            continue
 
         def residuals(x):
-            return np.concatenate([project(est_intr, est_cams[i], x[None])[0] - uv[i] for i in seen])
+            r = np.concatenate([project(est_intr, est_cams[i], x[None])[0] - uv[i] for i in seen])
+            return np.nan_to_num(r, nan=1e4)  # a step behind a camera costs, it does not stop the solve
 
         fit = least_squares(residuals, guess, method="lm")
-        if np.all(np.isfinite(fit.fun)):
+        if np.all(np.abs(fit.fun) < 1e4):
             out[p] = fit.x
     return out
 

@@ -184,13 +184,16 @@ class FrontEnd:
                 continue
             p1, st, _ = cv2.calcOpticalFlowPyrLK(batch.gray, gray, batch.xy.reshape(-1, 1, 2), None, **_LK)
             p1 = p1.reshape(-1, 2)
-            xy, linear, zncc = patch_align.align(self.gray_f, batch.patches, p1, self.patch_grid)
-            scale = np.linalg.svd(linear, compute_uv=False)
-            found = ((st.ravel() == 1) & (zncc >= self.MIN_ZNCC) & (np.linalg.norm(xy - p1, axis=1) < self.agree_px)
-                     & (scale.max(axis=1) < self.MAX_PATCH_SCALE) & (scale.min(axis=1) > 1 / self.MAX_PATCH_SCALE)
-                     & (xy[:, 0] >= 0) & (xy[:, 0] <= w - 1) & (xy[:, 1] >= 0) & (xy[:, 1] <= h - 1))
-            if found.any():
-                self._rejoin(xy[found], batch.ids[found], batch.patches.take(found), linear[found], batch.next_id)
+            tracked = np.flatnonzero((st.ravel() == 1) & (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1)
+                                     & (p1[:, 1] >= 0) & (p1[:, 1] <= h - 1))
+            found = np.zeros(len(p1), bool)
+            if len(tracked):
+                patches = batch.patches.take(tracked)
+                xy, linear, zncc = patch_align.align(self.gray_f, patches, p1[tracked], self.patch_grid)
+                agree = self._agrees(p1[tracked], xy, linear, zncc)
+                found[tracked[agree]] = True
+                if agree.any():
+                    self._rejoin(xy[agree], batch.ids[found], patches.take(agree), linear[agree], batch.next_id)
             if not found.all():
                 rest = ~found
                 waiting.append(_Suspended(batch.frame, batch.gray, batch.xy[rest], batch.ids[rest],
@@ -216,14 +219,19 @@ class FrontEnd:
         if not len(self.pts):
             return np.zeros(0, bool)
         xy, linear, zncc = patch_align.align(self.gray_f, self.patches, self.pts, self.patch_grid)
-        scale = np.linalg.svd(linear, compute_uv=False)
-        w, h = self.size
-        agree = ((zncc >= self.MIN_ZNCC) & (np.linalg.norm(xy - self.pts, axis=1) < self.agree_px)
-                 & (scale.max(axis=1) < self.MAX_PATCH_SCALE) & (scale.min(axis=1) > 1 / self.MAX_PATCH_SCALE)
-                 & (xy[:, 0] >= 0) & (xy[:, 0] <= w - 1) & (xy[:, 1] >= 0) & (xy[:, 1] <= h - 1))
+        agree = self._agrees(self.pts, xy, linear, zncc)
         self.pts[agree] = xy[agree]
         self.patches.linear[agree] = linear[agree]
         return agree
+
+    def _agrees(self, start: np.ndarray, xy: np.ndarray, linear: np.ndarray, zncc: np.ndarray) -> np.ndarray:
+        """Mask of aligned reference patches that confirm the positions they started from: the patch still
+        correlates, the alignment stayed within agree_px, its scale change is plausible, it is in the image."""
+        scale = np.linalg.svd(linear, compute_uv=False)
+        w, h = self.size
+        return ((zncc >= self.MIN_ZNCC) & (np.linalg.norm(xy - start, axis=1) < self.agree_px)
+                & (scale.max(axis=1) < self.MAX_PATCH_SCALE) & (scale.min(axis=1) > 1 / self.MAX_PATCH_SCALE)
+                & (xy[:, 0] >= 0) & (xy[:, 0] <= w - 1) & (xy[:, 1] >= 0) & (xy[:, 1] <= h - 1))
 
     def _choose_patch(self, gray: np.ndarray) -> None:
         """Reference patches 21 px wide at 960 px (sampled every other pixel) and in proportion on smaller

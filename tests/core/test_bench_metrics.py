@@ -152,3 +152,13 @@ def test_missing_frames_lower_the_registered_fraction():
     res = evaluate(keep + 1, true[keep], INTR, np.arange(1, 31), true, INTR, POINTS, tripod=False)
     assert res["frames_registered_pct"] == pytest.approx(100 * 10 / 30)
     assert res["ate_pct"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_a_wrong_solve_is_scored_not_refused():
+    """An estimate whose cameras face away from the points (a failed solve) still gives numbers."""
+    true = _straight_shake()
+    wrong = true.copy()
+    wrong[:, :3, :3] = wrong[:, :3, :3] @ Rotation.from_rotvec([0.0, np.pi, 0.0]).as_matrix()
+    wrong[20:, :3, :3] = true[20:, :3, :3]
+    res = evaluate(np.arange(1, 41), wrong, INTR, np.arange(1, 41), true, INTR, STRAIGHT_POINTS, tripod=False)
+    assert res["ate_pct"] is not None
