@@ -185,7 +185,8 @@ class FrontEnd:
             p1, st, _ = cv2.calcOpticalFlowPyrLK(batch.gray, gray, batch.xy.reshape(-1, 1, 2), None, **_LK)
             p1 = p1.reshape(-1, 2)
             tracked = np.flatnonzero((st.ravel() == 1) & (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1)
-                                     & (p1[:, 1] >= 0) & (p1[:, 1] <= h - 1))
+                                     & (p1[:, 1] >= 0) & (p1[:, 1] <= h - 1)
+                                     & ~np.isin(batch.ids, self.ids))  # not re-found meanwhile by descriptors
             found = np.zeros(len(p1), bool)
             if len(tracked):
                 patches = batch.patches.take(tracked)
