@@ -7,7 +7,7 @@ PLATFORM := $(shell $(PY) -c "import platform as p; s={'Linux':'linux','Windows'
 ZIP := dist/ar_scene_author-$(VERSION)-$(PLATFORM).zip
 SOURCES := $(shell find __init__.py blender_manifest.toml addon operators panels core blend_assets -type f -not -path '*/__pycache__/*' 2>/dev/null)
 
-.PHONY: venv dist dist-all demo test test-core bench-tracking bench-memory bench-planes bench-gallery bench-occlusion bench-sidecars bench-drift clean
+.PHONY: venv dist dist-all demo test test-core bench-clips bench-tracking bench-memory bench-planes bench-gallery bench-occlusion bench-sidecars bench-drift clean
 
 venv: $(VENV)/.stamp
 $(VENV)/.stamp: requirements.lock
@@ -33,6 +33,9 @@ test: $(ZIP)
 
 test-core: $(VENV)/.stamp
 	$(VPY) -m pytest tests/core -q
+
+bench-clips: $(VENV)/.stamp
+	$(VPY) bench/clips.py
 
 bench-tracking: $(VENV)/.stamp
 	$(VPY) bench/tracking.py

@@ -29,6 +29,7 @@ import trimesh
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from bench.clips import ensure_clip  # noqa: E402
 from core.fitting import FitOptions, fit_gallery, scene_scale_m_per_unit  # noqa: E402
 from core.gallery import Gallery  # noqa: E402
 from core.gallery_mesh import SolidGrid, make_occluder  # noqa: E402
@@ -361,15 +362,14 @@ def main() -> None:
         print(name, {k: v for k, v in r.items() if k not in ("failures", "outliers")}, flush=True)
         print("  failures:", r["failures"], "\n  outliers:", r["outliers"], flush=True)
     tracked, other_seeds = [], {seed: [] for seed in OTHER_SEEDS}
-    clips = REPO / "bench" / "work" / "clips"
     shutil.rmtree(SOLVE_CACHE, ignore_errors=True)  # solves are shared by this run's seeds only, never reused later
     for name in () if args.no_clips or args.quick else TRACKED_CLIPS:
-        if (clips / name / "ground_truth.json").is_file():
-            rows = tracked_clip(gallery, clips / name)
-            tracked += rows
-            print(name, [(r["truth"], r["fit"], r["points"]) for r in rows], flush=True)
-            for seed in OTHER_SEEDS:
-                other_seeds[seed] += tracked_clip(gallery, clips / name, seed)
+        clip = ensure_clip(name)
+        rows = tracked_clip(gallery, clip)
+        tracked += rows
+        print(name, [(r["truth"], r["fit"], r["points"]) for r in rows], flush=True)
+        for seed in OTHER_SEEDS:
+            other_seeds[seed] += tracked_clip(gallery, clip, seed)
     write_report(Path(args.out), results, n, tracked, other_seeds)
 
 

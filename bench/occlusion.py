@@ -36,12 +36,12 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tools"))
 
+from bench.clips import ensure_clip  # noqa: E402
 from bench.metrics import align_poses  # noqa: E402
 from bench.occlusion_metric import Solid, alpha_mask, box_samples, dilate, pixel_rays, score_frames, sphere_mask  # noqa: E402
 from core.camera import Intrinsics, invert_rigid, opencv_from_blender_cam  # noqa: E402
 
 WORK = REPO / "bench" / "work" / "occlusion"
-CLIPS = REPO / "bench" / "work" / "clips"
 RESULTS = REPO / "bench" / "results"
 GALLERY = REPO / "blend_assets" / "gallery"
 PKG = "bl_ext.user_default.ar_scene_author"
@@ -704,7 +704,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--preview-frames", type=int, default=None)
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args(argv)
-    clips = args.clip or ([CLIPS / "orbit_320"] if args.quick else [CLIPS / "demo_480", CLIPS / "orbit_320", CLIPS / "orbit_960d"])
+    clips = args.clip or [ensure_clip(n) for n in (["orbit_320"] if args.quick else ["demo_480", "orbit_320", "orbit_960d"])]
     args.frame_step = args.frame_step or (4 if args.quick else 2)
     preview_frames = args.preview_frames if args.preview_frames is not None else (10 if args.quick else 90)
     for c in clips:

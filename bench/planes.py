@@ -35,6 +35,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from bench.anchors import run_system  # noqa: E402
+from bench.clips import RECIPES, ensure_clip  # noqa: E402
 from bench.metrics import align_poses, rotation_angle_deg  # noqa: E402
 from core.camera import PHONE_FOCAL_MM, blender_from_opencv_cam, invert_rigid  # noqa: E402
 from core.footage import open_footage  # noqa: E402
@@ -43,7 +44,6 @@ from core.planes import detect_planes, fit_plane, label_planes  # noqa: E402
 from core.tracking import TrackOptions, track  # noqa: E402
 
 RESULTS = REPO / "bench" / "results" / "planes.md"
-CLIPS = REPO / "bench" / "work" / "clips"
 MIN_SUPPORT = 30
 #: Clips whose cloud COLMAP (the tracking anchor) also makes, scored by the same detector and metrics: the
 #: two clips it registers fully in bench/results/tracking.md (it takes 1-2 min per clip).
@@ -570,11 +570,11 @@ def main(argv=None) -> int:
         cases.append(Case("room Kinect-v1-like (limit)", pts, truth, cams, noise))
     pts, truth, cams, noise = near_parallel(np.random.default_rng(7))
     cases.append(Case("mat 1 cm over floor, shelf 30 cm, table 70 cm", pts, truth, cams, noise))
-    if not args.quick and CLIPS.is_dir():
-        for clip in sorted(p for p in CLIPS.iterdir() if (p / "ground_truth.json").is_file()):
-            case = clip_case(clip, np.random.default_rng(1))
-            if case is not None:
-                cases.append(case)
+    clips = [] if args.quick else sorted(ensure_clip(name) for name in RECIPES)
+    for clip in clips:
+        case = clip_case(clip, np.random.default_rng(1))
+        if case is not None:
+            cases.append(case)
     rows = []
     for case in cases:
         r = evaluate(case, rng, repeats=3 if len(case.points_m) <= 25_000 else 1)
@@ -583,28 +583,26 @@ def main(argv=None) -> int:
               f"offset {r['offset_m'] * 1000:.2f} mm up {r['up_deg']:.3f} deg scale {r['scale_err'] * 100:.2f} % "
               f"time {r['time_s']:.2f} s", flush=True)
     tracked = []
-    if not args.quick and CLIPS.is_dir():
-        for clip in sorted(p for p in CLIPS.iterdir() if (p / "ground_truth.json").is_file()):
-            r = tracked_case(clip)
-            if r is not None:
-                tracked.append(r)
-                print(f"{r['name']}: found {r['found']}/{r['true']} spurious {len(r['spurious'])} normal e2e "
-                      f"{r['e2e_normal_deg']:.2f} (tracker limit {r['ref_normal_deg']:.2f}, detector "
-                      f"{r['det_normal_deg']:.2f}) deg offset e2e {r['e2e_offset_m'] * 1000:.0f} (limit "
-                      f"{r['ref_offset_m'] * 1000:.0f}, detector {r['det_offset_m'] * 1000:.1f}) mm up "
-                      f"{r['up_deg']:.2f} (detector {r['up_det_deg']:.2f}) deg", flush=True)
-                for line in r["per_plane"]:
-                    print("   ", line)
+    for clip in clips:
+        r = tracked_case(clip)
+        if r is not None:
+            tracked.append(r)
+            print(f"{r['name']}: found {r['found']}/{r['true']} spurious {len(r['spurious'])} normal e2e "
+                  f"{r['e2e_normal_deg']:.2f} (tracker limit {r['ref_normal_deg']:.2f}, detector "
+                  f"{r['det_normal_deg']:.2f}) deg offset e2e {r['e2e_offset_m'] * 1000:.0f} (limit "
+                  f"{r['ref_offset_m'] * 1000:.0f}, detector {r['det_offset_m'] * 1000:.1f}) mm up "
+                  f"{r['up_deg']:.2f} (detector {r['up_det_deg']:.2f}) deg", flush=True)
+            for line in r["per_plane"]:
+                print("   ", line)
     anchor = []
     if not args.quick and not args.no_anchor:
         for name in ANCHOR_CLIPS:
-            if (CLIPS / name / "ground_truth.json").is_file():
-                print(f"COLMAP on {name} ...", flush=True)
-                r = tracked_case(CLIPS / name, "colmap")
-                if r is not None:
-                    anchor.append(r)
-                    for line in r["per_plane"]:
-                        print("   ", line)
+            print(f"COLMAP on {name} ...", flush=True)
+            r = tracked_case(ensure_clip(name), "colmap")
+            if r is not None:
+                anchor.append(r)
+                for line in r["per_plane"]:
+                    print("   ", line)
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(render(rows, args.quick, tracked, anchor))
     print(f"wrote {RESULTS}")

@@ -23,9 +23,9 @@ for _p in (str(REPO), str(REPO / "tools")):
     if _p not in sys.path:
         sys.path.insert(0, _p)
 
+from bench.clips import CLIPS_DIR, RECIPES, ensure_clip  # noqa: E402
 from core.depth_occluders import VOXEL_M  # noqa: E402  (the product's fusion voxel, used here too)
 
-CLIPS_DIR = REPO / "bench" / "work" / "clips"
 WORK = REPO / "bench" / "work" / "sidecars"
 RESULTS = REPO / "bench" / "results"
 #: Margin around the ground-truth object box used as the fusion crop (a detected object's box is about this loose).
@@ -307,6 +307,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     results = []
     for name in args.clips.split(","):
+        if name in RECIPES:
+            ensure_clip(name)
         if not (CLIPS_DIR / name / "depth").is_dir():
             print(f"skip {name}: no clip with depth under {CLIPS_DIR}")
             continue

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -26,59 +25,22 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+from bench.clips import CLIPS_DIR, QUICK_CLIPS, TRACKING_CLIPS as FULL_CLIPS, ensure_clip  # noqa: E402
 from bench.anchors import run_system  # noqa: E402
 from bench.metrics import evaluate  # noqa: E402
 from core.atomic import write_json, write_text  # noqa: E402
 from core.camera import PHONE_FOCAL_MM, Intrinsics, opencv_from_blender_cam  # noqa: E402
 
-CLIPS_DIR = REPO / "bench" / "work" / "clips"
 RESULTS = REPO / "bench" / "results"
 SYSTEMS = ("ours", "blender", "colmap")
 TRIPOD_MOTIONS = ("pan", "rotate")
 
-#: name → gen_clip options. Focal lengths: 26 mm default, 22.1 (−15 %) and 29.9 (+15 %).
-FULL_CLIPS = {
-    "orbit_960": dict(width=960, height=540, frames=60, motion="orbit", focal_mm=26.0, seed=11, samples=4),
-    "walk_960": dict(width=960, height=540, frames=60, motion="walk", focal_mm=22.1, seed=12, samples=4),
-    "pan_960": dict(width=960, height=540, frames=60, motion="pan", focal_mm=29.9, seed=13, samples=4),
-    "rotate_960": dict(width=960, height=540, frames=60, motion="rotate", focal_mm=26.0, seed=14, samples=4),
-    "shake_960": dict(width=960, height=540, frames=60, motion="shake", focal_mm=22.1, seed=15, samples=4,
-                      motion_blur=True, noise=0.01),
-    "orbit_1080": dict(width=1920, height=1080, frames=40, motion="orbit", focal_mm=29.9, seed=16, samples=2,
-                       noise=0.005),
-}
-QUICK_CLIPS = {
-    "quick_orbit_640": dict(width=640, height=360, frames=40, motion="orbit", focal_mm=22.1, seed=21, samples=6),
-    "quick_pan_640": dict(width=640, height=360, frames=40, motion="pan", focal_mm=26.0, seed=22, samples=6),
-}
-COMMON = dict(objects="3", distractors=2, fps=30, fixed_noise=False)
 #: Photo sets: every n-th frame of a rendered clip as a folder of PNG images (large motion between images).
 PHOTO_SETS = {
     "photos_orbit_960": dict(parent="orbit_960", every=5),  # 12 photos, 4° apart
     "photos_orbit_960_wide": dict(parent="orbit_960", every=10),  # 6 photos, 8° apart
     "photos_walk_960": dict(parent="walk_960", every=6),  # 10 photos
 }
-
-
-def ensure_clip(name: str, recipe: dict) -> Path:
-    """Render the clip unless a cached one with the same recipe exists."""
-    out = CLIPS_DIR / name
-    recipe = {**COMMON, **recipe}
-    gt_path = out / "ground_truth.json"
-    if gt_path.exists() and (out / "clip.mp4").exists():
-        gen = json.loads(gt_path.read_text())["generator"]
-        if all(gen.get(k) == v for k, v in recipe.items()):
-            return out
-    cmd = [sys.executable, str(REPO / "tools" / "gen_clip.py"), "--out", str(out)]
-    for key, value in recipe.items():
-        flag = "--" + key.replace("_", "-")
-        if value is True:
-            cmd.append(flag)
-        elif value is not False:
-            cmd += [flag, str(value)]
-    print(f"[tracking] rendering {name} ...", flush=True)
-    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
-    return out
 
 
 def ensure_photo_set(name: str, parent: str, every: int) -> Path:
@@ -91,7 +53,7 @@ def ensure_photo_set(name: str, parent: str, every: int) -> Path:
 
     from core.footage import iter_frames, open_footage
 
-    source = ensure_clip(parent, FULL_CLIPS[parent])
+    source = ensure_clip(parent)
     gt = json.loads((source / "ground_truth.json").read_text())
     images = out / "images"
     images.mkdir(parents=True, exist_ok=True)
@@ -199,7 +161,7 @@ def main(argv=None) -> int:
                     f"true focal {parent['focal_mm']} mm")
             recipe = parent
         else:
-            clip_dir = ensure_clip(name, recipe)
+            clip_dir = ensure_clip(name)
             footage = clip_dir / "clip.mp4"
             gt = json.loads((clip_dir / "ground_truth.json").read_text())
             desc = (f"{recipe['motion']}, {recipe['width']}×{recipe['height']}, {recipe['frames']} frames, "

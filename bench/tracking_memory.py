@@ -20,7 +20,8 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from bench.anchors import run_system  # noqa: E402
-from bench.tracking import CLIPS_DIR, FULL_CLIPS, RESULTS, ensure_clip  # noqa: E402
+from bench.clips import CLIPS_DIR, ensure_clip  # noqa: E402
+from bench.tracking import RESULTS  # noqa: E402
 from core.atomic import write_text  # noqa: E402
 from core.camera import PHONE_FOCAL_MM  # noqa: E402
 
@@ -30,7 +31,7 @@ PARENT = "orbit_960"
 def ping_pong(frames: int) -> Path:
     """orbit_960 forwards, backwards, forwards... cut at `frames` frames (cached until orbit_960 is re-rendered)."""
     out = CLIPS_DIR / f"{PARENT}_pingpong_{frames}" / "clip.mp4"
-    source = ensure_clip(PARENT, FULL_CLIPS[PARENT]) / "clip.mp4"
+    source = ensure_clip(PARENT) / "clip.mp4"
     if out.exists() and out.stat().st_mtime >= source.stat().st_mtime:
         return out
     cap = cv2.VideoCapture(str(source))
