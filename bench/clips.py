@@ -35,10 +35,11 @@ TRACKING_COMMON = dict(objects="3", distractors=2, fps=30, fixed_noise=False)
 
 #: name → gen_clip options (unset ones take gen_clip's defaults: 26 mm focal, 30 fps, 8 samples, no noise).
 SCENE_CLIPS = {
-    # the shipped sample clip's scene (blend_assets/sample/demo_clip_ground_truth.json), with masks and meshes
+    # Scenes of the shipped sample clip and the test clip (blend_assets/sample, tests/data/clips/orbit_320), with
+    # masks and meshes; those two were rendered before the generator drew new render noise per frame, so the
+    # benchmark's renders are not bit-identical to them.
     "demo_480": dict(width=480, height=270, frames=48, fps=24, seed=3, motion="orbit", noise=0.01, samples=8,
                      objects="YcbMustardBottle,YcbCrackerBox,YcbTomatoSoupCan", distractors=1, masks=True),
-    # the test clip tests/data/clips/orbit_320
     "orbit_320": dict(width=320, height=180, frames=40, seed=0, motion="orbit", objects="2", distractors=1,
                       depth=True, masks=True),
     # quick_orbit_640's footage with depth
