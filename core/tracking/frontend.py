@@ -178,10 +178,11 @@ class FrontEnd:
         w, h = self.size
         waiting = []
         for batch in self.suspended:
-            if frame - batch.frame > self.RETRY_FRAMES + 1 or batch.frame == self.prev_frame:
-                if batch.frame == self.prev_frame:
-                    waiting.append(batch)  # lost just now: tried from the next frame on
+            if batch.frame == self.prev_frame:  # lost just now: tried from the next frame on
+                waiting.append(batch)
                 continue
+            if frame - batch.frame > self.RETRY_FRAMES + 1:
+                continue  # retried long enough: these tracks end
             p1, st, _ = cv2.calcOpticalFlowPyrLK(batch.gray, gray, batch.xy.reshape(-1, 1, 2), None, **_LK)
             p1 = p1.reshape(-1, 2)
             tracked = np.flatnonzero((st.ravel() == 1) & (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1)
