@@ -56,7 +56,7 @@ SCENE_CLIPS = {
 RECIPES = {**{n: {**TRACKING_COMMON, **r} for n, r in {**TRACKING_CLIPS, **QUICK_CLIPS}.items()}, **SCENE_CLIPS}
 
 
-def ensure_clip(name: str, log=print) -> Path:
+def ensure_clip(name: str) -> Path:
     """The clip's folder, rendering it first unless a cached one with the same recipe exists."""
     recipe = RECIPES[name]
     out = CLIPS_DIR / name
@@ -72,7 +72,7 @@ def ensure_clip(name: str, log=print) -> Path:
             cmd.append(flag)
         elif value is not False:
             cmd += [flag, str(value)]
-    log(f"[clips] rendering {name} ...")
+    print(f"[clips] rendering {name} ...", flush=True)
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
     return out
 

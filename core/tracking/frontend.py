@@ -135,12 +135,13 @@ class FrontEnd:
         measured twice and is kept at the aligned position; only the others pay for the backward
         KLT pass, which drops the inconsistent ones, and the survivors restart their patch here.
         """
+        start_xy, start_ids, start_patches = self.pts, self.ids, self.patches  # the lost rows keep these
         p1, st, _ = cv2.calcOpticalFlowPyrLK(self.prev_gray, gray, self.pts.reshape(-1, 1, 2), None, **_LK)
         p1 = p1.reshape(-1, 2)
         w, h = self.size
         inside = (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= h - 1)
         ok = (st.ravel() == 1) & inside
-        n_before, lost = len(self.pts), [self._lost(~ok & inside, self.pts)]
+        lost = ~ok & inside  # over the tracks at the frame's start; those that left the image do not count
         p0 = self.pts[ok]
         self.pts, self.ids = p1[ok].astype(np.float32), self.ids[ok]
         if not ok.all():
@@ -156,19 +157,12 @@ class FrontEnd:
             if len(restart):  # appearance changed: continue from here with a new reference patch
                 self.patches.put(restart, patch_align.make(self.gray_f, self.pts[restart], self.patch_grid))
         if not keep.all():
-            failed = np.zeros(len(self.pts), bool)
-            failed[check[~keep[check]]] = True
-            lost.append(self._lost(failed, p0))
+            lost[np.flatnonzero(ok)[~keep]] = True
             self.pts, self.ids = self.pts[keep], self.ids[keep]
             self.patches = self.patches.take(keep)
-        if sum(len(b.ids) for b in lost) >= self.FRAME_WIDE_LOSS * n_before:
-            self.suspended += [b for b in lost if len(b.ids)]
-
-    def _lost(self, mask: np.ndarray, last_xy: np.ndarray) -> _Suspended:
-        """The live tracks in mask, with their positions in the previous frame (last_xy), as a batch `_retry`
-        can continue."""
-        return _Suspended(self.prev_frame, self.prev_gray, last_xy[mask].copy(), self.ids[mask].copy(),
-                          self.patches.take(mask), self.table.next_id)
+        if lost.sum() >= self.FRAME_WIDE_LOSS * len(start_xy):  # a batch `_retry` can continue
+            self.suspended.append(_Suspended(self.prev_frame, self.prev_gray, start_xy[lost], start_ids[lost],
+                                             start_patches.take(lost), self.table.next_id))
 
     def _retry(self, frame: int, gray: np.ndarray) -> None:
         """Track each suspended batch from its last good view into this frame and re-confirm it against its
