@@ -223,10 +223,10 @@ class FrontEnd:
     def _agrees(self, start: np.ndarray, xy: np.ndarray, linear: np.ndarray, zncc: np.ndarray) -> np.ndarray:
         """Mask of aligned reference patches that confirm the positions they started from: the patch still
         correlates, the alignment stayed within agree_px, its scale change is plausible, it is in the image."""
-        scale = np.linalg.svd(linear, compute_uv=False)
+        largest, smallest = _singular_values_2x2(linear)
         w, h = self.size
         return ((zncc >= self.MIN_ZNCC) & (np.linalg.norm(xy - start, axis=1) < self.agree_px)
-                & (scale.max(axis=1) < self.MAX_PATCH_SCALE) & (scale.min(axis=1) > 1 / self.MAX_PATCH_SCALE)
+                & (largest < self.MAX_PATCH_SCALE) & (smallest > 1 / self.MAX_PATCH_SCALE)
                 & (xy[:, 0] >= 0) & (xy[:, 0] <= w - 1) & (xy[:, 1] >= 0) & (xy[:, 1] <= h - 1))
 
     def _choose_patch(self, gray: np.ndarray) -> None:
@@ -330,6 +330,17 @@ class FrontEnd:
         self.pts = np.vstack([self.pts, xy])
         self.ids = np.concatenate([self.ids, ids])
         self.patches = self.patches.extend(patch_align.make(self.gray_f, xy, self.patch_grid))
+
+
+def _singular_values_2x2(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Largest and smallest singular values of (N, 2, 2) matrices in closed form (a batched SVD of
+    tiny matrices costs more than the rest of the check)."""
+    e = 0.5 * (m[:, 0, 0] + m[:, 1, 1])
+    f = 0.5 * (m[:, 0, 0] - m[:, 1, 1])
+    g = 0.5 * (m[:, 1, 0] + m[:, 0, 1])
+    h = 0.5 * (m[:, 1, 0] - m[:, 0, 1])
+    q, r = np.hypot(e, h), np.hypot(f, g)
+    return q + r, np.abs(q - r)
 
 
 def noise_sigma(gray: np.ndarray) -> float:

@@ -16,20 +16,20 @@ import numpy as np
 
 @dataclass
 class Patches:
-    """Reference patches of N tracks: normalised grey levels (N, P), steepest-descent images
-    (N, 6, P) and inverse Hessians (N, 6, 6) of the affine parameters, and each track's current
-    2×2 linear part of the reference-patch → image warp."""
+    """Reference patches of N tracks: normalised grey levels (N, P); the Gauss-Newton update images
+    (N, 6, P), the inverse Hessian times the steepest-descent images, so that an iteration's step
+    in the 6 affine parameters is one product with the patch's error; and each track's current 2×2
+    linear part of the reference-patch → image warp."""
 
     template: np.ndarray
-    steepest: np.ndarray
-    h_inv: np.ndarray
+    update: np.ndarray
     linear: np.ndarray
 
     def __len__(self) -> int:
         return len(self.template)
 
     def _arrays(self) -> tuple[np.ndarray, ...]:
-        return self.template, self.steepest, self.h_inv, self.linear
+        return self.template, self.update, self.linear
 
     def take(self, index) -> "Patches":
         return Patches(*(a[index] for a in self._arrays()))
@@ -53,20 +53,20 @@ def offsets(radius: int, step: int) -> np.ndarray:
 
 def empty(grid: np.ndarray) -> Patches:
     p = len(grid)
-    return Patches(np.zeros((0, p), np.float32), np.zeros((0, 6, p), np.float32),
-                   np.zeros((0, 6, 6), np.float32), np.zeros((0, 2, 2), np.float32))
+    return Patches(np.zeros((0, p), np.float32), np.zeros((0, 6, p), np.float32), np.zeros((0, 2, 2), np.float32))
 
 
 def _sample(gray: np.ndarray, map_x: np.ndarray, map_y: np.ndarray) -> np.ndarray:
-    return cv2.remap(gray, map_x.astype(np.float32), map_y.astype(np.float32), cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_REPLICATE)
+    return cv2.remap(gray, map_x.astype(np.float32, copy=False), map_y.astype(np.float32, copy=False),
+                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
 def _normalise(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Zero mean, unit spread per row (gain and bias invariance); returns the values and the spreads."""
-    centred = values - values.mean(axis=1, keepdims=True)
-    spread = np.sqrt((centred ** 2).mean(axis=1, keepdims=True)) + 1e-3
-    return centred / spread, spread
+    """Zero mean, unit spread per row (gain and bias invariance), in place; returns the values and the spreads."""
+    values -= values.mean(axis=1, keepdims=True)
+    spread = np.sqrt(np.einsum("np,np->n", values, values) / values.shape[1])[:, None] + 1e-3
+    values /= spread
+    return values, spread
 
 
 def make(gray: np.ndarray, xy: np.ndarray, grid: np.ndarray, damping: float = 1e-3) -> Patches:
@@ -93,7 +93,7 @@ def make(gray: np.ndarray, xy: np.ndarray, grid: np.ndarray, damping: float = 1e
         hessian[:, i, i] += damping * trans * reach
     h_inv = np.linalg.inv(hessian.astype(np.float64) + 1e-9 * np.eye(6)).astype(np.float32)
     linear = np.repeat(np.eye(2, dtype=np.float32)[None], len(xy), axis=0)
-    return Patches(template.astype(np.float32), steepest, h_inv, linear)
+    return Patches(template.astype(np.float32), h_inv @ steepest, linear)
 
 
 def align(gray: np.ndarray, patches: Patches, xy: np.ndarray, grid: np.ndarray, iterations: int = 6,
@@ -103,26 +103,23 @@ def align(gray: np.ndarray, patches: Patches, xy: np.ndarray, grid: np.ndarray, 
     cross-correlation of each aligned patch with its reference (1 is a perfect match; NaN where the
     last step still moved more than converged_px)."""
     n = len(patches)
-    x, y = grid[:, 0], grid[:, 1]
+    grid_t = np.ascontiguousarray(grid.T)  # (2, P): the warp's sample maps are two matrix products
     linear = patches.linear.astype(np.float32).copy()
     centre = np.asarray(xy, np.float32).reshape(-1, 2).copy()
-    error = np.zeros((n, len(x)), np.float32)
+    error = np.zeros((n, len(grid)), np.float32)
     last_move = np.zeros(n, np.float32)
     pool, sub = np.arange(n), patches  # tracks still iterating (re-gathered when half of them are done)
     for _ in range(iterations):
         lin, t = linear[pool], centre[pool]
-        map_x = lin[:, 0, 0:1] * x + lin[:, 0, 1:2] * y + t[:, 0:1]
-        map_y = lin[:, 1, 0:1] * x + lin[:, 1, 1:2] * y + t[:, 1:2]
-        warped, _ = _normalise(_sample(gray, map_x, map_y))
-        e = warped - sub.template
+        map_x = lin[:, 0] @ grid_t
+        map_x += t[:, 0:1]
+        map_y = lin[:, 1] @ grid_t
+        map_y += t[:, 1:2]
+        e, _ = _normalise(_sample(gray, map_x, map_y))
+        e -= sub.template
         error[pool] = e
-        step = (sub.h_inv @ (sub.steepest @ e[:, :, None]))[:, :, 0]
-        # compose with the inverse of the increment: W <- W o D^-1, D = [[1+p0, p1, p4], [p2, 1+p3, p5]]
-        a, b, c, d = 1 + step[:, 0], step[:, 1], step[:, 2], 1 + step[:, 3]
-        det = a * d - b * c
-        d_inv = np.stack([np.stack([d, -b], 1), np.stack([-c, a], 1)], 1) / det[:, None, None]
-        move = -(lin @ (d_inv @ step[:, 4:6, None]))[:, :, 0]
-        linear[pool] = lin @ d_inv
+        step = np.einsum("nkp,np->nk", sub.update, e)
+        linear[pool], move = _compose_inverse(lin, step)
         centre[pool] = t + move
         last_move[pool] = np.linalg.norm(move, axis=1)
         going = last_move[pool] >= stop_px
@@ -133,3 +130,15 @@ def align(gray: np.ndarray, patches: Patches, xy: np.ndarray, grid: np.ndarray, 
     zncc = 1.0 - 0.5 * (error ** 2).mean(axis=1)
     zncc[last_move > converged_px] = np.nan
     return centre, linear, zncc
+
+
+def _compose_inverse(linear: np.ndarray, step: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The warp W composed with the inverse of the increment D = [[1+p0, p1, p4], [p2, 1+p3, p5]]
+    (W <- W o D^-1): the new linear parts (N, 2, 2) and the centres' moves (N, 2)."""
+    a, b, c, d = 1 + step[:, 0], step[:, 1], step[:, 2], 1 + step[:, 3]
+    det = a * d - b * c
+    d_inv = np.empty((len(step), 2, 2), np.float32)
+    d_inv[:, 0, 0], d_inv[:, 0, 1], d_inv[:, 1, 0], d_inv[:, 1, 1] = d / det, -b / det, -c / det, a / det
+    new_linear = np.einsum("nij,njk->nik", linear, d_inv)
+    move = -np.einsum("nij,nj->ni", new_linear, step[:, 4:6])
+    return new_linear, move

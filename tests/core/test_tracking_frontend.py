@@ -81,12 +81,23 @@ def test_patch_alignment_reports_a_mismatch():
     assert not np.any(zncc >= FrontEnd.MIN_ZNCC)
 
 
+def test_patch_scale_check_uses_the_singular_values():
+    from core.tracking.frontend import _singular_values_2x2
+
+    m = np.random.default_rng(5).normal(size=(500, 2, 2)).astype(np.float32)
+    m[0] = [[2.0, 0.0], [0.0, 0.5]]  # an axis-aligned stretch: exactly its diagonal
+    largest, smallest = _singular_values_2x2(m)
+    expected = np.linalg.svd(m.astype(np.float64), compute_uv=False)
+    assert np.allclose(largest, expected[:, 0], atol=1e-5) and np.allclose(smallest, expected[:, 1], atol=1e-5)
+    assert largest[0] == pytest.approx(2.0) and smallest[0] == pytest.approx(0.5)
+
+
 @pytest.mark.parametrize("radius,step", [(10, 2), (5, 1)])
 def test_patch_shapes(radius, step):
     grid = patch_align.offsets(radius, step)
     assert len(grid) == (2 * radius // step + 1) ** 2
     patches = patch_align.make(np.zeros((50, 50), np.float32), np.float32([[25, 25], [20, 30]]), grid)
-    assert patches.template.shape == (2, len(grid)) and patches.steepest.shape == (2, 6, len(grid))
+    assert patches.template.shape == (2, len(grid)) and patches.update.shape == (2, 6, len(grid))
     assert len(patches.take(np.array([True, False])).extend(patch_align.empty(grid))) == 1
 
 
