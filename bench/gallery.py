@@ -267,11 +267,12 @@ OTHER_SEEDS = (1, 2)
 SOLVE_CACHE = REPO / "bench" / "work" / "gallery_solves"
 
 
-def tracked_clip(gallery: Gallery, clip: Path, seed: int = 0) -> list[dict]:
-    """Every true object of a generated clip against what `run_core` (tracking → planes → orientation →
-    densification → gallery fit with RANSAC seed `seed`) made of it: the fit whose centre lies within 5 cm of it
-    (horizontally), its pose errors in true metres, and how many cloud points lie within 1 cm of its true
-    surface. The camera solve is cached across seeds (it does not depend on them)."""
+def tracked_clip(gallery: Gallery, clip: Path, seed: int = 0, first_frame: int = 1) -> list[dict]:
+    """Every true object of a generated clip against what `run_core` (tracking from `first_frame` on → planes →
+    orientation → densification → gallery fit with RANSAC seed `seed`) made of it: the fit whose centre lies
+    within 5 cm of it (horizontally), its pose errors in true metres, and how many cloud points lie within 1 cm
+    of its true surface; then a row for each fit no true object matched (a phantom: a false fit). The camera
+    solve is cached across seeds (it does not depend on them)."""
     import json
 
     from bench.metrics import align_poses
@@ -281,8 +282,10 @@ def tracked_clip(gallery: Gallery, clip: Path, seed: int = 0) -> list[dict]:
 
     gt = json.loads((clip / "ground_truth.json").read_text())
     t0 = time.perf_counter()
+    frames = None if first_frame == 1 else (first_frame, len(gt["frames"]))
     result = run_core(clip / (gt.get("video") or "clip.mp4"),
-                      ProcessOptions(gallery_dir=str(gallery.root), fit_seed=seed, cache_dir=str(SOLVE_CACHE)))
+                      ProcessOptions(frames=frames, gallery_dir=str(gallery.root), fit_seed=seed,
+                                     cache_dir=str(SOLVE_CACHE)))
     seconds = time.perf_counter() - t0
     rec = result.reconstruction
     true_cv = opencv_from_blender_cam(np.array([f["world_from_cam"] for f in gt["frames"]]))
@@ -291,13 +294,14 @@ def tracked_clip(gallery: Gallery, clip: Path, seed: int = 0) -> list[dict]:
     fits = [(f, true_from_scene @ f.world_from_object) for f in result.objects if f.gallery_id is not None]
     boxes = [trimesh.transform_points(np.array(f.bbox_world), true_from_scene) for f in result.objects
              if f.gallery_id is None and f.bbox_world is not None]
-    rows, used = [], set()
+    rows, used, centres = [], set(), []
     for obj in gt["objects"]:
         mesh = trimesh.load(clip / obj["mesh_world"], process=False)
         samples = trimesh.sample.sample_surface(mesh, 20000, seed=0)[0]
         near = cloud.query_ball_point(samples[::10], 0.01)
         points = len(set(i for hits in near for i in hits))
         centre = (mesh.bounds[0] + mesh.bounds[1]) / 2.0
+        centres.append((obj["name"], centre))
         entry = (obj.get("gallery_id") or "").lower() or None
         best, best_d = None, 0.05
         for k, (f, true_from_object) in enumerate(fits):
@@ -323,12 +327,22 @@ def tracked_clip(gallery: Gallery, clip: Path, seed: int = 0) -> list[dict]:
                                     combine_symmetry(e.symmetry, e.detected_symmetry), points)
                 row["errors"] = pose_errors(truth, true_from_object, 1.0)
         rows.append(row)
+    for k, (f, true_from_object) in enumerate(fits):
+        if k in used:
+            continue
+        c = trimesh.transform_points(gallery.load_model(f.gallery_id).center[None], true_from_object)[0]
+        name, d = min(((n, float(np.linalg.norm((c - t)[:2]))) for n, t in centres), key=lambda nd: nd[1])
+        rows.append({"clip": clip.name, "truth": f"nothing ({100 * d:.0f} cm from {name})", "distractor": False,
+                     "phantom": True, "points": len(f.point_indices), "fit": f.gallery_id, "errors": None,
+                     "unknown_box": False})
     for r in rows:
         r["seconds"] = seconds
     return rows
 
 
 def summarise_tracked(rows: list[dict]) -> dict:
+    phantoms = [r for r in rows if r.get("phantom")]
+    rows = [r for r in rows if not r.get("phantom")]
     gal = [r for r in rows if not r["distractor"]]
     correct = [r for r in gal if r["fit"] == r["truth"]]
     within = [r for r in correct if r["errors"]["rot_deg"] <= 5 and r["errors"]["trans_m"] <= 0.01
@@ -338,7 +352,7 @@ def summarise_tracked(rows: list[dict]) -> dict:
             "enough_identified": sum(r["fit"] == r["truth"] for r in enough),
             "wrong": sum(r["fit"] not in (None, r["truth"]) for r in gal),
             "distractors": sum(r["distractor"] for r in rows),
-            "false_fits": sum(r["distractor"] and r["fit"] is not None for r in rows)}
+            "false_fits": sum(r["distractor"] and r["fit"] is not None for r in rows), "phantoms": len(phantoms)}
 
 
 def main() -> None:
@@ -361,7 +375,7 @@ def main() -> None:
         results.append((name, r))
         print(name, {k: v for k, v in r.items() if k not in ("failures", "outliers")}, flush=True)
         print("  failures:", r["failures"], "\n  outliers:", r["outliers"], flush=True)
-    tracked, other_seeds = [], {seed: [] for seed in OTHER_SEEDS}
+    tracked, other_seeds = [], {**{seed: [] for seed in OTHER_SEEDS}, "trimmed": []}
     shutil.rmtree(SOLVE_CACHE, ignore_errors=True)  # solves are shared by this run's seeds only, never reused later
     for name in () if args.no_clips or args.quick else TRACKED_CLIPS:
         clip = ensure_clip(name)
@@ -370,6 +384,7 @@ def main() -> None:
         print(name, [(r["truth"], r["fit"], r["points"]) for r in rows], flush=True)
         for seed in OTHER_SEEDS:
             other_seeds[seed] += tracked_clip(gallery, clip, seed)
+        other_seeds["trimmed"] += tracked_clip(gallery, clip, first_frame=2)
     write_report(Path(args.out), results, n, tracked, other_seeds)
 
 
@@ -434,18 +449,30 @@ def render_tracked(rows: list[dict], other_seeds: dict) -> list[str]:
         fit = r["fit"] or "–"
         if r["distractor"]:
             fit += " (distractor: false fit)" if r["fit"] else " (distractor)"
+        elif r.get("phantom"):
+            fit += " (false fit)"
         lines.append(f"| {r['clip']} | {r['truth']} | {r['points']} | {fit} | {errs} | "
                      f"{'yes' if r['unknown_box'] else 'no'} | {r['seconds']:.1f} |")
     lines += ["", f"Identified {t['identified']} of {t['objects']} gallery objects ({t['within']} within 5° / 1 cm / "
               f"1 cm); of the {t['enough']} with at least 30 cloud points (the simulated thin case's floor), "
               f"{t['enough_identified']}. {t['wrong']} fitted to a wrong entry; {t['false_fits']} false fits on "
-              f"{t['distractors']} distractors. Targets as above (≥ 95 % identified of those with enough points)."]
+              f"{t['distractors']} distractors, and {t['phantoms']} fits where no object stands (rows 'nothing'). "
+              "Targets as above (≥ 95 % identified of those with enough points, no false fits)."]
+    def counts(s: dict) -> str:
+        return (f"{s['enough_identified']} of {s['enough']} identified, {s['wrong']} wrong, "
+                f"{s['false_fits'] + s['phantoms']} false")
+
     if other_seeds:
-        per_seed = [(0, t)] + [(seed, summarise_tracked(r)) for seed, r in sorted(other_seeds.items())]
+        seeds = {k: v for k, v in other_seeds.items() if k != "trimmed"}
+        per_seed = [(0, t)] + [(seed, summarise_tracked(r)) for seed, r in sorted(seeds.items())]
         lines += ["", "The same clips fitted with other RANSAC seeds (same cameras and points): "
-                  + "; ".join(f"seed {seed}: {s['enough_identified']} of {s['enough']} identified, {s['wrong']} wrong, "
-                              f"{s['false_fits']} false" for seed, s in per_seed)
+                  + "; ".join(f"seed {seed}: {counts(s)}" for seed, s in per_seed)
                   + ". A difference within that spread is the fit's randomness, not a change."]
+        if other_seeds.get("trimmed"):
+            lines += ["", "The same clips tracked from their second frame (one frame less: a perturbation of the "
+                      f"camera solve and cloud at the noise level of a small code change), seed 0: "
+                      f"{counts(summarise_tracked(other_seeds['trimmed']))}. Its difference from seed 0 above is what a perturbation "
+                      "of the solve alone does to these decisions."]
     return lines
 
 

@@ -10,7 +10,8 @@ nearby leftover points are fitted as one (`fitting_regroup`).
 Scale: with `scale_known=False` each cluster is first fitted with a free scale; every cluster's plausible
 entries vote for the scale they imply and the scene's scale is the one most clusters agree on (wrong entries
 imply scattered scales). Clusters are then fitted again at that scale (so similar shapes of different sizes are
-told apart), and each accepted fit finally frees its scale to report the scale it implies (`scale_m_per_unit`).
+told apart, though never by a scale only their own votes support), and each accepted fit finally frees its scale
+to report the scale it implies (`scale_m_per_unit`).
 Symmetry: declared symmetries shrink the yaw search and are reported as undetermined angles; near-symmetries
 found in the mesh and turned poses that fit about as well are reported as ambiguities in `warnings`.
 
@@ -318,14 +319,20 @@ def fit_gallery(points_xyz, planes: list, gallery: Gallery, cameras: list | None
             # units, converted to metres by one common scale.
             best_total, best_scale, best_second = -1.0, None, None
             share = 0.45 / len(scales)
+            keys = list(first)
             for n, scale in enumerate(scales):
                 agreed = {i for i, (_, found, obj) in first.items()
                           if obj.gallery_id is not None and abs(np.log(found[0].fit.scale / scale)) < 0.01}
+                # A scale only one cluster votes for cannot settle that cluster's own ambiguity: at the size its
+                # runner-up implies, the runner-up wins by construction (orbit_960d: a capsule that was a tomato
+                # can or a mustard bottle became the bottle, and the scene 15 % off). It keeps its first answer.
+                voters = _voters([found for _, found, _ in first.values()], opts, scale)
+                lone = {keys[k] for k in voters} if len(voters) == 1 else set()
                 # No regrouping here: a union must already fit with its own free scale (at a scale imposed by
                 # other objects, a stray-grown cluster of a look-alike can pass).
                 second = run(scale, sub_progress(progress, 0.5 + n * share, 0.5 + (n + 1) * share),
-                             skip=agreed, regroup=False)
-                second.update({i: first[i] for i in agreed})
+                             skip=agreed | lone, regroup=False)
+                second.update({i: first[i] for i in agreed | lone})
                 total = sum(_rank_at(found[0].fit, scales[0], opts.inlier_m)
                             for _, found, obj in second.values() if obj.gallery_id is not None)
                 if total > best_total:
@@ -348,17 +355,9 @@ def _consensus_scales(per_cluster: list[list[_Candidate]], opts: FitOptions, win
     clusters of their best vote within ±5 %. Wrong entries imply scattered scales, right ones agree. Peaks more
     than two windows apart with at least `min_share` of the best support are all returned.
     """
-    votes = []  # (cluster, log scale, rank)
-    for k, found in enumerate(per_cluster):
-        for c in found[:3]:
-            f = c.fit
-            if (f.score >= opts.min_score and f.coverage >= opts.min_coverage
-                    and f.concentration >= opts.min_concentration and f.above_ratio <= opts.max_above_ratio
-                    and f.outside_ratio <= opts.max_outside_ratio):
-                votes.append((k, np.log(f.scale), c.rank))
-    if not votes:
+    v = _votes(per_cluster, opts)
+    if not len(v):
         return []
-    v = np.array(votes)
 
     def support(centre: float) -> tuple[float, np.ndarray]:
         near = np.abs(v[:, 1] - centre) < window
@@ -380,6 +379,25 @@ def _consensus_scales(per_cluster: list[list[_Candidate]], opts: FitOptions, win
         if all(abs(centre - c) > 2.0 * window for _, c in out):
             out.append((total, centre))
     return [float(np.exp(c)) for _, c in out]
+
+
+def _votes(per_cluster: list[list[_Candidate]], opts: FitOptions) -> np.ndarray:
+    """(cluster, log scale, rank) rows: each cluster's top three entries that pass the acceptance tests."""
+    votes = []
+    for k, found in enumerate(per_cluster):
+        for c in found[:3]:
+            f = c.fit
+            if (f.score >= opts.min_score and f.coverage >= opts.min_coverage
+                    and f.concentration >= opts.min_concentration and f.above_ratio <= opts.max_above_ratio
+                    and f.outside_ratio <= opts.max_outside_ratio):
+                votes.append((k, np.log(f.scale), c.rank))
+    return np.array(votes).reshape(-1, 3)
+
+
+def _voters(per_cluster: list[list[_Candidate]], opts: FitOptions, scale: float, window: float = 0.05) -> set[int]:
+    """The clusters (positions in per_cluster) with a vote within ±5 % of `scale`."""
+    v = _votes(per_cluster, opts)
+    return {int(k) for k in v[np.abs(v[:, 1] - np.log(scale)) < window, 0]}
 
 
 def _flag_moving(obj: FittedObject, fitter: _ClusterFitter, cameras: list, moving_observations,

@@ -157,6 +157,30 @@ def test_a_look_alike_of_another_size_is_not_fitted_outside_the_scale_range(gall
     assert [f.gallery_id for f in bounded] == [None]
 
 
+def test_a_lone_object_cannot_settle_its_own_scale_ambiguity(ycb_dir, tmp_path):
+    """A gallery holding the gelatin box twice, at 1x and 1.5x: with the scale unknown, a lone box fits either
+    equally (at 1 and at 1/1.5 units per metre), and at the scale each implies, that entry wins. Nothing but the box
+    votes for either, so it stays unknown and ambiguous; a drill beside it that fixes the scene's scale settles it."""
+    g = Gallery.create(tmp_path / "g")
+    g.add(ycb_dir / "YcbGelatinBox" / "model.obj", name="gel", proxy="hull")
+    size = g.get("gel").size_m
+    g.add(ycb_dir / "YcbGelatinBox" / "model.obj", name="gel_big", size_m=1.5 * size, proxy="hull")
+    g.add(ycb_dir / "YcbPowerDrill" / "model.obj", name="drill", proxy="hull")
+    rng = np.random.default_rng(7)
+    gel, drill = g.load_model("gel"), g.load_model("drill")
+    t_gel = _pose(gel, 0, 25.0, (-0.15, 0.05))
+    alone, planes = _scene([(gel.points, t_gel, 200)], rng)
+    options = FitOptions(scale_range=(0.5, 2.0))  # as the pipeline fits an oriented scene in metres
+    (obj,) = fit_gallery(alone, planes, g, scale_known=False, options=options)
+    assert obj.gallery_id is None and "ambiguous" in obj.warnings[0]
+    t_drill = _pose(drill, 0, -40.0, (0.2, -0.1))
+    points, planes = _scene([(gel.points, t_gel, 200), (drill.points, t_drill, 200)], rng)
+    by_id = {f.gallery_id: f for f in fit_gallery(points, planes, g, scale_known=False, options=options)}
+    assert set(by_id) == {"gel", "drill"}
+    _assert_pose(gel, by_id["gel"], t_gel, trans_m=0.006)
+    assert scene_scale_m_per_unit(list(by_id.values())) == pytest.approx(1.0, rel=0.03)
+
+
 def test_free_scale_fits_in_a_range_measure_residuals_at_its_nominal_scale(gallery):
     """With a scale range (an oriented scene, in metres up to its guess) every free-scale fit's residuals are read
     at the range's centre: a look-alike grown to a larger scale must not see the same noise as smaller distances."""
