@@ -439,7 +439,8 @@ def render_tracked(rows: list[dict], other_seeds: dict) -> list[str]:
              "`process --gallery` runs them. Errors are in true metres after the Sim(3) that maps the solved cameras "
              "onto the true ones; a true object is matched to the fit whose centre lies within 5 cm of its own "
              "(horizontally). *Cloud points*: points of the final cloud within 1 cm of the object's true surface "
-             "(what the fitter had). *Unknown box*: no fit, but an unknown object's box overlaps it (it still gets "
+             "(what the fitter had); for a fit that no true object matches (object 'nothing'), the points it was "
+             "fitted to. *Unknown box*: no fit, but an unknown object's box overlaps it (it still gets "
              "an occluder).", "",
              "| clip | object | cloud points | fit | rot (°) | trans (mm) | ADD-S (mm) | unknown box | clip s |",
              "|---|---|---|---|---|---|---|---|---|"]

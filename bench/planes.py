@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import trimesh
 from scipy.spatial.transform import Rotation
 
 REPO = Path(__file__).resolve().parents[1]
@@ -71,6 +72,9 @@ class Case:
     world_from_cv_cam: np.ndarray  # metric poses
     noise: str
     rows: dict = field(default_factory=dict)
+    # real flat faces the ground truth does not list as planes (table legs, the table top's edges): a plane
+    # found on one is not required, nor spurious
+    unlisted: list[TruePlane] = field(default_factory=list)
 
 
 # --- synthetic scenes -----------------------------------------------------------------------------
@@ -185,7 +189,20 @@ def clip_case(clip: Path, rng, model="tof", frames_used=8, max_points=300_000) -
     truth = [TruePlane(p["label"], np.array(p["normal"], float), float(p["offset"]), np.array(p["polygon"], float))
              for p in gt["planes"]]
     return Case(f"clip {clip.name} (depth, {frames_used} frames)", points, truth,
-                blender_from_opencv_cam(blender_poses), DEPTH_NOISE[model][1])
+                blender_from_opencv_cam(blender_poses), DEPTH_NOISE[model][1], unlisted=table_faces(clip, gt, truth))
+
+
+def table_faces(clip: Path, gt: dict, listed: list[TruePlane]) -> list[TruePlane]:
+    """The flat faces of the generated table (legs, the top's edges) that no listed plane already covers."""
+    mesh = trimesh.load(clip / gt["table"]["mesh_world"])
+    faces = []
+    for facet, normal in zip(mesh.facets, mesh.facets_normal):
+        polygon = mesh.vertices[np.unique(mesh.faces[facet])]
+        offset = -float(normal @ polygon.mean(axis=0))
+        if not any(abs(normal @ tp.normal) > 0.99 and abs(offset - np.sign(normal @ tp.normal) * tp.offset) < 0.01
+                   for tp in listed):
+            faces.append(TruePlane("table part", normal, offset, polygon))
+    return faces
 
 
 # --- tracked clips: the camera tracker's sparse cloud -----------------------------------------------
@@ -466,7 +483,9 @@ def evaluate(case: Case, rng, repeats: int) -> dict:
         used.add(best[0])
         normal_err.append(best[1])
         offset_err.append(best[2])
-    spurious = [detected[j][2] for j in range(len(detected)) if j not in used]
+    unlisted = [j for j, (n_m, d_m, _) in enumerate(detected) if j not in used and any(
+        abs(n_m @ tp.normal) > np.cos(np.radians(5.0)) and abs(n_m @ tp.centre + d_m) < 0.05 for tp in case.unlisted)]
+    spurious = [detected[j][2] for j in range(len(detected)) if j not in used and j not in unlisted]
 
     o = orient_scene(pts_old, planes, poses_old, None)
     up_true = rot @ [0.0, 0.0, 1.0]
@@ -490,6 +509,7 @@ def evaluate(case: Case, rng, repeats: int) -> dict:
         "points": len(pts_old), "units": s, "noise": case.noise,
         "true": len(wanted), "found": len(normal_err), "missed": missed, "spurious": len(spurious),
         "spurious_detail": [(p.label, len(p.inlier_indices)) for p in spurious],
+        "unlisted": [(detected[j][2].label, len(detected[j][2].inlier_indices)) for j in unlisted],
         "normal_deg": max(normal_err, default=float("nan")),
         "offset_m": max(offset_err, default=float("nan")),
         "up_deg": up_err, "up_source": o.up_source,
@@ -510,7 +530,8 @@ def render(rows: list[tuple[str, dict]], quick: bool, tracked: list[dict] = (), 
         "two cloud points ~2 m apart, typed to the centimetre; default: the 1.4 m camera-height fallback.", "",
         f"Targets: normal <= {t['normal_deg']} deg, offset <= {t['offset_m'] * 100:.0f} cm, no spurious plane, up "
         f"<= {t['up_deg']} deg, scale <= {t['scale'] * 100:.0f} %, <= {t['t20k_s']} s for 20k points, "
-        f"<= {t['t300k_s']} s for 300k.", "",
+        f"<= {t['t300k_s']} s for 300k. A plane found on a real flat face the clip's ground truth does not list "
+        "(a table leg, the table top's edge) is neither required nor spurious; the spurious column names it.", "",
         "| case | points | noise | units | true planes | found | spurious | normal err (deg) | offset err (mm) "
         "| up err (deg) | scale err (user dist) | scale err (1.4 m default) | floor z (mm) | band (mm) | time (s) "
         "| CPU (s) |",
@@ -520,6 +541,8 @@ def render(rows: list[tuple[str, dict]], quick: bool, tracked: list[dict] = (), 
         floor_z = "—" if r["floor_z_m"] is None else f"{r['floor_z_m'] * 1000:.2f}"
         missed = f" (missed: {', '.join(r['missed'])})" if r["missed"] else ""
         spur = f"{r['spurious']}" + (f" {r['spurious_detail']}" if r["spurious"] else "")
+        if r.get("unlisted"):
+            spur += f" (+ {len(r['unlisted'])} on a table leg or edge: {r['unlisted']})"
         lines.append(
             f"| {name} | {r['points']:,} | {r['noise']} | {r['units']:.3g} | {r['true']} | {r['found']}{missed} "
             f"| {spur} | {r['normal_deg']:.3f} | {r['offset_m'] * 1000:.2f} | {r['up_deg']:.3f} "
