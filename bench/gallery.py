@@ -459,6 +459,7 @@ def render_tracked(rows: list[dict], other_seeds: dict) -> list[str]:
               f"{t['enough_identified']}. {t['wrong']} fitted to a wrong entry; {t['false_fits']} false fits on "
               f"{t['distractors']} distractors, and {t['phantoms']} fits where no object stands (rows 'nothing'). "
               "Targets as above (≥ 95 % identified of those with enough points, no false fits)."]
+
     def counts(s: dict) -> str:
         return (f"{s['enough_identified']} of {s['enough']} identified, {s['wrong']} wrong, "
                 f"{s['false_fits'] + s['phantoms']} false")
@@ -472,8 +473,8 @@ def render_tracked(rows: list[dict], other_seeds: dict) -> list[str]:
         if other_seeds.get("trimmed"):
             lines += ["", "The same clips tracked from their second frame (one frame less: a perturbation of the "
                       f"camera solve and cloud at the noise level of a small code change), seed 0: "
-                      f"{counts(summarise_tracked(other_seeds['trimmed']))}. Its difference from seed 0 above is what a perturbation "
-                      "of the solve alone does to these decisions."]
+                      f"{counts(summarise_tracked(other_seeds['trimmed']))}. Its difference from seed 0 above is "
+                      "what a perturbation of the solve alone does to these decisions."]
     return lines
 
 

@@ -307,7 +307,8 @@ def fit_gallery(points_xyz, planes: list, gallery: Gallery, cameras: list | None
             results[i] = obj
     else:
         first = run(None, sub_progress(progress, 0.05, 0.5))
-        scales = _consensus_scales([found for _, found, _ in first.values()], opts)
+        first_found = [found for _, found, _ in first.values()]
+        scales = _consensus_scales(first_found, opts)
         if not scales:
             for i, (_, _, obj) in first.items():
                 results[i] = obj
@@ -319,14 +320,14 @@ def fit_gallery(points_xyz, planes: list, gallery: Gallery, cameras: list | None
             # units, converted to metres by one common scale.
             best_total, best_scale, best_second = -1.0, None, None
             share = 0.45 / len(scales)
-            keys = list(first)
+            keys, votes = list(first), _votes(first_found, opts)
             for n, scale in enumerate(scales):
                 agreed = {i for i, (_, found, obj) in first.items()
                           if obj.gallery_id is not None and abs(np.log(found[0].fit.scale / scale)) < 0.01}
                 # A scale only one cluster votes for cannot settle that cluster's own ambiguity: at the size its
                 # runner-up implies, the runner-up wins by construction (orbit_960d: a capsule that was a tomato
                 # can or a mustard bottle became the bottle, and the scene 15 % off). It keeps its first answer.
-                voters = _voters([found for _, found, _ in first.values()], opts, scale)
+                voters = _voters(votes, scale)
                 lone = {keys[k] for k in voters} if len(voters) == 1 else set()
                 # No regrouping here: a union must already fit with its own free scale (at a scale imposed by
                 # other objects, a stray-grown cluster of a look-alike can pass).
@@ -394,10 +395,9 @@ def _votes(per_cluster: list[list[_Candidate]], opts: FitOptions) -> np.ndarray:
     return np.array(votes).reshape(-1, 3)
 
 
-def _voters(per_cluster: list[list[_Candidate]], opts: FitOptions, scale: float, window: float = 0.05) -> set[int]:
-    """The clusters (positions in per_cluster) with a vote within ±5 % of `scale`."""
-    v = _votes(per_cluster, opts)
-    return {int(k) for k in v[np.abs(v[:, 1] - np.log(scale)) < window, 0]}
+def _voters(votes: np.ndarray, scale: float, window: float = 0.05) -> set[int]:
+    """The clusters (their `_votes` numbers) with a vote within ±5 % of `scale`."""
+    return {int(k) for k in votes[np.abs(votes[:, 1] - np.log(scale)) < window, 0]}
 
 
 def _flag_moving(obj: FittedObject, fitter: _ClusterFitter, cameras: list, moving_observations,
