@@ -85,6 +85,16 @@ def test_a_ball_dropped_past_the_measured_floor_still_lands_on_the_floor(process
     assert abs(gap) < 0.005
 
 
+def _decode(path) -> list[np.ndarray]:
+    cap = cv2.VideoCapture(str(path))
+    frames = []
+    while True:
+        ok, img = cap.read()
+        if not ok:
+            return frames
+        frames.append(img.astype(int))
+
+
 def test_preview_composites_over_the_footage(processed):
     bpy, report, out = processed
     preview = import_module(f"{PKG}.addon.preview")
@@ -92,18 +102,51 @@ def test_preview_composites_over_the_footage(processed):
     scene.frame_end = 3
     path = out / "preview.mp4"
     preview.render_preview(scene, scene.active_clip, path, distorted=False, samples=2)
-    cap = cv2.VideoCapture(str(path))
-    frames = []
-    while True:
-        ok, img = cap.read()
-        if not ok:
-            break
-        frames.append(img)
+    frames = _decode(path)
     assert len(frames) == 3 and frames[0].shape == (180, 320, 3)
     src = cv2.VideoCapture(str(ORBIT))
     _, first = src.read()
     # with nothing in the Virtual collection the composite is the footage (up to video coding)
-    assert np.abs(frames[0].astype(int) - first.astype(int)).mean() < 6
+    assert np.abs(frames[0] - first.astype(int)).mean() < 6
+
+
+def test_preview_rendered_in_a_border_matches_the_full_frame_render(processed):
+    """The border bounds a hovering virtual ball and its shadow on the table: outside it the full render
+    adds nothing, inside it the two renders agree."""
+    bpy, report, out = processed
+    table = next(p for p in report["planes"] if p["label"] == "table")
+    centre = import_module(f"{PKG}.core.planes").interior_point(np.array(table["polygon"]), np.array(table["normal"]))
+    virtual = import_module(f"{PKG}.addon.virtual")
+    preview = import_module(f"{PKG}.addon.preview")
+    scene = bpy.context.scene
+    monkey, ball = virtual.add_demo_samples(scene, centre + [0.05, 0, 0], centre + [0, 0, 0.25])
+    bpy.data.objects.remove(monkey)
+    scene.frame_start = scene.frame_end = 10
+    scene.frame_set(10)
+    border = preview.frame_border(scene, margin=0.02)
+    assert border is not None
+    area = (border[1] - border[0]) * (border[3] - border[2])
+    assert 0.01 < area < 0.6
+    renders = {}
+    for name, region in (("bordered", True), ("full", False), ("empty", False)):
+        ball.hide_render = name == "empty"
+        (out / name).mkdir(parents=True)
+        (png,) = preview.render_frames(scene, scene.active_clip, out / name, distorted=False, samples=8,
+                                       use_region=region)
+        renders[name] = cv2.imread(str(png)).astype(int)
+    assert scene.render.use_border is False  # the user's render settings are restored
+    effect = np.abs(renders["full"] - renders["empty"]).max(axis=2)  # the ball, its shadow, its bounce light
+    shadow = renders["full"].sum(axis=2) < renders["empty"].sum(axis=2) - 30
+    assert (effect > 60).sum() > 150 and shadow.sum() > 30
+    h, w = effect.shape
+    x0, x1 = int(border[0] * w), int(np.ceil(border[1] * w))
+    y0, y1 = h - int(np.ceil(border[3] * h)), h - int(border[2] * h)  # the border's y runs from the bottom
+    inside = np.zeros(effect.shape, bool)
+    inside[y0:y1, x0:x1] = True
+    assert shadow[~inside].sum() == 0
+    assert effect[~inside].max() <= 12 and effect[~inside].mean() < 0.1  # a faint bounce at most: under 5 %
+    diff = np.abs(renders["bordered"] - renders["full"])
+    assert diff.mean() < 0.5 and np.percentile(diff, 99.9) < 8
 
 
 def test_a_virtual_ball_lands_on_an_unknown_object(processed):

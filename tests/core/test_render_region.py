@@ -1,0 +1,93 @@
+"""The render border of a preview frame: shadow bounds on exact geometry, and the border's fall-backs."""
+import numpy as np
+import pytest
+
+from core.render_region import AMBIENT_REACH, Light, border_from_view, box_corners, influence_points
+
+FLOOR = (np.array([0.0, 0.0, 1.0]), 0.0)
+LO, HI = np.array([-0.1, -0.1, 0.5]), np.array([0.1, 0.1, 0.7])  # a 20 cm box hovering half a metre up
+
+
+def _bounds(points):
+    return points.min(axis=0), points.max(axis=0)
+
+
+def test_box_corners_span_the_box():
+    corners = box_corners(LO, HI)
+    assert corners.shape == (8, 3)
+    assert np.allclose(_bounds(corners), (LO, HI))
+    assert len({tuple(c) for c in corners}) == 8
+
+
+def test_a_sun_overhead_casts_the_footprint():
+    points = influence_points([(LO, HI)], [Light(direction=np.array([0.0, 0, -1]))], [FLOOR])
+    on_floor = points[np.abs(points[:, 2]) < 1e-9]
+    lo, hi = _bounds(on_floor)
+    # the ambient footprint is out of reach (the box is 2.5 sizes up: within AMBIENT_HEIGHT, grown)
+    reach = AMBIENT_REACH * 0.2 + 0.5
+    assert np.allclose(lo[:2], LO[:2] - reach) and np.allclose(hi[:2], HI[:2] + reach)
+
+
+def test_a_slanted_sun_casts_the_exact_shadow_extent():
+    direction = np.array([1.0, 0.0, -1.0]) / np.sqrt(2)  # 45°: a shadow shifted by each corner's height
+    far = [(LO + [0, 0, 2], HI + [0, 0, 2])]  # too high for an ambient footprint
+    points = influence_points(far, [Light(direction=direction)], [FLOOR])
+    on_floor = points[np.abs(points[:, 2]) < 1e-9]
+    lo, hi = _bounds(on_floor)
+    assert np.allclose(lo, [LO[0] + 2.5, LO[1], 0]) and np.allclose(hi, [HI[0] + 2.7, HI[1], 0])
+
+
+def test_every_shadow_ray_of_a_soft_sun_lands_inside_the_bound():
+    rng = np.random.default_rng(3)
+    spread = np.radians(8.0)
+    axis = np.array([0.3, -0.2, -1.0])
+    axis /= np.linalg.norm(axis)
+    boxes = [(LO + [0, 0, 2], HI + [0, 0, 2])]
+    points = influence_points(boxes, [Light(direction=axis, spread_rad=spread)], [FLOOR])
+    lo, hi = _bounds(points[np.abs(points[:, 2]) < 1e-9])
+    surface = rng.uniform(boxes[0][0], boxes[0][1], (2000, 3))
+    tilt = rng.normal(size=(2000, 3))
+    tilt -= (tilt @ axis)[:, None] * axis
+    tilt *= (np.tan(spread / 2) * rng.uniform(0, 1, 2000) / np.linalg.norm(tilt, axis=1))[:, None]
+    rays = axis + tilt  # directions inside the sun's cone
+    hits = surface - (surface[:, 2] / rays[:, 2])[:, None] * rays
+    assert np.all(hits[:, :2] >= lo[:2] - 1e-9) and np.all(hits[:, :2] <= hi[:2] + 1e-9)
+
+
+def test_a_point_light_casts_a_magnified_shadow():
+    light = Light(position=np.array([0.0, 0.0, 2.2]))
+    boxes = [(LO + [0, 0, 1.0], HI + [0, 0, 1.0])]  # top at 1.7 m: 0.5 m under the lamp
+    points = influence_points(boxes, [light], [FLOOR])
+    on_floor = points[np.abs(points[:, 2]) < 1e-9]
+    # the top corners (0.5 m below the light, 2.2 m above the floor) spread by 2.2 / 0.5
+    assert np.allclose(_bounds(on_floor)[1][:2], HI[:2] * 2.2 / 0.5)
+
+
+def test_a_catcher_the_light_does_not_reach_gets_no_shadow():
+    ceiling = (np.array([0.0, 0.0, 1.0]), -3.0)  # z = 3, above the box: a sun shining down never hits it
+    points = influence_points([(LO, HI)], [Light(direction=np.array([0.0, 0, -1]))], [ceiling])
+    assert not np.any(np.isclose(points[:, 2], 3.0))
+
+
+def test_a_grazing_light_gives_the_whole_frame():
+    assert influence_points([(LO, HI)], [Light(direction=np.array([1.0, 0, 0]))], [FLOOR]) is None
+
+
+def test_no_boxes_give_no_points():
+    assert influence_points([], [Light(direction=np.array([0.0, 0, -1]))], [FLOOR]).shape == (0, 3)
+
+
+@pytest.mark.parametrize("view, expected", [
+    ([[0.4, 0.5, 1.0], [0.6, 0.7, 2.0]], (0.38, 0.62, 0.48, 0.72)),
+    ([[-0.5, 0.5, 1.0], [1.5, 0.55, 2.0]], (0.0, 1.0, 0.48, 0.57)),
+    ([[1.2, 0.5, 1.0], [1.4, 0.6, 2.0]], (0.98, 1.0, 0.48, 0.62)),  # off the right edge: a sliver
+])
+def test_border_pads_and_clamps(view, expected):
+    assert np.allclose(border_from_view(np.array(view)), expected)
+
+
+def test_border_falls_back_to_the_whole_frame():
+    assert border_from_view(np.array([[0.5, 0.5, 1.0], [0.5, 0.5, -0.1]])) is None  # behind the camera
+    assert border_from_view(np.array([[0.05, 0.05, 1.0], [0.95, 0.95, 1.0]])) is None  # most of the frame
+    lo_x, hi_x, lo_y, hi_y = border_from_view(np.zeros((0, 3)))
+    assert hi_x - lo_x <= 0.02 + 1e-12 and hi_y - lo_y <= 0.02 + 1e-12
