@@ -26,15 +26,36 @@ RENDERED_TYPES = {"MESH", "CURVE", "CURVES", "SURFACE", "META", "FONT", "VOLUME"
 FLAT_M = 1e-3  # a catcher thinner than this along its normal is a plane
 
 
-def _rendered(scene: bpy.types.Scene) -> list[bpy.types.Object]:
-    layer = scene.view_layers[0]
-    return [o for o in scene.objects if not o.hide_render and o.visible_get(view_layer=layer)]
+MAX_BOXES = 256  # more separate things than this (particles, scattered instances): render the whole frame
 
 
-def _world_box(obj: bpy.types.Object, depsgraph) -> tuple[np.ndarray, np.ndarray]:
-    evaluated = obj.evaluated_get(depsgraph)
-    corners = np.array([evaluated.matrix_world @ Vector(c) for c in evaluated.bound_box])
+def _renderable(obj: bpy.types.Object) -> bool:
+    """Whether an object may show in the render. Viewport hiding is ignored on purpose: an object hidden
+    in the viewport still renders, and counting one too many only widens the border."""
+    return not obj.hide_render and obj.type in RENDERED_TYPES
+
+
+def _box(bound_box, matrix) -> tuple[np.ndarray, np.ndarray]:
+    corners = np.array([matrix @ Vector(c) for c in bound_box])
     return corners.min(axis=0), corners.max(axis=0)
+
+
+def _content_boxes(scene: bpy.types.Scene, depsgraph) -> list[tuple[np.ndarray, np.ndarray]] | None:
+    """World boxes of everything virtual the render may show (not holdouts or catchers): the depsgraph's
+    instances (collection, particle and geometry-node instances included), plus objects hidden in the
+    viewport, which the viewport depsgraph leaves out. None when there are too many to bound usefully."""
+    boxes, seen = [], set()
+    for inst in depsgraph.object_instances:
+        original = inst.object.original
+        seen.add(original.name)
+        if inst.is_instance and inst.parent is not None and inst.parent.original.hide_render:
+            continue
+        if _renderable(original) and not original.is_holdout and not original.is_shadow_catcher:
+            boxes.append(_box(inst.object.bound_box, inst.matrix_world))
+    for obj in scene.objects:
+        if obj.name not in seen and _renderable(obj) and not obj.is_holdout and not obj.is_shadow_catcher:
+            boxes.append(_box(obj.bound_box, obj.matrix_world))
+    return boxes if len(boxes) <= MAX_BOXES else None
 
 
 def _catcher_plane(obj: bpy.types.Object) -> tuple[np.ndarray, float] | None:
@@ -49,11 +70,11 @@ def _catcher_plane(obj: bpy.types.Object) -> tuple[np.ndarray, float] | None:
     return vt[2], -float(vt[2] @ centre)
 
 
-def _lights(objects: list[bpy.types.Object], boxes) -> list[render_region.Light]:
+def _lights(scene: bpy.types.Scene, boxes) -> list[render_region.Light]:
     centres = np.array([(lo + hi) / 2 for lo, hi in boxes]) if boxes else np.zeros((1, 3))
     lights = []
-    for obj in objects:
-        if obj.type != "LIGHT":
+    for obj in scene.objects:
+        if obj.type != "LIGHT" or obj.hide_render:
             continue
         if obj.data.type == "SUN":
             down = np.array(obj.matrix_world.to_3x3() @ Vector((0.0, 0.0, -1.0)))
@@ -68,14 +89,11 @@ def _lights(objects: list[bpy.types.Object], boxes) -> list[render_region.Light]
 
 def frame_border(scene: bpy.types.Scene, margin: float) -> tuple[float, float, float, float] | None:
     """The render border of the current frame (normalised, bottom left origin), or None: the whole frame."""
-    objects = _rendered(scene)
-    depsgraph = bpy.context.evaluated_depsgraph_get()
-    surfaces = [o for o in objects if o.type in RENDERED_TYPES]
-    boxes = [_world_box(o, depsgraph) for o in surfaces if not o.is_holdout and not o.is_shadow_catcher]
-    catchers = [_catcher_plane(o) for o in surfaces if o.is_shadow_catcher]
-    if any(c is None for c in catchers) or scene.camera is None:
+    boxes = _content_boxes(scene, bpy.context.evaluated_depsgraph_get())
+    catchers = [_catcher_plane(o) for o in scene.objects if _renderable(o) and o.is_shadow_catcher]
+    if boxes is None or any(c is None for c in catchers) or scene.camera is None:
         return None
-    points = render_region.influence_points(boxes, _lights(objects, boxes), catchers)
+    points = render_region.influence_points(boxes, _lights(scene, boxes), catchers)
     if points is None:
         return None
     view = np.array([world_to_camera_view(scene, scene.camera, Vector(p)) for p in points]).reshape(-1, 3)

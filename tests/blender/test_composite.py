@@ -127,6 +127,9 @@ def test_preview_rendered_in_a_border_matches_the_full_frame_render(processed):
     assert border is not None
     area = (border[1] - border[0]) * (border[3] - border[2])
     assert 0.01 < area < 0.6
+    ball.hide_set(True)  # hidden in the viewport, it still renders: the border still holds it
+    assert preview.frame_border(scene, margin=0.02) == pytest.approx(border)
+    ball.hide_set(False)
     renders = {}
     for name, region in (("bordered", True), ("full", False), ("empty", False)):
         ball.hide_render = name == "empty"
