@@ -40,7 +40,7 @@ from .progress import CancelFn, ProgressFn, check_cancel, never_cancel, no_progr
 class FitOptions:
     inlier_m: float = 0.006  # a point within this of the surface is an inlier (≈ 2σ of SfM noise)
     min_cluster_points: int = 20  # smaller clusters are noise, not objects
-    min_inliers: int = 15
+    min_inliers: int = 20  # the simulated thin clouds (30–90 points) fit with 24 or more; a 19-point phantom must not
     min_score: float = 0.3  # truncated-quadratic score of the whole cluster
     min_inlier_ratio: float = 0.35
     min_coverage: float = 0.7  # of the model's exposed surface the cameras saw, the fraction with inliers nearby
@@ -51,6 +51,7 @@ class FitOptions:
     turn_margin: float = 0.02  # a turned pose scoring within this of the best makes the yaw ambiguous
     max_blocked_ratio: float = 0.1  # of the sight lines passing the object, at most this many may go through it
     min_blocked: int = 3
+    free_space_z: float = 3.0  # a tied turn seen through this many standard errors less often settles the yaw
     yaw_step_deg: float = 15.0
     n_refine: int = 3
     max_cluster_points: int = 500  # larger clusters are subsampled for speed
@@ -234,25 +235,51 @@ class _ClusterFitter:
         turned = turned_alternatives(model, view.data, f, o.inlier_m, free_scale, cams_plane=view.cams_plane)
         poses = [(0.0, f)] + [(deg, alt) for deg, alt in turned if not free_scale or self.plausible(alt.scale)]
         turn, f = max(poses, key=lambda p: p[1].score)
-        ties = sorted({round((deg - turn) % 360.0) for deg, alt in poses
-                       if alt is not f and alt.score >= f.score - o.turn_margin})
+        tied = [(deg, alt) for deg, alt in poses if alt.score >= f.score - o.turn_margin]
+        warnings = []
+        checks = {}  # turn → (sight lines passing the object, of which seen through it)
+        if self.cameras is not None and self.observations is not None:
+            for deg, alt in tied:
+                checks[deg] = free_space_violations(model, view.world_from_plane @ alt.plane_from_object, self.points,
+                                                    cluster.indices, self.cameras, self.observations,
+                                                    2.0 * o.inlier_m, rng=np.random.default_rng(o.seed))
+            # Turns the surface cannot tell apart, the camera views can: a pose the cameras saw through
+            # significantly more often than a tied one is refuted by it.
+            settled = max(tied, key=lambda p: _fewer_blocked_z(checks[p[0]], checks[turn]))
+            if _fewer_blocked_z(checks[settled[0]], checks[turn]) > o.free_space_z:
+                p, b = checks[turn]
+                warnings.append(f"yaw settled by the camera views: turned by {round((turn - settled[0]) % 360)}° it "
+                                f"fits the points as well, but {b} of {p} sight lines went through it")
+                turn, f = settled
+            tied = [(deg, alt) for deg, alt in tied if _fewer_blocked_z(checks[turn], checks[deg]) <= o.free_space_z]
+        elif self.cameras is not None:
+            warnings.append("no observations given: free-space check skipped")
+        ties = sorted({round((deg - turn) % 360.0) for deg, alt in tied if alt is not f})
         world_from_object = view.world_from_plane @ f.plane_from_object
-        warnings = _symmetry_warnings(model, f)
+        warnings = _symmetry_warnings(model, f) + warnings
         if ties:
             warnings.append(f"yaw ambiguous: {model.entry.id} turned by {', '.join(f'{d}°' for d in ties)} about "
                             "the vertical fits the points almost as well")
-        if self.cameras is not None and self.observations is not None:
-            passing, blocked = free_space_violations(model, world_from_object, self.points, cluster.indices,
-                                                     self.cameras, self.observations, 2.0 * o.inlier_m, rng=self.rng)
+        if turn in checks:
+            passing, blocked = checks[turn]
             if blocked >= max(o.min_blocked, o.max_blocked_ratio * passing):
                 return _unknown(self.points, cluster.indices, cluster, [
                     f"best match {best.entry_id} would hide {blocked} of {passing} points the cameras saw behind it "
                     "(free-space violation)"])
-        elif self.cameras is not None:
-            warnings.append("no observations given: free-space check skipped")
         return FittedObject(best.entry_id, world_from_object, f.score, f.inlier_ratio, f.residual_m,
                             view.idx[f.dist_m < 2.0 * f.noise_tau_m], warnings=warnings,
                             support_plane=cluster.support.label, stable_pose=f.stable_index)
+
+
+def _fewer_blocked_z(candidate: tuple[int, int], reference: tuple[int, int]) -> float:
+    """How many standard errors fewer of its passing sight lines `candidate` blocks than `reference`
+    ((passing, blocked) each; two-proportion z statistic, 0 when there is no evidence either way)."""
+    (n1, b1), (n2, b2) = candidate, reference
+    if n1 == 0 or n2 == 0 or b1 + b2 == 0:
+        return 0.0
+    pooled = (b1 + b2) / (n1 + n2)
+    se = np.sqrt(pooled * (1 - pooled) * (1 / n1 + 1 / n2))
+    return float((b2 / n2 - b1 / n1) / se) if se > 0 else 0.0
 
 
 def fit_gallery(points_xyz, planes: list, gallery: Gallery, cameras: list | None = None, observations=None,

@@ -9,7 +9,7 @@ import trimesh
 
 from core.camera import Intrinsics
 from core.errors import Cancelled
-from core.fitting import FitOptions, fit_gallery, scene_scale_m_per_unit
+from core.fitting import FitOptions, _fewer_blocked_z, fit_gallery, scene_scale_m_per_unit
 from core.fitting_cluster import cluster_radius, find_clusters, object_points
 from core.fitting_search import plane_from_object, surface_coverage
 from core.fitting_verify import free_space_violations
@@ -402,3 +402,41 @@ def test_an_object_covered_by_moving_tracks_is_marked_moving(gallery):
     few = moving[moving[:, 1] < 5]
     fits = fit_gallery(points, planes, gallery, cameras=cameras, scale_known=True, moving_observations=few)
     assert not any(f.moving for f in fits)
+
+
+def test_blocked_sight_lines_compare_as_a_z_statistic():
+    assert _fewer_blocked_z((320, 0), (429, 27)) > 4.0  # the demo bottle's two turns: the cameras decide
+    assert _fewer_blocked_z((415, 18), (284, 23)) < 3.0  # orbit_960's: too close to call
+    assert _fewer_blocked_z((429, 27), (320, 0)) < 0.0
+    assert _fewer_blocked_z((0, 0), (100, 10)) == 0.0 and _fewer_blocked_z((50, 0), (60, 0)) == 0.0
+
+
+def test_camera_views_refute_a_turn_the_surface_cannot(ycb_dir, tmp_path):
+    """Points on the near half of a mustard bottle fit it turned by 180° as well; sight lines to a wall
+    behind it that pass where the turned bottle would stand, but the true one does not, refute the turn."""
+    g = Gallery.create(tmp_path / "g")
+    g.add(ycb_dir / "YcbMustardBottle" / "model.obj", name="YcbMustardBottle", symmetry="none", proxy="hull")
+    bottle = g.load_model("ycbmustardbottle")
+    upright = int(np.argmax([abs((tf[:3, :3].T @ [0, 0, 1])[2]) for tf in bottle.stable_transforms]))
+    rng = np.random.default_rng(12)
+    truth = _pose(bottle, upright, 120.0, (0.0, 0.0))
+    centre = trimesh.transform_points(bottle.center[None], truth)[0]
+    eyes = [np.array([x, -0.5, 0.25]) for x in np.linspace(-0.3, 0.3, 7)]
+    cameras = [(_world_from_cam_looking_at(e, centre), Intrinsics.phone_default(1920, 1080)) for e in eyes]
+    near_half = bottle.points[trimesh.transform_points(bottle.points, truth)[:, 1] < centre[1]]
+    points, planes = _scene([(near_half, truth, 150)], rng)
+    wall = np.column_stack([rng.uniform(-0.25, 0.25, 4000), np.full(4000, 0.3), rng.uniform(0.0, 0.3, 4000)])
+    object_from_world = np.linalg.inv(truth)
+    steps = np.linspace(0.02, 0.98, 300)
+    observations = []
+    for frame, eye in enumerate(eyes, start=1):
+        along = (eye + steps[None, :, None] * (wall - eye)[:, None, :]).reshape(-1, 3)
+        local = along @ object_from_world[:3, :3].T + object_from_world[:3, 3]
+        hidden = bottle.solid.contains(local).reshape(len(wall), -1).any(axis=1)
+        observations += [[len(points) + i, frame, 0.0, 0.0] for i in np.flatnonzero(~hidden)]
+    points = np.concatenate([points, wall])
+    for obs, turn_tied in ((None, True), (np.array(observations, float), False)):
+        (fit,) = [f for f in fit_gallery(points, planes, g, cameras=cameras, observations=obs, scale_known=True)
+                  if f.gallery_id]
+        assert _errors(bottle, fit.world_from_object, truth)[0] < 3.0
+        assert any("180°" in w and "yaw ambiguous" in w for w in fit.warnings) == turn_tied
