@@ -23,7 +23,6 @@ from ..core.progress import ProgressFn, no_progress
 from . import compositing
 
 RENDERED_TYPES = {"MESH", "CURVE", "CURVES", "SURFACE", "META", "FONT", "VOLUME", "POINTCLOUD", "GREASEPENCIL"}
-FLAT_M = 1e-3  # a catcher thinner than this along its normal is a plane
 
 
 MAX_BOXES = 256  # more separate things than this (particles, scattered instances): render the whole frame
@@ -58,16 +57,12 @@ def _content_boxes(scene: bpy.types.Scene, depsgraph) -> list[tuple[np.ndarray, 
     return boxes if len(boxes) <= MAX_BOXES else None
 
 
-def _catcher_plane(obj: bpy.types.Object) -> tuple[np.ndarray, float] | None:
-    """(normal, offset) of a flat catcher in world coordinates; None when it is not flat."""
-    verts = np.array([obj.matrix_world @ v.co for v in obj.data.vertices]) if obj.type == "MESH" else np.zeros((0, 3))
-    if len(verts) < 3:
+def _catcher(obj: bpy.types.Object) -> render_region.Catcher | None:
+    """The catcher a shadow-catching object makes in world coordinates (None when it is not a flat mesh)."""
+    if obj.type != "MESH":
         return None
-    centre = verts.mean(axis=0)
-    _, s, vt = np.linalg.svd(verts - centre, full_matrices=False)
-    if np.abs((verts - centre) @ vt[2]).max() > FLAT_M:
-        return None
-    return vt[2], -float(vt[2] @ centre)
+    verts = np.array([obj.matrix_world @ v.co for v in obj.data.vertices]).reshape(-1, 3)
+    return render_region.catcher_from_mesh(verts, [list(p.vertices) for p in obj.data.polygons])
 
 
 def _lights(scene: bpy.types.Scene, boxes) -> list[render_region.Light]:
@@ -90,10 +85,11 @@ def _lights(scene: bpy.types.Scene, boxes) -> list[render_region.Light]:
 def frame_border(scene: bpy.types.Scene, margin: float) -> tuple[float, float, float, float] | None:
     """The render border of the current frame (normalised, bottom left origin), or None: the whole frame."""
     boxes = _content_boxes(scene, bpy.context.evaluated_depsgraph_get())
-    catchers = [_catcher_plane(o) for o in scene.objects if _renderable(o) and o.is_shadow_catcher]
+    catchers = [_catcher(o) for o in scene.objects if _renderable(o) and o.is_shadow_catcher]
     if boxes is None or any(c is None for c in catchers) or scene.camera is None:
         return None
-    points = render_region.influence_points(boxes, _lights(scene, boxes), catchers)
+    eye = np.array(scene.camera.matrix_world.translation)
+    points = render_region.influence_points(boxes, _lights(scene, boxes), catchers, eye)
     if points is None:
         return None
     view = np.array([world_to_camera_view(scene, scene.camera, Vector(p)) for p in points]).reshape(-1, 3)

@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import ConvexHull
 
 # The world light darkens a catcher near an object: a size beyond the footprint of an object resting on
 # it, or under an object three sizes up, the occluded share of the sky is about 3 % (a sphere), under
@@ -20,6 +21,8 @@ import numpy as np
 AMBIENT_REACH = 1.0
 AMBIENT_HEIGHT = 3.0
 GRAZING_COS = 1e-3  # a light this close to parallel with a catcher casts shadows to the horizon
+FLAT_M = 1e-3  # a catcher mesh thinner than this along its normal is a plane
+CONVEX_SHARE = 0.98  # a flat mesh covering this much of its convex hull hides what lies behind the hull
 
 
 @dataclass(frozen=True)
@@ -30,6 +33,57 @@ class Light:
     direction: np.ndarray | None = None
     position: np.ndarray | None = None
     spread_rad: float = 0.0
+
+
+@dataclass(frozen=True)
+class Catcher:
+    """A flat shadow catcher: its plane (`normal · x + offset = 0`) and, when the mesh is convex, its outline
+    (world vertices, counter-clockwise about the normal), which hides from the camera what lies behind it."""
+
+    normal: np.ndarray
+    offset: float
+    outline: np.ndarray | None = None
+
+
+def catcher_from_mesh(vertices_world: np.ndarray, faces: list) -> Catcher | None:
+    """The catcher a mesh makes, or None when it is not flat (its shadows cannot be bounded by a plane)."""
+    verts = np.asarray(vertices_world, float).reshape(-1, 3)
+    if len(verts) < 3:
+        return None
+    centre = verts.mean(axis=0)
+    normal = np.linalg.svd(verts - centre, full_matrices=False)[2][2]
+    if np.abs((verts - centre) @ normal).max() > FLAT_M:
+        return None
+    offset = -float(normal @ centre)
+    flat = (verts - centre) @ _in_plane_axes(normal).T
+    area = sum(0.5 * abs(np.cross(flat[f[k]] - flat[f[0]], flat[f[k + 1]] - flat[f[0]]))
+               for f in faces for k in range(1, len(f) - 1))
+    try:
+        hull = ConvexHull(flat)
+    except Exception:  # degenerate (collinear) outline: a plane, but it hides nothing
+        return Catcher(normal, offset)
+    convex = area >= CONVEX_SHARE * hull.volume  # a 2-D hull's volume is its area
+    return Catcher(normal, offset, verts[hull.vertices] if convex else None)
+
+
+def hidden_behind(points: np.ndarray, eye: np.ndarray, catcher: Catcher) -> bool:
+    """Whether the catcher's outline hides every point from `eye`: each sight line crosses the plane inside it.
+
+    The outline is convex, so the points' convex hull (a shadow) is then hidden too."""
+    if catcher.outline is None or len(points) == 0:
+        return False
+    side_eye = catcher.normal @ eye + catcher.offset
+    side = points @ catcher.normal + catcher.offset
+    if side_eye == 0 or np.any(side * side_eye >= 0):
+        return False  # a point on the camera's side (or on the plane) is not behind it
+    crossing = eye + (side_eye / (side_eye - side))[:, None] * (points - eye)
+    axes = _in_plane_axes(catcher.normal)
+    q = (crossing - catcher.outline[0]) @ axes.T
+    ring = (catcher.outline - catcher.outline[0]) @ axes.T
+    edges = np.roll(ring, -1, axis=0) - ring
+    rel = q[:, None, :] - ring[None]
+    cross = edges[None, :, 0] * rel[..., 1] - edges[None, :, 1] * rel[..., 0]
+    return bool(np.all(cross >= 0))
 
 
 def box_corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -54,26 +108,33 @@ def _square(points: np.ndarray, axes: np.ndarray, half: np.ndarray | float) -> n
 
 
 def influence_points(boxes_world: list[tuple[np.ndarray, np.ndarray]], lights: list[Light],
-                     catchers: list[tuple[np.ndarray, float]]) -> np.ndarray | None:
+                     catchers: list[Catcher], eye: np.ndarray | None = None) -> np.ndarray | None:
     """World points whose convex hull holds every point virtual content can change.
 
-    Per box: its corners; on each catcher plane (`normal · x + offset = 0`) within AMBIENT_HEIGHT sizes,
+    Per box: its corners; on each catcher plane within AMBIENT_HEIGHT sizes,
     its footprint grown by AMBIENT_REACH sizes plus the gap (the world light's soft shadow); and its
     corners cast along each light onto each catcher, widened by the light's penumbra (an upper bound:
-    the cone's slant stretch in both plane axes). None when a shadow runs to the horizon.
+    the cone's slant stretch in both plane axes). With the camera centre `eye`, a shadow that another
+    catcher hides from it entirely (under a table top) is left out. None when a shadow runs to the horizon.
     """
     points = [np.zeros((0, 3))]
     for lo, hi in boxes_world:
         corners = box_corners(np.asarray(lo, float), np.asarray(hi, float))
         size = float(np.max(corners.max(axis=0) - corners.min(axis=0)))
         points.append(corners)
-        for normal, offset in catchers:
-            normal = np.asarray(normal, float)
+        for catcher in catchers:
+            normal, offset = np.asarray(catcher.normal, float), catcher.offset
             axes = _in_plane_axes(normal)
+            others = [c for c in catchers if c is not catcher] if eye is not None else []
+
+            def add(group: np.ndarray) -> None:
+                if not any(hidden_behind(group, eye, c) for c in others):
+                    points.append(group)
+
             height = corners @ normal + offset
             gap = float(np.min(np.abs(height))) if np.all(height > 0) or np.all(height < 0) else 0.0
             if gap <= AMBIENT_HEIGHT * size:
-                points.append(_square(corners - height[:, None] * normal, axes, AMBIENT_REACH * size + gap))
+                add(_square(corners - height[:, None] * normal, axes, AMBIENT_REACH * size + gap))
             for light in lights:
                 rays = (np.broadcast_to(light.direction, corners.shape) if light.direction is not None
                         else corners - light.position)
@@ -84,7 +145,7 @@ def influence_points(boxes_world: list[tuple[np.ndarray, np.ndarray]], lights: l
                     return None
                 t = -height[toward] / facing[toward]
                 cast = corners[toward] + t[:, None] * rays[toward]
-                points.append(_square(cast, axes, t * np.tan(light.spread_rad / 2) / np.abs(facing[toward])))
+                add(_square(cast, axes, t * np.tan(light.spread_rad / 2) / np.abs(facing[toward])))
     return np.concatenate(points)
 
 

@@ -2,9 +2,10 @@
 import numpy as np
 import pytest
 
-from core.render_region import AMBIENT_REACH, Light, border_from_view, box_corners, influence_points
+from core.render_region import (AMBIENT_REACH, Catcher, Light, border_from_view, box_corners, catcher_from_mesh,
+                                 hidden_behind, influence_points)
 
-FLOOR = (np.array([0.0, 0.0, 1.0]), 0.0)
+FLOOR = Catcher(np.array([0.0, 0.0, 1.0]), 0.0)
 LO, HI = np.array([-0.1, -0.1, 0.5]), np.array([0.1, 0.1, 0.7])  # a 20 cm box hovering half a metre up
 
 
@@ -64,7 +65,7 @@ def test_a_point_light_casts_a_magnified_shadow():
 
 
 def test_a_catcher_the_light_does_not_reach_gets_no_shadow():
-    ceiling = (np.array([0.0, 0.0, 1.0]), -3.0)  # z = 3, above the box: a sun shining down never hits it
+    ceiling = Catcher(np.array([0.0, 0.0, 1.0]), -3.0)  # z = 3, above the box: a sun shining down never hits it
     points = influence_points([(LO, HI)], [Light(direction=np.array([0.0, 0, -1]))], [ceiling])
     assert not np.any(np.isclose(points[:, 2], 3.0))
 
@@ -91,3 +92,42 @@ def test_border_falls_back_to_the_whole_frame():
     assert border_from_view(np.array([[0.05, 0.05, 1.0], [0.95, 0.95, 1.0]])) is None  # most of the frame
     lo_x, hi_x, lo_y, hi_y = border_from_view(np.zeros((0, 3)))
     assert hi_x - lo_x <= 0.02 + 1e-12 and hi_y - lo_y <= 0.02 + 1e-12
+
+
+def _table(half=0.5, height=0.75):
+    verts = np.array([[-half, -half, height], [half, -half, height], [half, half, height], [-half, half, height]])
+    return verts, [[0, 1, 2, 3]]
+
+
+def test_a_flat_convex_mesh_makes_a_catcher_with_its_outline():
+    catcher = catcher_from_mesh(*_table())
+    assert abs(abs(catcher.normal[2]) - 1) < 1e-9 and abs(catcher.normal @ [0, 0, 0.75] + catcher.offset) < 1e-9
+    assert len(catcher.outline) == 4
+    ell = np.array([[0, 0, 0], [2, 0, 0], [2, 1, 0], [1, 1, 0], [1, 2, 0], [0, 2, 0]], float)
+    concave = catcher_from_mesh(ell, [[0, 1, 2, 3], [0, 3, 4, 5]])
+    assert concave is not None and concave.outline is None  # an L hides nothing: its hull would over-hide
+    bent = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0.2], [0, 1, 0]], float)
+    assert catcher_from_mesh(bent, [[0, 1, 2, 3]]) is None
+
+
+def test_a_table_top_hides_the_floor_under_it_from_above():
+    table = catcher_from_mesh(*_table())
+    eye = np.array([0.0, -1.0, 1.8])
+    under = np.array([[0.1, 0.1, 0.0], [-0.2, 0.2, 0.0]])
+    assert hidden_behind(under, eye, table)
+    assert not hidden_behind(under + [0, 0, 1.0], eye, table)  # above the top: in front of it
+    assert not hidden_behind(np.vstack([under, [[0.0, -0.9, 0.0]]]), eye, table)  # one point seen past the edge
+    assert not hidden_behind(under, eye, Catcher(table.normal, table.offset))  # no outline: hides nothing
+
+
+def test_a_shadow_under_the_table_is_left_out_of_the_region():
+    """A ball on a table, the sun straight down: its floor shadow lies under the top, which hides it."""
+    table = catcher_from_mesh(*_table())
+    sun = [Light(direction=np.array([0.0, 0, -1]))]
+    ball = [(np.array([-0.05, -0.05, 0.75]), np.array([0.05, 0.05, 0.85]))]
+    eye = np.array([0.0, -0.8, 2.0])  # looking down onto the top
+    seen = influence_points(ball, sun, [FLOOR, table], eye)
+    assert not np.any(np.isclose(seen[:, 2], 0.0))
+    assert np.any(np.isclose(influence_points(ball, sun, [FLOOR, table])[:, 2], 0.0))
+    low_eye = np.array([0.0, -3.0, 0.2])  # under the table's edge: the floor beneath it is in view
+    assert np.any(np.isclose(influence_points(ball, sun, [FLOOR, table], low_eye)[:, 2], 0.0))
