@@ -579,13 +579,18 @@ def _connected_to(band: np.ndarray, core: np.ndarray, src: np.ndarray, dst: np.n
     return nodes[np.isin(comp, np.unique(comp[local[core]]))]
 
 
+MAX_BULGE = 0.7  # of the band, at the 90th percentile of the quadratic part of a plane's residuals
+
+
 def _is_planar(points: np.ndarray, normal: np.ndarray, offset: float, threshold: float) -> bool:
     """Reject caps of curved surfaces and thin strips along edges.
 
     Curved caps: their residuals fill the band instead of crowding at 0.
     Residuals of a real plane are noise (rms about a third of the band); a cap of a
     sphere or cylinder bulges by up to the whole band, so its rms is ~0.5 of it or more.
-    A quadratic fit in the plane's frame tells the bulge from noise.
+    A quadratic fit in the plane's frame tells the bulge from noise. A tracked plane may
+    bend a little itself (walk_960's table: 0.6 of the band), so the bulge may reach
+    MAX_BULGE of the band, still well short of a cap's.
     """
     basis = _plane_basis(normal)
     uv = (points - points.mean(axis=0)) @ basis.T
@@ -597,7 +602,7 @@ def _is_planar(points: np.ndarray, normal: np.ndarray, offset: float, threshold:
     bulge = np.abs(design[:, 3:] @ coef[3:])
     # A strip narrower than a few bands is an edge (a crease or a rim), not a surface.
     width = float(np.sqrt(np.linalg.eigvalsh(np.cov(uv.T))[0]))
-    return (float(np.sqrt(np.mean(r**2))) < 0.5 * threshold and float(np.percentile(bulge, 90)) < 0.5 * threshold
+    return (float(np.sqrt(np.mean(r**2))) < 0.5 * threshold and float(np.percentile(bulge, 90)) < MAX_BULGE * threshold
             and width >= threshold)
 
 
