@@ -23,8 +23,6 @@ from ..core.progress import ProgressFn, no_progress
 from . import compositing
 
 RENDERED_TYPES = {"MESH", "CURVE", "CURVES", "SURFACE", "META", "FONT", "VOLUME", "POINTCLOUD", "GREASEPENCIL"}
-
-
 MAX_BOXES = 256  # more separate things than this (particles, scattered instances): render the whole frame
 
 
@@ -57,12 +55,15 @@ def _content_boxes(scene: bpy.types.Scene, depsgraph) -> list[tuple[np.ndarray, 
     return boxes if len(boxes) <= MAX_BOXES else None
 
 
-def _catcher(obj: bpy.types.Object) -> render_region.Catcher | None:
-    """The catcher a shadow-catching object makes in world coordinates (None when it is not a flat mesh)."""
+def _catcher(obj: bpy.types.Object, depsgraph) -> render_region.Catcher | None:
+    """The catcher a shadow-catching object makes in world coordinates, modifiers applied (None when it is
+    not a flat mesh)."""
     if obj.type != "MESH":
         return None
-    verts = np.array([obj.matrix_world @ v.co for v in obj.data.vertices]).reshape(-1, 3)
-    return render_region.catcher_from_mesh(verts, [list(p.vertices) for p in obj.data.polygons])
+    evaluated = obj.evaluated_get(depsgraph)
+    mesh = evaluated.data
+    verts = np.array([evaluated.matrix_world @ v.co for v in mesh.vertices]).reshape(-1, 3)
+    return render_region.catcher_from_mesh(verts, [list(p.vertices) for p in mesh.polygons])
 
 
 def _lights(scene: bpy.types.Scene, boxes) -> list[render_region.Light]:
@@ -84,8 +85,9 @@ def _lights(scene: bpy.types.Scene, boxes) -> list[render_region.Light]:
 
 def frame_border(scene: bpy.types.Scene, margin: float) -> tuple[float, float, float, float] | None:
     """The render border of the current frame (normalised, bottom left origin), or None: the whole frame."""
-    boxes = _content_boxes(scene, bpy.context.evaluated_depsgraph_get())
-    catchers = [_catcher(o) for o in scene.objects if _renderable(o) and o.is_shadow_catcher]
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    boxes = _content_boxes(scene, depsgraph)
+    catchers = [_catcher(o, depsgraph) for o in scene.objects if _renderable(o) and o.is_shadow_catcher]
     if boxes is None or any(c is None for c in catchers) or scene.camera is None:
         return None
     eye = np.array(scene.camera.matrix_world.translation)

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import ConvexHull
 
+from .fitting_cluster import box_corners
+
 # The world light darkens a catcher near an object: a size beyond the footprint of an object resting on
 # it, or under an object three sizes up, the occluded share of the sky is about 3 % (a sphere), under
 # the noise of a preview. The soft shadow widens with the gap between object and catcher.
@@ -86,12 +88,6 @@ def hidden_behind(points: np.ndarray, eye: np.ndarray, catcher: Catcher) -> bool
     return bool(np.all(cross >= 0))
 
 
-def box_corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """(8, 3) corners of the axis-aligned box [lo, hi]."""
-    pick = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=bool)
-    return np.where(pick, hi, lo)
-
-
 def _in_plane_axes(normal: np.ndarray) -> np.ndarray:
     """(2, 3) unit axes spanning the plane with this unit normal."""
     helper = np.eye(3)[int(np.argmin(np.abs(normal)))]
@@ -109,7 +105,7 @@ def _square(points: np.ndarray, axes: np.ndarray, half: np.ndarray | float) -> n
 
 def influence_points(boxes_world: list[tuple[np.ndarray, np.ndarray]], lights: list[Light],
                      catchers: list[Catcher], eye: np.ndarray | None = None) -> np.ndarray | None:
-    """World points whose convex hull holds every point virtual content can change.
+    """World points whose projections bound every pixel virtual content can change.
 
     Per box: its corners; on each catcher plane within AMBIENT_HEIGHT sizes,
     its footprint grown by AMBIENT_REACH sizes plus the gap (the world light's soft shadow); and its

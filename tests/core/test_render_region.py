@@ -2,7 +2,8 @@
 import numpy as np
 import pytest
 
-from core.render_region import (AMBIENT_REACH, Catcher, Light, border_from_view, box_corners, catcher_from_mesh,
+from core.fitting_cluster import box_corners
+from core.render_region import (AMBIENT_REACH, Catcher, Light, border_from_view, catcher_from_mesh,
                                  hidden_behind, influence_points)
 
 FLOOR = Catcher(np.array([0.0, 0.0, 1.0]), 0.0)
