@@ -245,8 +245,8 @@ class _ClusterFitter:
                                                     2.0 * o.inlier_m, rng=np.random.default_rng(o.seed))
             # Turns the surface cannot tell apart, the camera views can: a pose the cameras saw through
             # significantly more often than a tied one is refuted by it.
-            settled = max(tied, key=lambda p: _fewer_blocked_z(checks[p[0]], checks[turn]))
-            if _fewer_blocked_z(checks[settled[0]], checks[turn]) > o.free_space_z:
+            z, settled = max((_fewer_blocked_z(checks[deg], checks[turn]), (deg, alt)) for deg, alt in tied)
+            if z > o.free_space_z:
                 p, b = checks[turn]
                 warnings.append(f"yaw settled by the camera views: turned by {round((turn - settled[0]) % 360)}° it "
                                 f"fits the points as well, but {b} of {p} sight lines went through it")

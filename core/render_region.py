@@ -16,6 +16,8 @@ import numpy as np
 from scipy.spatial import ConvexHull
 
 from .fitting_cluster import box_corners
+from .occluders import plane_basis
+from .planes import fit_plane
 
 # The world light darkens a catcher near an object: a size beyond the footprint of an object resting on
 # it, or under an object three sizes up, the occluded share of the sky is about 3 % (a sphere), under
@@ -52,12 +54,10 @@ def catcher_from_mesh(vertices_world: np.ndarray, faces: list) -> Catcher | None
     verts = np.asarray(vertices_world, float).reshape(-1, 3)
     if len(verts) < 3:
         return None
-    centre = verts.mean(axis=0)
-    normal = np.linalg.svd(verts - centre, full_matrices=False)[2][2]
-    if np.abs((verts - centre) @ normal).max() > FLAT_M:
+    normal, offset = fit_plane(verts)
+    if np.abs(verts @ normal + offset).max() > FLAT_M:
         return None
-    offset = -float(normal @ centre)
-    flat = (verts - centre) @ _in_plane_axes(normal).T
+    flat = verts @ plane_basis(normal).T
     area = sum(0.5 * abs(np.cross(flat[f[k]] - flat[f[0]], flat[f[k + 1]] - flat[f[0]]))
                for f in faces for k in range(1, len(f) - 1))
     try:
@@ -79,21 +79,13 @@ def hidden_behind(points: np.ndarray, eye: np.ndarray, catcher: Catcher) -> bool
     if side_eye == 0 or np.any(side * side_eye >= 0):
         return False  # a point on the camera's side (or on the plane) is not behind it
     crossing = eye + (side_eye / (side_eye - side))[:, None] * (points - eye)
-    axes = _in_plane_axes(catcher.normal)
+    axes = plane_basis(catcher.normal)
     q = (crossing - catcher.outline[0]) @ axes.T
     ring = (catcher.outline - catcher.outline[0]) @ axes.T
     edges = np.roll(ring, -1, axis=0) - ring
     rel = q[:, None, :] - ring[None]
     cross = edges[None, :, 0] * rel[..., 1] - edges[None, :, 1] * rel[..., 0]
     return bool(np.all(cross >= 0))
-
-
-def _in_plane_axes(normal: np.ndarray) -> np.ndarray:
-    """(2, 3) unit axes spanning the plane with this unit normal."""
-    helper = np.eye(3)[int(np.argmin(np.abs(normal)))]
-    u = np.cross(normal, helper)
-    u /= np.linalg.norm(u)
-    return np.stack([u, np.cross(normal, u)])
 
 
 def _square(points: np.ndarray, axes: np.ndarray, half: np.ndarray | float) -> np.ndarray:
@@ -120,7 +112,7 @@ def influence_points(boxes_world: list[tuple[np.ndarray, np.ndarray]], lights: l
         points.append(corners)
         for catcher in catchers:
             normal, offset = np.asarray(catcher.normal, float), catcher.offset
-            axes = _in_plane_axes(normal)
+            axes = plane_basis(normal)
             others = [c for c in catchers if c is not catcher] if eye is not None else []
 
             def add(group: np.ndarray) -> None:
