@@ -111,6 +111,12 @@ def test_a_flat_convex_mesh_makes_a_catcher_with_its_outline():
     assert catcher_from_mesh(bent, [[0, 1, 2, 3]]) is None
 
 
+def test_a_concave_single_face_hides_nothing():
+    """The planes' outlines are one n-gon each, often concave: its area, not its fan's, decides."""
+    u_shape = np.array([[0, 0, 0], [3, 0, 0], [3, 2, 0], [2, 2, 0], [2, 1, 0], [1, 1, 0], [1, 2, 0], [0, 2, 0]], float)
+    assert catcher_from_mesh(u_shape, [list(range(8))]).outline is None  # its fan from any corner overlaps itself
+
+
 def test_a_table_top_hides_the_floor_under_it_from_above():
     table = catcher_from_mesh(*_table())
     eye = np.array([0.0, -1.0, 1.8])
