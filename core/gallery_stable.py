@@ -1,10 +1,15 @@
 """Stable resting poses of a rigid object on a horizontal plane, with their probabilities.
 
 trimesh.poses.compute_stable_poses needs networkx, which the project does not ship, so this does the same
-quasi-static estimate with numpy: drop the object's convex hull in many random orientations, let it topple
-face-to-face (always onto the neighbouring hull face whose plane is closer to the centre of mass) until it rests,
-and count where it comes to rest. Rest poses that differ only by a yaw about the vertical, or by the object's
-symmetry, are merged.
+quasi-static estimate with numpy: drop the object's convex hull in many random orientations, let it roll
+face to face until it rests, and count where it comes to rest. A face holds the object when the centre of mass
+projects inside it; otherwise the object tips over the edge the projection lies beyond (the one with the most
+negative barycentric coordinate), which always lowers the centre of mass. Rest poses that differ only by a yaw
+about the vertical, or by the object's symmetry, are merged.
+
+Only rests within 3° of each other are merged: a scan's slightly domed bottom often has two faces a few degrees
+apart that can each hold the object, and the fit (which keeps the object on its rest and turns it only about the
+vertical) cannot tilt one into the other, so merging them would tilt the fitted object by those degrees.
 """
 from __future__ import annotations
 
@@ -21,6 +26,29 @@ def _fibonacci_sphere(n: int) -> np.ndarray:
     return np.stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)], axis=1)
 
 
+def _roll_targets(hull: trimesh.Trimesh, com: np.ndarray) -> np.ndarray:
+    """For each hull face, the face the object resting on it rolls onto next (itself when it holds)."""
+    tri = hull.triangles
+    n = hull.face_normals
+    foot = com[None] - np.einsum("ij,ij->i", n, com[None] - tri[:, 0])[:, None] * n  # COM projected on each face
+    bary = trimesh.triangles.points_to_barycentric(tri, foot)
+    # Coordinate k < 0: the foot lies beyond the edge opposite vertex k. A hair of tolerance (in metres) keeps
+    # a foot on the shared edge of two coplanar triangles at rest on either.
+    beyond = np.argmin(bary, axis=1)
+    holds = bary.min(axis=1) * np.sqrt(hull.area_faces) >= -1e-9
+    edge_to_face = {}
+    for (a, b), (u, v) in zip(hull.face_adjacency, hull.face_adjacency_edges):
+        edge_to_face[(a, min(u, v), max(u, v))] = b
+        edge_to_face[(b, min(u, v), max(u, v))] = a
+    faces = hull.faces
+    target = np.arange(len(faces))
+    for f in np.flatnonzero(~holds):
+        k = beyond[f]
+        u, v = faces[f][(k + 1) % 3], faces[f][(k + 2) % 3]
+        target[f] = edge_to_face.get((f, min(u, v), max(u, v)), f)
+    return target
+
+
 def rest_rotation(down_normal: np.ndarray) -> np.ndarray:
     """Smallest rotation taking the object-frame unit vector `down_normal` to −Z."""
     a = down_normal / np.linalg.norm(down_normal)
@@ -34,7 +62,7 @@ def rest_rotation(down_normal: np.ndarray) -> np.ndarray:
 
 
 def stable_poses(mesh: trimesh.Trimesh, center_mass: np.ndarray, symmetry: str = "none",
-                 n_drops: int = 3000, merge_deg: float = 12.0, min_probability: float = 0.01, max_poses: int = 16):
+                 n_drops: int = 3000, merge_deg: float = 3.0, min_probability: float = 0.01, max_poses: int = 16):
     """(transforms (K,4,4), probabilities (K,)) sorted by probability.
 
     Each transform maps mesh coordinates to a rest frame: the object lies on z = 0 (its lowest point at 0)
@@ -44,12 +72,7 @@ def stable_poses(mesh: trimesh.Trimesh, center_mass: np.ndarray, symmetry: str =
     com = np.asarray(center_mass, dtype=np.float64)
     normals = hull.face_normals
     dist = np.einsum("ij,ij->i", normals, hull.triangles[:, 0] - com)  # COM-to-face-plane distance (> 0)
-    neighbours = [[] for _ in range(len(hull.faces))]
-    for a, b in hull.face_adjacency:
-        neighbours[a].append(b)
-        neighbours[b].append(a)
-    width = max(len(n) for n in neighbours)
-    nb = np.array([n + [n[0]] * (width - len(n)) for n in neighbours])
+    roll_to = _roll_targets(hull, com)
 
     # First contact: the hull face the ray from the COM along gravity leaves through.
     down = _fibonacci_sphere(n_drops)
@@ -58,12 +81,10 @@ def stable_poses(mesh: trimesh.Trimesh, center_mass: np.ndarray, symmetry: str =
         t = np.where(cos > 1e-9, dist[None] / cos, np.inf)
     face = np.argmin(t, axis=1)
     for _ in range(len(hull.faces)):
-        cand = nb[face]
-        best = cand[np.arange(len(face)), np.argmin(dist[cand], axis=1)]
-        move = dist[best] < dist[face] - 1e-12
-        if not move.any():
+        nxt = roll_to[face]
+        if np.array_equal(nxt, face):
             break
-        face = np.where(move, best, face)
+        face = nxt
 
     # Merge rest faces whose down directions agree up to yaw (same normal) or the object's symmetry.
     sym = symmetry_rotations(symmetry)

@@ -245,3 +245,27 @@ def test_solid_interior_is_the_solid_eroded_by_a_depth():
     assert inner.volume_m3 == pytest.approx(6**3 * 1e-6)
     assert inner.contains(np.array([[0.06, 0.06, 0.06]]))[0] and not inner.contains(np.array([[0.025, 0.06, 0.06]]))[0]
     assert solid.interior(0.0).volume_m3 == solid.volume_m3
+
+
+def test_every_rest_holds_the_centre_of_mass_and_nearby_rests_stay_apart():
+    """A 20 cm post whose bottom is a shallow roof (ridge 3 mm below the edges, nearly under the centre of mass):
+    it can stand on either slope, 3.6° and 3.3° off level. Both are rests of their own, and on every rest the
+    centre of mass lies over the support polygon."""
+    from scipy.spatial import ConvexHull
+
+    from core.gallery_stable import stable_poses
+
+    top = [(x, y, 0.2) for x in (-0.04, 0.06) for y in (-0.03, 0.03)]
+    edges = [(x, y, 0.003) for x in (-0.04, 0.06) for y in (-0.03, 0.03)]
+    ridge = [(0.008, y, 0.0) for y in (-0.03, 0.03)]
+    post = trimesh.convex.convex_hull(np.array(top + edges + ridge))
+    transforms, probs = stable_poses(post, post.center_mass)
+    downs = np.array([tf[:3, :3].T @ [0, 0, -1] for tf in transforms])
+    tilts = sorted(np.degrees(np.arccos(-d[2])) for d in downs if -d[2] > 0.95)
+    np.testing.assert_allclose(tilts, np.degrees(np.arctan2([0.003, 0.003], [0.052, 0.048])), atol=0.05)
+    for tf in transforms:
+        rest = trimesh.transform_points(post.vertices, tf)
+        support = rest[rest[:, 2] < 1e-6, :2]
+        com_xy = trimesh.transform_points(post.center_mass[None], tf)[0, :2]
+        hull = ConvexHull(support)
+        assert np.all(hull.equations[:, :2] @ com_xy + hull.equations[:, 2] < -1e-3)  # inside, ≥ 1 mm from edges
