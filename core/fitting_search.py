@@ -237,30 +237,7 @@ def fit_on_plane(model: GalleryModel, data_plane: np.ndarray, scale: float | Non
         fit = evaluate_fit(model, data_plane, k, yaw, t_xy, s, tau_m, ref_scale, cams_plane)
         if best is None or fit.score > best.score:
             best = fit
-    # Rests a few degrees apart (a domed base) start from nearly the same coarse score, so the refined few may
-    # all be one of them: try the best pose on each neighbouring rest too, since ICP cannot tilt between them.
-    for k, yaw in (neighbouring_rests(model, best.stable_index, best.yaw) if best is not None else ()):
-        yaw, t_xy, s = icp_on_plane(model, icp_data, model.stable_transforms[k], yaw, best.t_xy, best.scale,
-                                    scale is None, tau_m, icp_iterations)
-        if scale_range is not None and not scale_range[0] <= s <= scale_range[1]:
-            continue
-        fit = evaluate_fit(model, data_plane, k, yaw, t_xy, s, tau_m, ref_scale, cams_plane)
-        if fit.score > best.score:
-            best = fit
     return best
-
-
-def neighbouring_rests(model: GalleryModel, k: int, yaw: float, max_deg: float = 15.0) -> list[tuple[int, float]]:
-    """(rest index, yaw) of the other rests within `max_deg` of rest `k`, each with the yaw that turns it
-    nearest to rest `k` turned by `yaw`."""
-    r_k = _rz(yaw) @ model.stable_transforms[k][:3, :3]
-    out = []
-    for j, rest in enumerate(model.stable_transforms):
-        rel = r_k @ rest[:3, :3].T  # rest j → the pose of rest k, nearly a turn about the vertical
-        if j == k or rel[2, 2] < np.cos(np.radians(max_deg)):
-            continue
-        out.append((j, float(np.arctan2(rel[1, 0], rel[0, 0]))))
-    return out
 
 
 def evaluate_fit(model: GalleryModel, data_plane: np.ndarray, k: int, yaw: float, t_xy: np.ndarray, scale: float,

@@ -11,7 +11,7 @@ from core.camera import Intrinsics
 from core.errors import Cancelled
 from core.fitting import FitOptions, _fewer_blocked_z, fit_gallery, scene_scale_m_per_unit
 from core.fitting_cluster import cluster_radius, find_clusters, object_points
-from core.fitting_search import neighbouring_rests, plane_from_object, surface_coverage
+from core.fitting_search import plane_from_object, surface_coverage
 from core.fitting_verify import free_space_violations
 from core.gallery import Gallery
 from core.gallery_symmetry import rotation_error_deg
@@ -444,21 +444,15 @@ def test_camera_views_refute_a_turn_the_surface_cannot(ycb_dir, tmp_path):
 
 def test_either_of_two_nearby_rests_of_a_domed_base_is_fitted_untilted(ycb_dir, tmp_path):
     """The mustard bottle's slightly domed bottom holds it on two faces about 6° apart. The fit cannot tilt off
-    a rest, so both must be rests of their own; the fit also tries each rest's neighbour from the best pose
-    (their coarse scores are nearly the same, so the refined few may all be turns of one of them)."""
+    a rest, so both must be rests of their own."""
     g = Gallery.create(tmp_path / "g")
     g.add(ycb_dir / "YcbMustardBottle" / "model.obj", name="YcbMustardBottle", symmetry="none", proxy="hull")
     bottle = g.load_model("ycbmustardbottle")
     ups = np.array([tf[:3, :3].T @ [0, 0, 1] for tf in bottle.stable_transforms])
     base = [k for k in range(len(ups)) if any(0.97 < ups[k] @ ups[j] < 0.999 for j in range(len(ups)) if j != k)]
     assert len(base) == 2
-    tilt_deg = np.degrees(np.arccos(ups[base[0]] @ ups[base[1]]))
-    for k, other, yaw in ((base[0], base[1], 40.0), (base[1], base[0], -110.0)):
+    for k, yaw in zip(base, (40.0, -110.0)):
         truth = _pose(bottle, k, yaw, (0.05, -0.02))
         points, planes = _scene([(bottle.points, truth, 250)], np.random.default_rng(k))
         (fit,) = [f for f in fit_gallery(points, planes, g, scale_known=True) if f.gallery_id]
         _assert_pose(bottle, fit, truth, rot_deg=1.5)
-        # The neighbour's start is the same pose up to the tilt between the two faces.
-        (j, yaw_j), = [(j, y) for j, y in neighbouring_rests(bottle, k, np.radians(yaw)) if j == other]
-        start = _pose(bottle, j, np.degrees(yaw_j), (0.05, -0.02))
-        assert rotation_error_deg(start[:3, :3], truth[:3, :3], "none") == pytest.approx(tilt_deg, abs=0.5)
