@@ -259,7 +259,7 @@ def test_every_rest_holds_the_centre_of_mass_and_nearby_rests_stay_apart():
     edges = [(x, y, 0.003) for x in (-0.04, 0.06) for y in (-0.03, 0.03)]
     ridge = [(0.008, y, 0.0) for y in (-0.03, 0.03)]
     post = trimesh.convex.convex_hull(np.array(top + edges + ridge))
-    transforms, probs = stable_poses(post, post.center_mass)
+    transforms, _ = stable_poses(post, post.center_mass)
     downs = np.array([tf[:3, :3].T @ [0, 0, -1] for tf in transforms])
     tilts = sorted(np.degrees(np.arccos(-d[2])) for d in downs if -d[2] > 0.95)
     np.testing.assert_allclose(tilts, np.degrees(np.arctan2([0.003, 0.003], [0.052, 0.048])), atol=0.05)
