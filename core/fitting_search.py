@@ -13,6 +13,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from .gallery import GalleryModel
@@ -274,39 +276,45 @@ def above_top_ratio(model: GalleryModel, rest_from_mesh: np.ndarray, data_plane:
 
 
 def grouped_outside_ratio(model: GalleryModel, data_mesh: np.ndarray, dist_mesh: np.ndarray, tau_m: float,
-                          radius_m: float = 0.015, min_neighbours: int = 3, far_m: float = 0.03) -> float:
-    """Fraction of the cluster standing outside the model in groups (`min_neighbours` such points within
-    `radius_m`; mesh frame, metres) that stray points do not explain: part of a real surface the model does not
-    reach, as a can fitted to a capsule leaves at the capsule's rounded ends. The larger of two measures:
+                          radius_m: float = 0.015, min_neighbours: int = 3, far_m: float = 0.04) -> float:
+    """Fraction of the cluster standing outside the model in groups (mesh frame, metres) that stray points do
+    not explain: part of a real surface the model does not reach, as a can fitted to a capsule leaves at the
+    capsule's rounded ends. The larger of two measures:
 
-    - far: groups more than `far_m` outside the surface (2.5× the widest noise tolerance). The noise tails of the
-      model's own surface do not reach that far, and stray points are too sparse to group there.
-    - near (beyond `tau_m`): stray points fill the cluster's box evenly, inside the model as well; their density
-      is the lower of the densities deep inside the model and outside it (real surface raises the one it lies in:
-      outside for a model too small, inside for one too big), and the outside points it accounts for are
-      discounted. When the real surface raises both (a can inside a thinner, longer capsule) this discounts all
-      of them: the far measure still sees the ends. A model too thin to have an inside deeper than the noise gives
+    - near (beyond `tau_m`): the points with `min_neighbours` such points within `radius_m`, less the stray
+      points. Strays fill the cluster's box evenly, inside the model as well: their density is the lower of the
+      densities deep inside the model and outside it (real surface raises the one it lies in: outside for a
+      model too small, inside for one too big). A model too thin to have an inside deeper than the noise gives
       no near measure (0).
+    - far: the largest connected group (links of `radius_m`) of points more than `far_m` outside, beyond the
+      noise tails of the model's own surface (3× the widest noise tolerance). A real surface there is one sheet;
+      strays, however dense, fall in small separate groups (simulated clusters with 60 % strays: ≤ 4 % of the
+      cluster; a can inside orbit_960d's capsule: 16–19 %). It catches what the near measure cannot: a model
+      too small one way and too big another (a can inside a thinner, longer capsule) raises both densities, and
+      the near measure then discounts every outside point.
     """
     outside = ~model.solid.contains(data_mesh)
-    far = _grouped(data_mesh[outside & (dist_mesh > far_m)], radius_m, min_neighbours) / len(data_mesh)
+    far = _largest_group(data_mesh[outside & (dist_mesh > far_m)], radius_m) / len(data_mesh)
     interior = model.solid.interior(tau_m)
     inner_volume = interior.volume_m3
     out = outside & (dist_mesh > tau_m)
     if inner_volume < 0.1 * model.solid.volume_m3 or out.sum() <= min_neighbours:
         return float(far)
-    grouped = _grouped(data_mesh[out], radius_m, min_neighbours)
+    xo = data_mesh[out]
+    grouped = np.sum(cKDTree(xo).query_ball_point(xo, radius_m, return_length=True) - 1 >= min_neighbours)
     outside_volume = max(float(np.prod(np.ptp(data_mesh, axis=0))) - model.solid.volume_m3, 0.0)
-    density = min(np.sum(interior.contains(data_mesh)) / inner_volume, out.sum() / max(outside_volume, 1e-12))
+    density = min(np.sum(interior.contains(data_mesh)) / inner_volume, len(xo) / max(outside_volume, 1e-12))
     stray = density * outside_volume
     return float(max((grouped - stray) / len(data_mesh), far))
 
 
-def _grouped(points: np.ndarray, radius_m: float, min_neighbours: int) -> int:
-    """How many of `points` have at least `min_neighbours` others within `radius_m`."""
-    if len(points) <= min_neighbours:
-        return 0
-    return int(np.sum(cKDTree(points).query_ball_point(points, radius_m, return_length=True) - 1 >= min_neighbours))
+def _largest_group(points: np.ndarray, link_m: float) -> int:
+    """Size of the largest set of `points` connected by links shorter than `link_m`."""
+    if len(points) < 2:
+        return len(points)
+    pairs = cKDTree(points).query_pairs(link_m, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(points), len(points)))
+    return int(np.bincount(connected_components(graph, directed=False)[1]).max())
 
 
 def surface_concentration(dist_m: np.ndarray, tau_m: float) -> float:

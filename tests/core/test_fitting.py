@@ -210,15 +210,15 @@ def test_symmetric_can_reports_undetermined_yaw(gallery):
     assert any("yaw not determined" in w for w in fit.warnings)
 
 
-@pytest.mark.parametrize("radius_m, n_stray", [(0.034, 35), (0.032, 250)])
-def test_a_capsule_is_not_taken_for_a_can_lying_on_its_side(gallery, radius_m, n_stray):
+@pytest.mark.parametrize("radius_m, length_m, n_stray", [(0.034, 0.163, 35), (0.032, 0.2, 150)])
+def test_a_capsule_is_not_taken_for_a_can_lying_on_its_side(gallery, radius_m, length_m, n_stray):
     """A capsule about as wide as the soup can and longer by its rounded ends, densely sampled as the densified
     cloud samples the real one (σ = 3 mm): the can fits its middle well, but the ends stand outside the can in
     dense groups, which stray points do not make. With a capsule a little thinner than the can and many stray
     points (as in tracked clouds: orbit_960d's capsule), the capsule's side lies inside the can and strays are as
-    dense inside as outside, so only the groups far outside the can give it away."""
+    dense inside as outside, so only the sheet of points far outside the can gives it away."""
     rng = np.random.default_rng(6)
-    capsule = trimesh.creation.capsule(height=0.11, radius=radius_m)  # along z, 17–18 cm long
+    capsule = trimesh.creation.capsule(height=length_m - 2 * radius_m, radius=radius_m)  # along z
     capsule.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [0, 1, 0]))
     capsule.apply_translation([0.05, 0.02, radius_m])
     surface = trimesh.sample.sample_surface(capsule, 20000, seed=1)[0]
