@@ -286,15 +286,17 @@ def grouped_outside_ratio(model: GalleryModel, data_mesh: np.ndarray, dist_mesh:
       densities deep inside the model and outside it (real surface raises the one it lies in: outside for a
       model too small, inside for one too big). A model too thin to have an inside deeper than the noise gives
       no near measure (0).
-    - far: the largest connected group (links of `radius_m`) of points more than `far_m` outside, beyond the
-      noise tails of the model's own surface (3× the widest noise tolerance). A real surface there is one sheet;
-      strays, however dense, fall in small separate groups (simulated clusters with 60 % strays: ≤ 4 % of the
-      cluster; a can inside orbit_960d's capsule: 16–19 %). It catches what the near measure cannot: a model
-      too small one way and too big another (a can inside a thinner, longer capsule) raises both densities, and
-      the near measure then discounts every outside point.
+    - far: the points more than `far_m` outside (beyond the noise tails of the model's own surface: 3× the
+      widest noise tolerance) in connected groups (links of `radius_m`) that each hold 3 % of the cluster. A
+      real surface there is a sheet; strays, however dense, fall in small separate groups (simulated clusters
+      with 60 % strays: ≤ 7 % of the cluster; a can inside orbit_960d's capsule: 16–19 %; a potted-meat can on
+      orbit_960's, whose two ends stand out: 14 %). It catches what the near measure cannot: a model too small
+      one way and too big another (a can inside a thinner, longer capsule) raises both densities, and the near
+      measure then discounts every outside point.
     """
     outside = ~model.solid.contains(data_mesh)
-    far = _largest_group(data_mesh[outside & (dist_mesh > far_m)], radius_m) / len(data_mesh)
+    far = _in_large_groups(data_mesh[outside & (dist_mesh > far_m)], radius_m, max(8, 0.03 * len(data_mesh)))
+    far /= len(data_mesh)
     interior = model.solid.interior(tau_m)
     inner_volume = interior.volume_m3
     out = outside & (dist_mesh > tau_m)
@@ -308,13 +310,14 @@ def grouped_outside_ratio(model: GalleryModel, data_mesh: np.ndarray, dist_mesh:
     return float(max((grouped - stray) / len(data_mesh), far))
 
 
-def _largest_group(points: np.ndarray, link_m: float) -> int:
-    """Size of the largest set of `points` connected by links shorter than `link_m`."""
-    if len(points) < 2:
-        return len(points)
+def _in_large_groups(points: np.ndarray, link_m: float, min_size: float) -> int:
+    """How many of `points` lie in sets of at least `min_size` connected by links shorter than `link_m`."""
+    if len(points) < min_size:
+        return 0
     pairs = cKDTree(points).query_pairs(link_m, output_type="ndarray")
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(points), len(points)))
-    return int(np.bincount(connected_components(graph, directed=False)[1]).max())
+    sizes = np.bincount(connected_components(graph, directed=False)[1])
+    return int(sizes[sizes >= min_size].sum())
 
 
 def surface_concentration(dist_m: np.ndarray, tau_m: float) -> float:
