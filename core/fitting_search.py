@@ -219,7 +219,9 @@ def fit_on_plane(model: GalleryModel, data_plane: np.ndarray, scale: float | Non
         return None
     mesh_pts = np.concatenate([to_mesh_frame(coarse, plane_from_object(model.stable_transforms[k], y, t, s))
                                for k, y, t, s in starts])
-    d, _ = model.coarse_tree.query(mesh_pts, distance_upper_bound=2.0 * tau_m)
+    # every start's points in one query, on both cores: this query was a third of a free-scale fit's time
+    # (the ICP's and the scoring's queries, of a few hundred points each, gain nothing from a second thread)
+    d, _ = model.coarse_tree.query(mesh_pts, distance_upper_bound=2.0 * tau_m, workers=2)
     d = np.minimum(d, 2.0 * tau_m).reshape(len(starts), len(coarse))
     coarse_scores = np.clip(1.0 - (d / (2.0 * tau_m)) ** 2, 0.0, None).mean(axis=1)
     if coarse_scores.max() < min_coarse_score:
