@@ -169,10 +169,9 @@ def euclidean_clusters(points: np.ndarray, radius: float, min_points: int) -> li
     pairs = cKDTree(points).query_pairs(radius, output_type="ndarray")
     n = len(points)
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    count, labels = connected_components(graph, directed=False)
-    groups = [np.flatnonzero(labels == k) for k in range(count)]
-    groups = [g for g in groups if len(g) >= min_points]
-    return sorted(groups, key=len, reverse=True)
+    _, labels = connected_components(graph, directed=False)
+    big = np.flatnonzero(np.bincount(labels) >= min_points)  # stray points make many tiny components
+    return sorted((np.flatnonzero(labels == k) for k in big), key=len, reverse=True)
 
 
 def find_support(cluster_points: np.ndarray, horizontal: list[SupportPlane]) -> SupportPlane | None:

@@ -13,10 +13,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from .fitting_cluster import euclidean_clusters
 from .gallery import GalleryModel
 from .gallery_symmetry import fold_about
 
@@ -297,8 +296,8 @@ def grouped_outside_ratio(model: GalleryModel, data_mesh: np.ndarray, dist_mesh:
       measure then discounts every outside point.
     """
     outside = ~model.solid.contains(data_mesh)
-    far = _in_large_groups(data_mesh[outside & (dist_mesh > far_m)], radius_m, max(8, 0.03 * len(data_mesh)))
-    far /= len(data_mesh)
+    sheets = euclidean_clusters(data_mesh[outside & (dist_mesh > far_m)], radius_m, max(8, 0.03 * len(data_mesh)))
+    far = sum(len(g) for g in sheets) / len(data_mesh)
     interior = model.solid.interior(tau_m)
     inner_volume = interior.volume_m3
     out = outside & (dist_mesh > tau_m)
@@ -310,16 +309,6 @@ def grouped_outside_ratio(model: GalleryModel, data_mesh: np.ndarray, dist_mesh:
     density = min(np.sum(interior.contains(data_mesh)) / inner_volume, len(xo) / max(outside_volume, 1e-12))
     stray = density * outside_volume
     return float(max((grouped - stray) / len(data_mesh), far))
-
-
-def _in_large_groups(points: np.ndarray, link_m: float, min_size: float) -> int:
-    """How many of `points` lie in sets of at least `min_size` connected by links shorter than `link_m`."""
-    if len(points) < min_size:
-        return 0
-    pairs = cKDTree(points).query_pairs(link_m, output_type="ndarray")
-    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(points), len(points)))
-    sizes = np.bincount(connected_components(graph, directed=False)[1])
-    return int(sizes[sizes >= min_size].sum())
 
 
 def surface_concentration(dist_m: np.ndarray, tau_m: float) -> float:
