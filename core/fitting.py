@@ -326,7 +326,9 @@ def fit_gallery(points_xyz, planes: list, gallery: Gallery, cameras: list | None
             prog(n / max(len(todo), 1), f"fitting cluster {n + 1} of {len(todo)}")
             out[i] = fit(c)
         if regroup:
-            Regrouping(points, clusters, scale_known).merge_fragments(out, fit, should_cancel)
+            regrouping = Regrouping(points, clusters, scale_known, opts.min_cluster_points)
+            regrouping.merge_fragments(out, fit, should_cancel)
+            regrouping.split_chained(out, fit, should_cancel)
         return out
 
     if scale_known or not supported:
@@ -381,7 +383,9 @@ def _consensus_scales(per_cluster: list[list[_Candidate]], opts: FitOptions, win
 
     Every cluster votes with its top entries that pass the acceptance tests; a scale's support is the sum over
     clusters of their best vote within ±5 %. Wrong entries imply scattered scales, right ones agree. Peaks more
-    than two windows apart with at least `min_share` of the best support are all returned.
+    than a window apart with at least `min_share` of the best support are all returned: a sparsely seen box can
+    vote 8 % off the true scale, and keeping peaks two windows apart dropped the true one beside it (orbit_960d's
+    master-chef can).
     """
     v = _votes(per_cluster, opts)
     if not len(v):
@@ -404,7 +408,7 @@ def _consensus_scales(per_cluster: list[list[_Candidate]], opts: FitOptions, win
         centre = _weighted_median(chosen[:, 1], chosen[:, 2])
         if total < min_share * peaks[0][0] or len(out) == max_scales:
             break
-        if all(abs(centre - c) > 2.0 * window for _, c in out):
+        if all(abs(centre - c) > window for _, c in out):
             out.append((total, centre))
     return [float(np.exp(c)) for _, c in out]
 

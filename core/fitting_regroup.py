@@ -1,10 +1,11 @@
-"""A second chance for clusters that fit no gallery entry: join what sparse sampling split.
+"""A second chance for clusters that fit no gallery entry: join what sparse sampling split, split what it joined.
 
 Euclidean clustering links points closer than one distance for the whole cloud, so a large object seen by a few
-dozen tracks can fall apart into pieces that each fit nothing. Regrouping fits the obvious unions and keeps one only
-when the gallery accepts it: it never changes a cluster that already fits, and a union that fits nothing leaves
-the clusters as they were. (Splitting clusters that stray points chain together was tried too: on tracked clouds
-it turned a distractor into a false fit, so it is not done.)
+dozen tracks can fall apart into pieces that each fit nothing, and two objects a few centimetres apart can be
+chained into one cluster that fits nothing (orbit_960d: a can and a foam brick 3.7 cm apart, linked at 2.6 cm).
+Regrouping never changes a cluster that already fits. A union is kept only when the gallery accepts it; a split is
+kept either way, since the parts of a cluster that falls apart at a shorter link are better unknown objects too
+(their occluders do not bridge the gap).
 """
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from collections.abc import Callable
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .fitting_cluster import Cluster, ClusterList
+from .fitting_cluster import Cluster, ClusterList, euclidean_clusters
 from .progress import CancelFn, check_cancel
 
 #: fit(cluster) → (view, candidates, FittedObject): the fitter's search and decision for one cluster.
@@ -25,10 +26,12 @@ class Regrouping:
     outcome in place)."""
 
     merge_factor = 1.5  # pieces of one object may lie this many linking distances apart (6 cm at most, metric)
+    split_factor = 0.75  # objects chained by a few stray points part at this fraction of the linking distance
 
-    def __init__(self, points: np.ndarray, clusters: ClusterList, metric: bool):
+    def __init__(self, points: np.ndarray, clusters: ClusterList, metric: bool, min_points: int):
         self.points = points
         self.clusters = clusters
+        self.min_points = min_points
         gap = self.merge_factor * clusters.link
         self.max_gap = min(gap, 0.06) if metric else gap
         clustered = np.concatenate([c.indices for c in clusters if c is not None] + [np.zeros(0, np.int64)])
@@ -57,6 +60,30 @@ class Regrouping:
             check_cancel(should_cancel)
             if all(self.clusters[k] is not None and outcome[k][2].gallery_id is None for k in (a, b)):
                 self._try_union([a, b], outcome, fit)
+
+    def split_chained(self, outcome: dict, fit: FitFn, should_cancel: CancelFn) -> None:
+        """An unfitted cluster that falls apart at a shorter linking distance is replaced by its parts, each
+        fitted by itself (points in groups too small to be parts join the part nearest them)."""
+        for i in self._unfitted(outcome):
+            check_cancel(should_cancel)
+            cluster = self.clusters[i]
+            pts = self.points[cluster.indices]
+            parts = euclidean_clusters(pts, self.split_factor * self.clusters.link, self.min_points)
+            if len(parts) < 2:
+                continue
+            label = np.full(len(pts), -1)
+            for k, p in enumerate(parts):
+                label[p] = k
+            rest = np.flatnonzero(label < 0)
+            if len(rest):
+                placed = np.flatnonzero(label >= 0)
+                label[rest] = label[placed[cKDTree(pts[placed]).query(pts[rest])[1]]]
+            pieces = [Cluster(cluster.indices[label == k], cluster.support) for k in range(len(parts))]
+            results = [fit(piece) for piece in pieces]
+            self.clusters[i], outcome[i] = pieces[0], results[0]
+            for piece, result in zip(pieces[1:], results[1:]):
+                self.clusters.append(piece)
+                outcome[len(self.clusters) - 1] = result
 
     def _near_spare(self, idx: np.ndarray, hops: int = 3) -> np.ndarray:
         """Spare points linked to `idx` through chains of at most `hops` gaps under max_gap."""

@@ -124,6 +124,34 @@ def test_an_object_split_into_two_clusters_is_fitted_whole(gallery):
     assert len(fits[0].point_indices) > 0.8 * 160 * 0.9
 
 
+def test_two_objects_chained_by_stray_points_are_split_and_fitted(gallery):
+    """Stray points between two nearby objects chain them into one cluster that no entry fits; the cluster parts
+    at a shorter linking distance, and each part is fitted by itself."""
+    rng = np.random.default_rng(5)
+    can, box = gallery.load_model("ycbtomatosoupcan"), gallery.load_model("ycbgelatinbox")
+    t_can, t_box = _pose(can, 0, 0.0, (0.0, 0.0)), _pose(box, 0, 30.0, (0.0, 0.0))
+    # the box beside the can: 7 cm between their footprints, 5 cm between their stray points
+    box_lo = trimesh.transform_points(box.points, t_box).min(axis=0)
+    can_hi = trimesh.transform_points(can.points, t_can).max(axis=0)
+    t_box[0, 3] += can_hi[0] - box_lo[0] + 0.07
+    points, planes = _scene([(can.points, t_can, 150), (box.points, t_box, 150)], rng)
+    cand = object_points(points, planes, np.array([0.0, 0.0, 1.0]), True)[0]
+    link = cluster_radius(points[cand], metric=True)
+    # a chain of strays across the gap, each just within the linking distance of the next
+    start = np.array([can_hi[0] - 0.004, 0.0, 0.03])
+    end = np.array([can_hi[0] + 0.074, 0.0, 0.03])
+    steps = int(np.ceil(np.linalg.norm(end - start) / (0.9 * link)))
+    bridge = start + np.linspace(0.0, 1.0, steps + 1)[:, None] * (end - start)
+    points = np.concatenate([points, bridge])
+    chained = find_clusters(points, planes, np.array([0.0, 0.0, 1.0]), True, 20)
+    assert len(chained) == 1  # one cluster holds both objects
+    fits = fit_gallery(points, planes, gallery, scale_known=True)
+    by_id = {f.gallery_id: f for f in fits}
+    assert set(by_id) == {"ycbtomatosoupcan", "ycbgelatinbox"}
+    _assert_pose(can, by_id["ycbtomatosoupcan"], t_can, rot_deg=360.0)  # the can's yaw is arbitrary
+    _assert_pose(box, by_id["ycbgelatinbox"], t_box)
+
+
 def test_unknown_scale_recovers_the_scene_scale(gallery):
     rng = np.random.default_rng(2)
     drill, banana = gallery.load_model("ycbpowerdrill"), gallery.load_model("ycbbanana")
