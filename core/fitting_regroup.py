@@ -27,6 +27,7 @@ class Regrouping:
 
     merge_factor = 1.5  # pieces of one object may lie this many linking distances apart (6 cm at most, metric)
     split_factor = 0.75  # objects chained by a few stray points part at this fraction of the linking distance
+    min_part_share = 0.15  # of the cluster's points, for each part of a split
 
     def __init__(self, points: np.ndarray, clusters: ClusterList, metric: bool, min_points: int):
         self.points = points
@@ -68,7 +69,10 @@ class Regrouping:
             check_cancel(should_cancel)
             cluster = self.clusters[i]
             pts = self.points[cluster.indices]
-            parts = euclidean_clusters(pts, self.split_factor * self.clusters.link, self.min_points)
+            # parts are objects only when large: a sparse object's own surface also frays at the shorter link
+            least = max(self.min_points, self.min_part_share * len(pts))
+            parts = [p for p in euclidean_clusters(pts, self.split_factor * self.clusters.link, self.min_points)
+                     if len(p) >= least]
             if len(parts) < 2:
                 continue
             label = np.full(len(pts), -1)

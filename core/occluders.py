@@ -18,6 +18,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
+from .polygon import signed_area
+
 
 @dataclass
 class OccluderMesh:
@@ -60,11 +62,6 @@ def plane_basis(normal: np.ndarray) -> np.ndarray:
     return np.stack([u, np.cross(n, u)])
 
 
-def _signed_area(xy: np.ndarray) -> float:
-    x, y = xy[:, 0], xy[:, 1]
-    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
-
-
 def _cross2(o: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
     return float((a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]))
 
@@ -94,7 +91,7 @@ def triangulate_polygon(xy: np.ndarray) -> np.ndarray:
     """
     xy = np.asarray(xy, dtype=np.float64)
     order = list(range(len(xy)))
-    if _signed_area(xy) < 0:
+    if signed_area(xy) < 0:
         order.reverse()
     triangles = []
     while len(order) > 3:
@@ -158,9 +155,9 @@ def plane_occluder(polygon: np.ndarray, normal: np.ndarray, thickness_m: float =
     xy = polygon @ basis.T
     extent = float(np.ptp(xy, axis=0).max())
     xy = xy[clean_polygon(xy, 1e-6 * max(extent, 1e-9))]
-    if len(xy) < 3 or abs(_signed_area(xy)) <= 1e-12 * max(extent, 1e-9) ** 2:
+    if len(xy) < 3 or abs(signed_area(xy)) <= 1e-12 * max(extent, 1e-9) ** 2:
         raise ValueError("the plane outline encloses no area")
-    if _signed_area(xy) < 0:
+    if signed_area(xy) < 0:
         xy = xy[::-1]
     front = xy @ basis + height * normal
     vertices, faces = _prism(xy, front, front - thickness_m * normal)

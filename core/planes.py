@@ -27,6 +27,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from .polygon import signed_area
 from .progress import CancelFn, ProgressFn, check_cancel, never_cancel, no_progress
 
 LABELS = ("floor", "table", "wall", "other")
@@ -174,10 +175,10 @@ def plane_outline(points: np.ndarray, normal: np.ndarray, offset: float) -> tupl
     contour = cv2.approxPolyDP(contour, 0.75, True).reshape(-1, 2).astype(np.float64)
     poly_uv = (contour - pad + 0.5) * cell + lo
     if len(poly_uv) >= 3:
-        if _signed_area(poly_uv) < 0:
+        if signed_area(poly_uv) < 0:
             poly_uv = poly_uv[::-1]
         poly_uv = _offset_outward(poly_uv, 0.5 * cell)
-    area = abs(_signed_area(poly_uv)) if len(poly_uv) >= 3 else 0.0
+    area = abs(signed_area(poly_uv)) if len(poly_uv) >= 3 else 0.0
     return centre + poly_uv @ basis, float(area)
 
 
@@ -194,11 +195,6 @@ def interior_point(polygon: np.ndarray, normal: np.ndarray, cells: int = 64) -> 
     grid = np.stack(np.meshgrid(np.linspace(lo[0], hi[0], cells), np.linspace(lo[1], hi[1], cells)), -1).reshape(-1, 2)
     depth = [cv2.pointPolygonTest(uv, (float(x), float(y)), True) for x, y in grid]
     return origin + grid[int(np.argmax(depth))] @ basis
-
-
-def _signed_area(poly: np.ndarray) -> float:
-    x, y = poly[:, 0], poly[:, 1]
-    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
 
 
 def _offset_outward(poly: np.ndarray, distance: float) -> np.ndarray:

@@ -16,7 +16,8 @@ import numpy as np
 from scipy.spatial import ConvexHull
 
 from .fitting_cluster import box_corners
-from .occluders import _signed_area, plane_basis
+from .occluders import plane_basis
+from .polygon import signed_area
 from .planes import fit_plane
 
 # The world light darkens a catcher near an object: a size beyond the footprint of an object resting on
@@ -58,7 +59,7 @@ def catcher_from_mesh(vertices_world: np.ndarray, faces: list) -> Catcher | None
     if np.abs(verts @ normal + offset).max() > FLAT_M:
         return None
     flat = verts @ plane_basis(normal).T
-    area = sum(abs(_signed_area(flat[list(f)])) for f in faces)  # shoelace: right for concave n-gons too
+    area = sum(abs(signed_area(flat[list(f)])) for f in faces)  # shoelace: right for concave n-gons too
     try:
         hull = ConvexHull(flat)
     except Exception:  # degenerate (collinear) outline: a plane, but it hides nothing
