@@ -131,6 +131,24 @@ def to_mesh_frame(points_plane: np.ndarray, p_from_o: np.ndarray) -> np.ndarray:
     return (points_plane - p_from_o[:3, 3]) @ lin / float(lin[:, 0] @ lin[:, 0])
 
 
+def _starts_to_mesh_frame(rests: np.ndarray, starts: list, points_plane: np.ndarray) -> np.ndarray:
+    """`to_mesh_frame` of the points under every start (stable index, yaw, t_xy, scale) at once, stacked
+    start by start: building each start's matrix one by one took a fifth of a free-scale fit."""
+    k = np.array([st[0] for st in starts])
+    yaw = np.array([st[1] for st in starts])
+    t_xy = np.array([st[2] for st in starts])
+    scale = np.array([st[3] for st in starts])
+    rel = points_plane[None, :, :].repeat(len(starts), axis=0)
+    rel[:, :, :2] -= t_xy[:, None, :]
+    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    x, y = rel[:, :, 0].copy(), rel[:, :, 1]
+    rel[:, :, 0] = c * x + s * y  # Rz(yaw)ᵀ (p − t)
+    rel[:, :, 1] = c * y - s * x
+    rel /= scale[:, None, None]
+    rel -= rests[k, None, :3, 3]
+    return np.matmul(rel, rests[k, :3, :3]).reshape(-1, 3)  # R_restᵀ (q − t_rest), as rows
+
+
 def icp_on_plane(model: GalleryModel, data: np.ndarray, rest: np.ndarray, yaw: float, t_xy: np.ndarray, scale: float,
                  free_scale: bool, tau_m: float, iterations: int) -> tuple[float, np.ndarray, float]:
     """Robust point-to-plane Gauss–Newton over (yaw, tx, ty[, log scale]) with shrinking Tukey weights.
@@ -209,15 +227,17 @@ def fit_on_plane(model: GalleryModel, data_plane: np.ndarray, scale: float | Non
         fold = fold_about(model.entry.symmetry, up_in_mesh)
         span = 0.0 if fold == 0 else 2.0 * np.pi / fold
         yaws = [0.0] if fold == 0 else np.arange(0.0, span - 1e-9, np.radians(yaw_step_deg))
-        for yaw in yaws:
-            qxy = q[:, :2] @ _rz(yaw)[:2, :2].T
-            mid = (qxy.min(axis=0) + qxy.max(axis=0)) / 2.0
+        # the footprint's centre under every yaw at once (one by one, these min/max took a tenth of a fit)
+        yaws = np.asarray(yaws, dtype=np.float64)
+        c, s_ = np.cos(yaws)[:, None], np.sin(yaws)[:, None]
+        x, y = c * q[None, :, 0] - s_ * q[None, :, 1], s_ * q[None, :, 0] + c * q[None, :, 1]
+        mids = np.stack([x.min(axis=1) + x.max(axis=1), y.min(axis=1) + y.max(axis=1)], axis=1) / 2.0
+        for yaw, mid in zip(yaws, mids):
             for s in scales:
                 starts.append((k, float(yaw), centre_xy - s * mid, s))
     if not starts:
         return None
-    mesh_pts = np.concatenate([to_mesh_frame(coarse, plane_from_object(model.stable_transforms[k], y, t, s))
-                               for k, y, t, s in starts])
+    mesh_pts = _starts_to_mesh_frame(model.stable_transforms, starts, coarse)
     # every start's points in one query, on both cores: this query was a third of a free-scale fit's time
     # (the ICP's and the scoring's queries, of a few hundred points each, gain nothing from a second thread)
     d, _ = model.coarse_tree.query(mesh_pts, distance_upper_bound=2.0 * tau_m, workers=2)
