@@ -131,64 +131,87 @@ def to_mesh_frame(points_plane: np.ndarray, p_from_o: np.ndarray) -> np.ndarray:
     return (points_plane - p_from_o[:3, 3]) @ lin / float(lin[:, 0] @ lin[:, 0])
 
 
-def _starts_to_mesh_frame(rests: np.ndarray, starts: list, points_plane: np.ndarray) -> np.ndarray:
-    """`to_mesh_frame` of the points under every start (stable index, yaw, t_xy, scale) at once, stacked
-    start by start: building each start's matrix one by one took a fifth of a free-scale fit."""
-    k = np.array([st[0] for st in starts])
-    yaw = np.array([st[1] for st in starts])
-    t_xy = np.array([st[2] for st in starts])
-    scale = np.array([st[3] for st in starts])
-    rel = points_plane[None, :, :].repeat(len(starts), axis=0)
+def _to_mesh_frames(rests: np.ndarray, yaw: np.ndarray, t_xy: np.ndarray, scale: np.ndarray,
+                    points_plane: np.ndarray) -> np.ndarray:
+    """`to_mesh_frame` of the points under many poses at once: (S, N, 3) for S poses (rest 4×4, yaw, t_xy,
+    scale) of N points. Built one pose at a time, the matrices took a fifth of a free-scale fit."""
+    rel = points_plane[None, :, :].repeat(len(yaw), axis=0)
     rel[:, :, :2] -= t_xy[:, None, :]
     c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
     x, y = rel[:, :, 0].copy(), rel[:, :, 1]
     rel[:, :, 0] = c * x + s * y  # Rz(yaw)ᵀ (p − t)
     rel[:, :, 1] = c * y - s * x
     rel /= scale[:, None, None]
-    rel -= rests[k, None, :3, 3]
-    return np.matmul(rel, rests[k, :3, :3]).reshape(-1, 3)  # R_restᵀ (q − t_rest), as rows
+    rel -= rests[:, None, :3, 3]
+    return np.matmul(rel, rests[:, :3, :3])  # R_restᵀ (q − t_rest), as rows
 
 
 def icp_on_plane(model: GalleryModel, data: np.ndarray, rest: np.ndarray, yaw: float, t_xy: np.ndarray, scale: float,
                  free_scale: bool, tau_m: float, iterations: int) -> tuple[float, np.ndarray, float]:
-    """Robust point-to-plane Gauss–Newton over (yaw, tx, ty[, log scale]) with shrinking Tukey weights.
+    """`icp_on_plane_batch` of one start."""
+    yaws, ts, scales = icp_on_plane_batch(model, data, rest[None], np.array([yaw], dtype=np.float64),
+                                          np.asarray(t_xy, dtype=np.float64)[None], np.array([scale], dtype=np.float64),
+                                          free_scale, tau_m, iterations)
+    return float(yaws[0]), ts[0], float(scales[0])
+
+
+def icp_on_plane_batch(model: GalleryModel, data: np.ndarray, rests: np.ndarray, yaw: np.ndarray, t_xy: np.ndarray,
+                       scale: np.ndarray, free_scale: bool, tau_m: float,
+                       iterations: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Robust point-to-plane Gauss–Newton over (yaw, tx, ty[, log scale]) with shrinking Tukey weights, for B
+    starts at once (rests (B, 4, 4), yaw (B,), t_xy (B, 2), scale (B,)): one nearest-point query per iteration
+    for all of them, as the per-start loop spent half its time in small numpy calls.
 
     Weights use distances at the starting scale, so a growing model does not loosen its own tolerance.
     """
-    r_rest, t_rest = rest[:3, :3], rest[:3, 3]
-    t_xy = np.array(t_xy, dtype=np.float64)
-    ref_scale = scale
+    yaw, t_xy, scale = yaw.astype(np.float64), t_xy.astype(np.float64), scale.astype(np.float64)
+    ref_scale = scale.copy()
+    r_rest, t_rest = rests[:, :3, :3], rests[:, :3, 3]
+    n_model = len(model.coarse_points)
+    active = np.ones(len(yaw), dtype=bool)
+    n_params = 4 if free_scale else 3
     for it in range(iterations):
-        p_from_o = plane_from_object(rest, yaw, t_xy, scale)
-        dist, idx = model.coarse_tree.query(to_mesh_frame(data, p_from_o), distance_upper_bound=8.0 * tau_m)
-        dist = dist * (scale / ref_scale)
-        ok = np.isfinite(dist)
+        a_idx = np.flatnonzero(active)
+        if not len(a_idx):
+            break
+        mesh = _to_mesh_frames(rests[a_idx], yaw[a_idx], t_xy[a_idx], scale[a_idx], data)
+        dist, idx = model.coarse_tree.query(mesh.reshape(-1, 3), distance_upper_bound=8.0 * tau_m)
+        dist = dist.reshape(len(a_idx), -1) * (scale[a_idx] / ref_scale[a_idx])[:, None]
+        idx = np.minimum(idx.reshape(len(a_idx), -1), n_model - 1)  # misses get weight 0 below
         cutoff = tau_m * (5.0 - 3.0 * it / max(iterations - 1, 1))  # 5τ → 2τ
-        w = np.where(ok & (dist < cutoff), (1.0 - (np.minimum(dist, cutoff) / cutoff) ** 2) ** 2, 0.0)
-        if w.sum() < 4:
+        w = np.where(np.isfinite(dist) & (dist < cutoff), (1.0 - (np.minimum(dist, cutoff) / cutoff) ** 2) ** 2, 0.0)
+        enough = w.sum(axis=1) >= 4
+        active[a_idx[~enough]] = False
+        a_idx, w, idx = a_idx[enough], w[enough], idx[enough]
+        if not len(a_idx):
             break
-        sel = w > 0
-        rz = _rz(yaw)
-        q = model.coarse_points[idx[sel]] @ r_rest.T + t_rest
-        n = model.coarse_normals[idx[sel]] @ r_rest.T @ rz.T
-        rel = scale * q @ rz.T  # p − t
+        c, s = np.cos(yaw[a_idx]), np.sin(yaw[a_idx])
+        rz = np.zeros((len(a_idx), 3, 3))
+        rz[:, 0, 0], rz[:, 0, 1], rz[:, 1, 0], rz[:, 1, 1], rz[:, 2, 2] = c, -s, s, c, 1.0
+        rot = np.matmul(rz, r_rest[a_idx])  # mesh → plane, without the scale
+        q = model.coarse_points[idx]  # (A, N, 3), mesh frame
+        n = np.matmul(model.coarse_normals[idx], rot.transpose(0, 2, 1))
+        rel = scale[a_idx, None, None] * (np.matmul(q, rot.transpose(0, 2, 1))
+                                          + np.matmul(rz, t_rest[a_idx, :, None]).transpose(0, 2, 1))  # p − t
         p = rel.copy()
-        p[:, :2] += t_xy
-        e = np.einsum("ij,ij->i", n, p - data[sel])
-        d_yaw = n[:, 1] * rel[:, 0] - n[:, 0] * rel[:, 1]  # n · (ẑ × (p − t))
-        cols = [d_yaw, n[:, 0], n[:, 1]] + ([np.einsum("ij,ij->i", n, rel)] if free_scale else [])
-        j = np.column_stack(cols)
-        ws = w[sel]
-        a = j.T @ (j * ws[:, None])
-        b = -j.T @ (e * ws)
-        a += np.eye(len(b)) * (1e-6 * np.trace(a) / len(b) + 1e-12)
-        step = np.linalg.solve(a, b)
-        yaw += step[0]
-        t_xy = t_xy + step[1:3]
+        p[:, :, :2] += t_xy[a_idx, None, :]
+        e = np.einsum("anj,anj->an", n, p - data[None])
+        j = np.empty(e.shape + (n_params,))
+        j[..., 0] = n[..., 1] * rel[..., 0] - n[..., 0] * rel[..., 1]  # n · (ẑ × (p − t))
+        j[..., 1], j[..., 2] = n[..., 0], n[..., 1]
         if free_scale:
-            scale *= float(np.exp(np.clip(step[3], -0.2, 0.2)))
-        if np.abs(step[0]) < 1e-5 and np.abs(step[1:3]).max() < 1e-5 * scale:
-            break
+            j[..., 3] = np.einsum("anj,anj->an", n, rel)
+        jw = j * w[..., None]
+        a = np.matmul(j.transpose(0, 2, 1), jw)
+        b = -np.einsum("anj,an->aj", jw, e)
+        a += np.eye(n_params)[None] * (1e-6 * np.trace(a, axis1=1, axis2=2) / n_params + 1e-12)[:, None, None]
+        step = np.linalg.solve(a, b[..., None])[..., 0]
+        yaw[a_idx] += step[:, 0]
+        t_xy[a_idx] += step[:, 1:3]
+        if free_scale:
+            scale[a_idx] *= np.exp(np.clip(step[:, 3], -0.2, 0.2))
+        done = (np.abs(step[:, 0]) < 1e-5) & (np.abs(step[:, 1:3]).max(axis=1) < 1e-5 * scale[a_idx])
+        active[a_idx[done]] = False
     return yaw, t_xy, scale
 
 
@@ -237,7 +260,10 @@ def fit_on_plane(model: GalleryModel, data_plane: np.ndarray, scale: float | Non
                 starts.append((k, float(yaw), centre_xy - s * mid, s))
     if not starts:
         return None
-    mesh_pts = _starts_to_mesh_frame(model.stable_transforms, starts, coarse)
+    k_start = np.array([st[0] for st in starts])
+    mesh_pts = _to_mesh_frames(model.stable_transforms[k_start], np.array([st[1] for st in starts]),
+                               np.array([st[2] for st in starts]), np.array([st[3] for st in starts]),
+                               coarse).reshape(-1, 3)
     # every start's points in one query, on both cores: this query was a third of a free-scale fit's time
     # (the ICP's and the scoring's queries, of a few hundred points each, gain nothing from a second thread)
     d, _ = model.coarse_tree.query(mesh_pts, distance_upper_bound=2.0 * tau_m, workers=2)
@@ -251,10 +277,13 @@ def fit_on_plane(model: GalleryModel, data_plane: np.ndarray, scale: float | Non
     best: PlaneFit | None = None
     order = np.argsort(-coarse_scores)
     ref_scale = ref_scale or starts[order[0]][3]
-    for i in order[:n_refine]:
-        k, yaw, t_xy, s = starts[i]
-        yaw, t_xy, s = icp_on_plane(model, icp_data, model.stable_transforms[k], yaw, t_xy, s, scale is None,
-                                    tau_m, icp_iterations)
+    chosen = [starts[i] for i in order[:n_refine]]
+    ks = np.array([st[0] for st in chosen])
+    yaws, t_xys, scales = icp_on_plane_batch(model, icp_data, model.stable_transforms[ks],
+                                             np.array([st[1] for st in chosen]), np.array([st[2] for st in chosen]),
+                                             np.array([st[3] for st in chosen]), scale is None, tau_m, icp_iterations)
+    for k, yaw, t_xy, s in zip(ks, yaws, t_xys, scales):
+        k, yaw, s = int(k), float(yaw), float(s)
         if scale_range is not None and not scale_range[0] <= s <= scale_range[1]:
             continue  # the free scale wandered off the plausible sizes
         fit = evaluate_fit(model, data_plane, k, yaw, t_xy, s, tau_m, ref_scale, cams_plane)
@@ -355,14 +384,14 @@ def turned_alternatives(model: GalleryModel, data_plane: np.ndarray, fit: PlaneF
         return []
     centre_rest = rest[:3, :3] @ model.center + rest[:3, 3]
     centre_xy = fit.scale * (_rz(fit.yaw) @ centre_rest)[:2] + fit.t_xy
-    out = []
-    for quarter in (1, 2, 3):
-        turn = quarter * np.pi / 2.0
-        if (quarter * fold) % 4 == 0:  # a multiple of 360°/fold: the same pose by symmetry
-            continue
-        yaw = fit.yaw + turn
-        t_xy = centre_xy - fit.scale * (_rz(yaw) @ centre_rest)[:2]
-        yaw, t_xy, s = icp_on_plane(model, data_plane, rest, yaw, t_xy, fit.scale, free_scale, tau_m, icp_iterations)
-        out.append((float(np.degrees(turn)),
-                    evaluate_fit(model, data_plane, fit.stable_index, yaw, t_xy, s, tau_m, fit.scale, cams_plane)))
-    return out
+    # turns by a multiple of 360°/fold are the same pose by symmetry
+    turns = np.array([q * np.pi / 2.0 for q in (1, 2, 3) if (q * fold) % 4 != 0])
+    if not len(turns):
+        return []
+    yaws = fit.yaw + turns
+    t_xys = np.array([centre_xy - fit.scale * (_rz(yaw) @ centre_rest)[:2] for yaw in yaws])
+    yaws, t_xys, scales = icp_on_plane_batch(model, data_plane, np.repeat(rest[None], len(turns), axis=0), yaws,
+                                             t_xys, np.full(len(turns), fit.scale), free_scale, tau_m, icp_iterations)
+    return [(float(np.degrees(turn)), evaluate_fit(model, data_plane, fit.stable_index, float(yaw), t_xy, float(s),
+                                                   tau_m, fit.scale, cams_plane))
+            for turn, yaw, t_xy, s in zip(turns, yaws, t_xys, scales)]
