@@ -420,7 +420,8 @@ def write_report(path: Path, results: list, n_scenes: int, tracked: list[dict] =
               "turned surface lies within the noise of the cloud (ADD-S ≤ 3 mm): the fitter reports such ties as "
               "'yaw ambiguous' warnings rather than a precise yaw. 'missed' objects are kept as unknown objects "
               "with a bounding box. s / cluster is wall time over all clusters (including unknown ones) on the "
-              "shared 2-core machine, which was also running other jobs (load average ≈ 7) during the run.", ""]
+              f"2-core machine (1-minute load average {os.getloadavg()[0]:.1f} when this table was written; "
+              "the benchmark itself keeps both cores busy at times).", ""]
     for name, r in results:
         if r["failures"] or r["outliers"]:
             lines.append(f"- {name}: misses/wrong (truth, fit, surface points): {r['failures']}; "
