@@ -125,16 +125,11 @@ def surface_coverage(model: GalleryModel, rest_from_mesh: np.ndarray, inliers_me
     return float(np.mean(np.isfinite(d)))
 
 
-def to_mesh_frame(points_plane: np.ndarray, p_from_o: np.ndarray) -> np.ndarray:
-    """Inverse of a similarity (s·R, t) without a general matrix inverse: (p − t)·R / s."""
-    lin = p_from_o[:3, :3]
-    return (points_plane - p_from_o[:3, 3]) @ lin / float(lin[:, 0] @ lin[:, 0])
-
-
-def _to_mesh_frames(rests: np.ndarray, yaw: np.ndarray, t_xy: np.ndarray, scale: np.ndarray,
-                    points_plane: np.ndarray) -> np.ndarray:
-    """`to_mesh_frame` of the points under many poses at once: (S, N, 3) for S poses (rest 4×4, yaw, t_xy,
-    scale) of N points. Built one pose at a time, the matrices took a fifth of a free-scale fit."""
+def to_mesh_frames(rests: np.ndarray, yaw: np.ndarray, t_xy: np.ndarray, scale: np.ndarray,
+                   points_plane: np.ndarray) -> np.ndarray:
+    """The inverse of `plane_from_object` applied to plane-frame points under many poses at once: (S, N, 3) for S
+    poses (rest 4×4, yaw, t_xy, scale) of N points. Built one pose at a time, the matrices took a fifth of a
+    free-scale fit."""
     rel = points_plane[None, :, :].repeat(len(yaw), axis=0)
     rel[:, :, :2] -= t_xy[:, None, :]
     c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
@@ -174,7 +169,7 @@ def icp_on_plane_batch(model: GalleryModel, data: np.ndarray, rests: np.ndarray,
         a_idx = np.flatnonzero(active)
         if not len(a_idx):
             break
-        mesh = _to_mesh_frames(rests[a_idx], yaw[a_idx], t_xy[a_idx], scale[a_idx], data)
+        mesh = to_mesh_frames(rests[a_idx], yaw[a_idx], t_xy[a_idx], scale[a_idx], data)
         dist, idx = model.coarse_tree.query(mesh.reshape(-1, 3), distance_upper_bound=8.0 * tau_m)
         dist = dist.reshape(len(a_idx), -1) * (scale[a_idx] / ref_scale[a_idx])[:, None]
         idx = np.minimum(idx.reshape(len(a_idx), -1), n_model - 1)  # misses get weight 0 below
@@ -260,12 +255,11 @@ def fit_on_plane(model: GalleryModel, data_plane: np.ndarray, scale: float | Non
                 starts.append((k, float(yaw), centre_xy - s * mid, s))
     if not starts:
         return None
-    k_start = np.array([st[0] for st in starts])
-    mesh_pts = _to_mesh_frames(model.stable_transforms[k_start], np.array([st[1] for st in starts]),
-                               np.array([st[2] for st in starts]), np.array([st[3] for st in starts]),
-                               coarse).reshape(-1, 3)
+    k_start, yaw_start, t_start, scale_start = (np.array(v) for v in zip(*starts))
+    mesh_pts = to_mesh_frames(model.stable_transforms[k_start], yaw_start, t_start, scale_start,
+                              coarse).reshape(-1, 3)
     # every start's points in one query, on both cores: this query was a third of a free-scale fit's time
-    # (the ICP's and the scoring's queries, of a few hundred points each, gain nothing from a second thread)
+    # (the ICP's batched query and the scoring's, of a thousand points or fewer, gain nothing from a second thread)
     d, _ = model.coarse_tree.query(mesh_pts, distance_upper_bound=2.0 * tau_m, workers=2)
     d = np.minimum(d, 2.0 * tau_m).reshape(len(starts), len(coarse))
     coarse_scores = np.clip(1.0 - (d / (2.0 * tau_m)) ** 2, 0.0, None).mean(axis=1)
@@ -276,13 +270,12 @@ def fit_on_plane(model: GalleryModel, data_plane: np.ndarray, scale: float | Non
         icp_data = icp_data[rng.choice(len(icp_data), max_icp_points, replace=False)]
     best: PlaneFit | None = None
     order = np.argsort(-coarse_scores)
-    ref_scale = ref_scale or starts[order[0]][3]
-    chosen = [starts[i] for i in order[:n_refine]]
-    ks = np.array([st[0] for st in chosen])
-    yaws, t_xys, scales = icp_on_plane_batch(model, icp_data, model.stable_transforms[ks],
-                                             np.array([st[1] for st in chosen]), np.array([st[2] for st in chosen]),
-                                             np.array([st[3] for st in chosen]), scale is None, tau_m, icp_iterations)
-    for k, yaw, t_xy, s in zip(ks, yaws, t_xys, scales):
+    ref_scale = ref_scale or float(scale_start[order[0]])
+    chosen = order[:n_refine]
+    yaws, t_xys, scales = icp_on_plane_batch(model, icp_data, model.stable_transforms[k_start[chosen]],
+                                             yaw_start[chosen], t_start[chosen], scale_start[chosen], scale is None,
+                                             tau_m, icp_iterations)
+    for k, yaw, t_xy, s in zip(k_start[chosen], yaws, t_xys, scales):
         k, yaw, s = int(k), float(yaw), float(s)
         if scale_range is not None and not scale_range[0] <= s <= scale_range[1]:
             continue  # the free scale wandered off the plausible sizes
@@ -303,7 +296,8 @@ def evaluate_fit(model: GalleryModel, data_plane: np.ndarray, k: int, yaw: float
     """
     rest = model.stable_transforms[k]
     p_from_o = plane_from_object(rest, yaw, t_xy, scale)
-    data_mesh = to_mesh_frame(data_plane, p_from_o)
+    data_mesh = to_mesh_frames(rest[None], np.array([yaw]), np.asarray(t_xy, dtype=np.float64)[None],
+                               np.array([scale]), data_plane)[0]
     dist_mesh, _ = model.tree.query(data_mesh)
     dist = dist_mesh * (scale / (ref_scale or scale))
     inl = dist < tau_m
