@@ -349,20 +349,13 @@ def fit_gallery(points_xyz, planes: list, gallery: Gallery, cameras: list | None
             # units, converted to metres by one common scale.
             best_total, best_scale, best_second = -1.0, None, None
             share = 0.45 / len(scales)
-            keys, votes = list(first), _votes(first_found, opts)
+            votes = _votes(first_found, opts)
             for n, scale in enumerate(scales):
-                agreed = {i for i, (_, found, obj) in first.items()
-                          if obj.gallery_id is not None and abs(np.log(found[0].fit.scale / scale)) < 0.01}
-                # A scale only one cluster votes for cannot settle that cluster's own ambiguity: at the size its
-                # runner-up implies, the runner-up wins by construction (orbit_960d: a capsule that was a tomato
-                # can or a mustard bottle became the bottle, and the scene 15 % off). It keeps its first answer.
-                voters = _voters(votes, scale)
-                lone = {keys[k] for k in voters} if len(voters) == 1 else set()
+                prog = sub_progress(progress, 0.5 + n * share, 0.5 + (n + 1) * share)
                 # No regrouping here: a union must already fit with its own free scale (at a scale imposed by
                 # other objects, a stray-grown cluster of a look-alike can pass).
-                second = run(scale, sub_progress(progress, 0.5 + n * share, 0.5 + (n + 1) * share),
-                             skip=agreed | lone, regroup=False)
-                second.update({i: first[i] for i in agreed | lone})
+                second = _fits_at_scale(first, scale, votes, lambda skip: run(scale, prog, skip=skip, regroup=False),
+                                        lambda i, view, found: fitter.decide(clusters[i], view, found, True))
                 total = sum(_rank_at(found[0].fit, scales[0], opts.inlier_m)
                             for _, found, obj in second.values() if obj.gallery_id is not None)
                 if total > best_total:
@@ -375,6 +368,35 @@ def fit_gallery(points_xyz, planes: list, gallery: Gallery, cameras: list | None
     progress(1.0, f"{sum(o.gallery_id is not None for o in results.values())} gallery objects, "
                   f"{sum(o.gallery_id is None for o in results.values())} unknown")
     return [results[i] for i in sorted(results)]
+
+
+def _fits_at_scale(first: dict, scale: float, votes: np.ndarray, run_at, decide_sized) -> dict:
+    """Each cluster's (view, candidates, FittedObject) at the consensus `scale`, from the free-scale `first`
+    ones: clusters whose accepted fit is at that scale keep it, the others are fitted again by
+    `run_at(skip)` (it fits every cluster not in `skip` at `scale`). `decide_sized(i, view, candidates)`
+    decides cluster i among some of its free-scale candidates.
+    """
+    keys = list(first)
+    agreed = {i for i, (_, found, obj) in first.items()
+              if obj.gallery_id is not None and abs(np.log(found[0].fit.scale / scale)) < 0.01}
+    # A scale only one cluster votes for cannot settle that cluster's own ambiguity: at the size its
+    # runner-up implies, the runner-up wins by construction (orbit_960d: a capsule that was a tomato
+    # can or a mustard bottle became the bottle, and the scene 15 % off). It keeps its first answer...
+    voters = _voters(votes, scale)
+    lone = {keys[k] for k in voters} if len(voters) == 1 else set()
+    second = run_at(agreed | lone)
+    second.update({i: first[i] for i in agreed | lone})
+    # ...unless another cluster fits at that size by itself: two objects agreeing on a scale is the consensus
+    # the rule waits for. The lone cluster then decides among its own free-scale candidates of that size
+    # (orbit_960d: the foam brick fits at the size the master-chef can's runner-up vote implies; with its
+    # soup-can look-alike refuted by the camera views, the can is the can).
+    if lone and any(obj.gallery_id is not None for i, (_, _, obj) in second.items() if i not in agreed | lone):
+        for i in lone:
+            view, found, _ = first[i]
+            sized = [c for c in found if abs(np.log(c.fit.scale / scale)) < 0.05]
+            if sized:
+                second[i] = (view, sized, decide_sized(i, view, sized))
+    return second
 
 
 def _consensus_scales(per_cluster: list[list[_Candidate]], opts: FitOptions, window: float = 0.05,

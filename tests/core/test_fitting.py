@@ -388,6 +388,38 @@ def test_consensus_offers_every_well_supported_scale_best_first():
     assert _consensus_scales([[]], opts) == []
 
 
+@dataclass
+class _Decided:  # the field the scale consensus reads from a FittedObject
+    gallery_id: str | None
+
+
+def test_a_lone_scale_vote_counts_once_another_object_fits_at_that_size():
+    """Cluster 0's best free-scale match (a look-alike at 1.6) was refuted; its runner-up votes for 1.13, and
+    no other cluster does. At 1.13 it keeps its first answer, unless another cluster fits there by itself:
+    then it decides among its own candidates of that size (and only those)."""
+    from core.fitting import _fits_at_scale, _votes
+    first = {0: ("view0", [_candidate("soup", 1.6, 0.6), _candidate("chef", 1.13, 0.5)], _Decided(None)),
+             1: ("view1", [_candidate("brick", 1.22, 0.5)], _Decided(None))}
+    votes = _votes([found for _, found, _ in first.values()], FitOptions())
+    decided = []
+
+    def decide(i, view, found):
+        decided.append((i, view, [c.entry_id for c in found]))
+        return _Decided(found[0].entry_id)
+
+    def run_at(brick_fits):
+        def run(skip):
+            assert skip == {0}  # the lone voter is not fitted again at the size its runner-up implies
+            return {1: ("view1", [], _Decided("brick" if brick_fits else None))}
+        return run
+
+    alone = _fits_at_scale(first, 1.13, votes, run_at(False), decide)
+    assert alone[0] is first[0] and not decided
+    backed = _fits_at_scale(first, 1.13, votes, run_at(True), decide)
+    assert decided == [(0, "view0", ["chef"])]
+    assert backed[0][2].gallery_id == "chef" and backed[1][2].gallery_id == "brick"
+
+
 def test_fits_at_different_scales_are_ranked_by_residuals_in_scene_units():
     from core.fitting import _rank_at
     tau = 0.006
