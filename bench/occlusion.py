@@ -10,9 +10,9 @@ holdouts in a separate scene at the same resolution and samples. Probes are came
 bounces on the catchers), so the alpha is the probe's own visibility; probes whose silhouettes could
 touch are rendered in different passes, so they never hide each other.
 
-Physics: cubes dropped onto a free spot of the table and onto each object (`rigid_bodies.simulate` with
-the product's passive proxies); rest height against the true table top, penetration into the true meshes
-over every frame. Preview: `preview.render_preview` on the demo clip upscaled to 960×540 and looped to 90
+Physics: cubes dropped onto a free spot of the table and onto each object, each in its own simulation
+(`rigid_bodies.simulate` with the product's passive proxies); rest height against the true table top,
+penetration into the true meshes over every frame. Preview: `preview.render_preview` on the demo clip upscaled to 960×540 and looped to 90
 frames.
 
 Run: `python bench/occlusion.py [--quick] [--clip DIR ...]` (clips from tools/gen_clip.py with meshes/).
@@ -440,19 +440,29 @@ def evaluate_physics(bpy, mods, scene, applied, truth: Truth, kinds: dict, solid
         centre = 0.5 * (obj.vertices.min(axis=0) + obj.vertices.max(axis=0))
         drops.append((f"onto {obj.name} ({kinds[obj.name]})", obj.name,
                       np.array([centre[0], centre[1], top[2] + DROP_HEIGHT_M])))
-    cubes = []
-    for i, (label, _, start_gt) in enumerate(drops):
-        start_est = est_from_gt[:3, :3] @ start_gt + est_from_gt[:3, 3]
-        cubes.append(add_cube(bpy, f"Drop {i}", start_est, edge_est, virtual))
-    engine = mods["rigid_bodies"].simulate(scene, applied.passive_bodies)
     gt_from_est = invert_rigid(est_from_gt)
     local = box_samples(edge_est / 2, 5)
     corners = box_samples(edge_est / 2, 2)
-    paths = {c.name: [] for c in cubes}
-    for frame in range(scene.frame_start, scene.frame_end + 1):
-        scene.frame_set(frame)
-        for c in cubes:
-            paths[c.name].append(gt_from_est @ np.array(c.matrix_world))
+    # One drop per simulation: cubes dropped onto neighbouring objects must not knock each other off. The
+    # dropped ones wait outside the Virtual collection (kept, with their keys, for the preview).
+    waiting = bpy.data.collections.new("Dropped cubes")
+    scene.collection.children.link(waiting)
+    cubes, paths = [], {}
+    for i, (label, _, start_gt) in enumerate(drops):
+        start_est = est_from_gt[:3, :3] @ start_gt + est_from_gt[:3, 3]
+        cube = add_cube(bpy, f"Drop {i}", start_est, edge_est, virtual)
+        engine = mods["rigid_bodies"].simulate(scene, applied.passive_bodies)
+        paths[cube.name] = []
+        for frame in range(scene.frame_start, scene.frame_end + 1):
+            scene.frame_set(frame)
+            paths[cube.name].append(gt_from_est @ np.array(cube.matrix_world))
+        virtual.objects.unlink(cube)
+        waiting.objects.link(cube)
+        cubes.append(cube)
+    for cube in cubes:
+        waiting.objects.unlink(cube)
+        virtual.objects.link(cube)
+    bpy.data.collections.remove(waiting)
     out = []
     for (label, obj_name, start_gt), cube in zip(drops, cubes):
         poses = paths[cube.name]
