@@ -12,8 +12,8 @@ touch are rendered in different passes, so they never hide each other.
 
 Physics: cubes dropped onto a free spot of the table and onto each object, each in its own simulation
 (`rigid_bodies.simulate` with the product's passive proxies); rest height against the true table top,
-penetration into the true meshes over every frame. Preview: `preview.render_preview` on the demo clip upscaled to 960×540 and looped to 90
-frames.
+penetration into the true meshes over every frame. Preview: `preview.render_preview` on the demo clip
+upscaled to 960×540 and looped to 90 frames.
 
 Run: `python bench/occlusion.py [--quick] [--clip DIR ...]` (clips from tools/gen_clip.py with meshes/).
 """

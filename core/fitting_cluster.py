@@ -13,6 +13,11 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 
+#: Support residue (`is_support_residue`): the median and 95th-percentile heights above the plane in plane
+#: tolerances, and the least width over that top height.
+RESIDUE_MEDIAN, RESIDUE_TOP, RESIDUE_ASPECT = 2.0, 4.0, 10.0
+
+
 @dataclass
 class SupportPlane:
     normal: np.ndarray  # unit, pointing up (normal · up > 0)
@@ -219,11 +224,26 @@ def find_clusters(points: np.ndarray, planes: list, up: np.ndarray, metric: bool
     clusters = ClusterList(candidates=cand, link=radius)
     for g in euclidean_clusters(sub, radius, min_points):
         support = find_support(sub[g], horizontal)
-        if support is None or _cuts_through(sub[g], support, horizontal):
-            clusters += _split_by_support(cand[g], points, horizontal, radius, min_points, support)
-        else:
-            clusters.append(Cluster(cand[g], support))
+        parts = ([Cluster(cand[g], support)] if support is not None and not _cuts_through(sub[g], support, horizontal)
+                 else _split_by_support(cand[g], points, horizontal, radius, min_points, support))
+        clusters += [c for c in parts if c.support is None or not is_support_residue(points[c.indices], c.support)]
     return clusters
+
+
+def is_support_residue(cluster_points: np.ndarray, support: SupportPlane) -> bool:
+    """Whether a cluster is a patch of its support's own surface rather than an object: hugging the plane
+    (half its points within RESIDUE_MEDIAN tolerances of it, nearly all within RESIDUE_TOP) and RESIDUE_ASPECT
+    times as wide as it is high. A plane fitted a little tilted over a wide table leaves such a slab, a few
+    millimetres up over much of the table (orbit_960: 455 points, 77 × 20 cm); made an unknown object, its
+    holdout would cut the feet off virtual objects standing there. A real object that thin hides nothing."""
+    height = support.height(cluster_points)
+    top = float(np.percentile(height, 95))
+    if np.median(height) > RESIDUE_MEDIAN * support.tolerance or top > RESIDUE_TOP * support.tolerance:
+        return False
+    axes = support.world_from_plane(cluster_points[0])[:3, :2]
+    uv = cluster_points @ axes
+    width = float(np.max(np.percentile(uv, 95, axis=0) - np.percentile(uv, 5, axis=0)))
+    return width >= RESIDUE_ASPECT * max(top, 1e-12)
 
 
 def cluster_boxes(points: np.ndarray, planes: list, up: np.ndarray, metric: bool, min_points: int,

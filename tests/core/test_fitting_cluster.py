@@ -111,3 +111,22 @@ def test_a_table_top_over_the_floor_is_no_object_face():
     # standing on the floor is object-sized: a face of the cabinet
     assert [sp.object_face for sp in all_planes] == [False, False, True]
     assert [sp.label for sp in horizontal] == ["floor", "table"]
+
+
+def test_a_slab_of_table_surface_above_its_plane_is_no_object():
+    """A wide patch of the table's own surface a few millimetres above its fitted plane (a plane fitted a little
+    tilted leaves one) is not an object; a thin real object (2 cm, like lying scissors) and the box are."""
+    rng = np.random.default_rng(3)
+    points, planes, box = _scene(rng)
+    slab = np.column_stack([rng.uniform(0.0, 0.45, 300), rng.uniform(0.1, 0.25, 300),
+                            0.75 + rng.uniform(0.008, 0.016, 300)])
+    thin = np.column_stack([rng.uniform(-0.45, -0.25, 120), rng.uniform(0.0, 0.08, 120),
+                            0.75 + rng.uniform(0.016, 0.022, 120)])
+    start = len(points)
+    points = np.concatenate([points, slab, thin])
+    slab_idx, thin_idx = np.arange(start, start + len(slab)), np.arange(start + len(slab), len(points))
+    clusters = find_clusters(points, planes, np.array([0, 0, 1.0]), metric=True, min_points=20)
+    table = next(c.support for c in clusters if c.support is not None and c.support.label == "table")
+    assert 0.005 < table.tolerance < 0.008  # three sigmas of the table's 2 mm noise, remeasured: the slab is above it
+    held = [np.isin(idx, np.concatenate([c.indices for c in clusters])).mean() for idx in (slab_idx, thin_idx, box)]
+    assert held[0] == 0.0 and held[1] > 0.9 and held[2] > 0.9
