@@ -35,6 +35,9 @@ from .gallery import Gallery, GalleryModel
 from .gallery_symmetry import continuous_axes
 from .progress import CancelFn, ProgressFn, check_cancel, never_cancel, no_progress, sub_progress
 
+#: Scales within ±5 % (in log scale) of each other are one vote, one consensus peak, one size.
+SCALE_WINDOW = 0.05
+
 
 @dataclass
 class FitOptions:
@@ -393,19 +396,19 @@ def _fits_at_scale(first: dict, scale: float, votes: np.ndarray, run_at, decide_
     if lone and any(obj.gallery_id is not None for i, (_, _, obj) in second.items() if i not in agreed | lone):
         for i in lone:
             view, found, _ = first[i]
-            sized = [c for c in found if abs(np.log(c.fit.scale / scale)) < 0.05]
+            sized = [c for c in found if abs(np.log(c.fit.scale / scale)) < SCALE_WINDOW]
             if sized:
                 second[i] = (view, sized, decide_sized(i, view, sized))
     return second
 
 
-def _consensus_scales(per_cluster: list[list[_Candidate]], opts: FitOptions, window: float = 0.05,
-                      max_scales: int = 3, min_share: float = 0.6) -> list[float]:
+def _consensus_scales(per_cluster: list[list[_Candidate]], opts: FitOptions, max_scales: int = 3,
+                      min_share: float = 0.6) -> list[float]:
     """Scene scales (units per metre) that many clusters agree on, best supported first.
 
     Every cluster votes with its top entries that pass the acceptance tests; a scale's support is the sum over
     clusters of their best vote within ±5 %. Wrong entries imply scattered scales, right ones agree. Peaks more
-    than a window apart with at least `min_share` of the best support are all returned: a sparsely seen box can
+    than SCALE_WINDOW apart with at least `min_share` of the best support are all returned: a sparsely seen box can
     vote 8 % off the true scale, and keeping peaks two windows apart dropped the true one beside it (orbit_960d's
     master-chef can).
     """
@@ -414,7 +417,7 @@ def _consensus_scales(per_cluster: list[list[_Candidate]], opts: FitOptions, win
         return []
 
     def support(centre: float) -> tuple[float, np.ndarray]:
-        near = np.abs(v[:, 1] - centre) < window
+        near = np.abs(v[:, 1] - centre) < SCALE_WINDOW
         total, members = 0.0, []
         for k in np.unique(v[near, 0]):
             mine = np.flatnonzero(near & (v[:, 0] == k))
@@ -430,7 +433,7 @@ def _consensus_scales(per_cluster: list[list[_Candidate]], opts: FitOptions, win
         centre = _weighted_median(chosen[:, 1], chosen[:, 2])
         if total < min_share * peaks[0][0] or len(out) == max_scales:
             break
-        if all(abs(centre - c) > window for _, c in out):
+        if all(abs(centre - c) > SCALE_WINDOW for _, c in out):
             out.append((total, centre))
     return [float(np.exp(c)) for _, c in out]
 
@@ -448,9 +451,9 @@ def _votes(per_cluster: list[list[_Candidate]], opts: FitOptions) -> np.ndarray:
     return np.array(votes).reshape(-1, 3)
 
 
-def _voters(votes: np.ndarray, scale: float, window: float = 0.05) -> set[int]:
+def _voters(votes: np.ndarray, scale: float) -> set[int]:
     """The clusters (their `_votes` numbers) with a vote within ±5 % of `scale`."""
-    return {int(k) for k in votes[np.abs(votes[:, 1] - np.log(scale)) < window, 0]}
+    return {int(k) for k in votes[np.abs(votes[:, 1] - np.log(scale)) < SCALE_WINDOW, 0]}
 
 
 def _flag_moving(obj: FittedObject, fitter: _ClusterFitter, cameras: list, moving_observations,
