@@ -252,7 +252,7 @@ class FrontEnd:
                 self.remembered = last
             else:
                 self.remembered = relocalize.describe(self.prev_frame, self.prev_gray)
-            relocalize.snap(self.remembered, *self._prev_positions())
+            relocalize.snap(self.remembered, *self.table.in_frame(self.prev_frame))
         view = self.remembered
         ia, ib = relocalize.match(view, cur)
         if len(ia):
@@ -272,11 +272,6 @@ class FrontEnd:
             self.result.lost_frames.append(view.frame)
             self.remembered = None
         self.described = ([v for v in self.described if v.frame != frame] + [cur])[-self.described_views:]
-
-    def _prev_positions(self) -> tuple[np.ndarray, np.ndarray]:
-        ids, frames, xy = self.table.arrays()
-        sel = frames == self.prev_frame
-        return xy[sel], ids[sel]
 
     def _continue(self, frame, bgr, view, cur, ia, ib) -> None:
         """Matched features continue the view's tracks here (or start one at the view's frame)."""
