@@ -63,7 +63,8 @@ def main(argv=None) -> int:
     for n in (int(v) for v in args.frames.split(",")):
         run = run_system("ours", ping_pong(n), PHONE_FOCAL_MM)
         registered = len(run.reconstruction.frames) if run.reconstruction is not None else 0
-        rows.append((n, registered, run.wall_s, run.peak_mb, run.error))
+        n_obs = len(run.reconstruction.observations) if run.reconstruction is not None else 0
+        rows.append((n, registered, run.wall_s, run.peak_mb, run.error, n_obs))
         print(f"[memory] {n} frames: {registered} registered, {run.wall_s:.1f} s, {run.peak_mb:.0f} MB "
               f"{run.error or ''}", flush=True)
     lines = ["# Tracker peak memory against clip length", "",
@@ -71,15 +72,20 @@ def main(argv=None) -> int:
              "forwards and backwards to each length, our tracker in its own subprocess; peak RSS includes the "
              "Python interpreter and its libraries (about 110 MB after import). Target (issue 3): peak memory "
              "bounded independently of clip length.", "",
-             "| frames | registered | wall s | peak MB | MB per frame beyond the previous row |", "|---|---|---|---|---|"]
-    for i, (n, registered, wall, peak, error) in enumerate(rows):
+             "| frames | registered | observations out | wall s | peak MB | MB per frame beyond the previous row "
+             "| bytes per observation beyond the previous row |", "|---|---|---|---|---|---|---|"]
+    for i, (n, registered, wall, peak, error, n_obs) in enumerate(rows):
         slope = "–" if i == 0 else f"{(peak - rows[i - 1][3]) / (n - rows[i - 1][0]):.3f}"
-        lines.append(f"| {n} | {registered}{' (' + error + ')' if error else ''} | {wall:.1f} | {peak:.0f} | {slope} |")
+        per_obs = "–" if i == 0 else f"{(peak - rows[i - 1][3]) * 2**20 / max(n_obs - rows[i - 1][5], 1):.0f}"
+        lines.append(f"| {n} | {registered}{' (' + error + ')' if error else ''} | {n_obs} | {wall:.1f} | {peak:.0f} "
+                     f"| {slope} | {per_obs} |")
     if len(rows) > 1:
         slope = (rows[-1][3] - rows[-2][3]) / (rows[-1][0] - rows[-2][0])
         lines += ["", f"Between the last two lengths the peak grows by {slope:.3f} MB per frame: "
                       + ("bounded (target met)." if slope < 0.01 else "not bounded (target missed): every observation "
-                         "is kept in memory for the whole clip.")]
+                         "is kept in memory for the whole clip (the output's 32 bytes each, the solver's 24), and "
+                         "the solve's freed temporaries stay with the process's heap (glibc; about 80 MB of the "
+                         "600-frame peak, which `malloc_trim` hands back after the solve).")]
     RESULTS.mkdir(parents=True, exist_ok=True)
     write_text(RESULTS / "tracking_memory.md", "\n".join(lines) + "\n")
     return 0

@@ -57,7 +57,7 @@ def _static_error_px(P: np.ndarray, xy: np.ndarray) -> float:
     """Median reprojection error of the best single 3D point (DLT) for one track; inf if behind."""
     A = np.concatenate([xy[:, 0, None] * P[:, 2] - P[:, 0], xy[:, 1, None] * P[:, 2] - P[:, 1]])
     A /= np.linalg.norm(A, axis=1, keepdims=True)
-    X = np.linalg.svd(A)[2][-1]
+    X = np.linalg.svd(A, full_matrices=False)[2][-1]  # not the (2n)² U of a long track
     proj = P @ X
     if np.any(proj[:, 2] * np.sign(X[3] or 1.0) <= 0):
         return float("inf")  # no point in front of every camera explains it

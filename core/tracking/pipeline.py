@@ -88,6 +88,7 @@ def track(info: FootageInfo, options: TrackOptions | None = None, progress=no_pr
         settings = MapperSettings(opt.max_reprojection_px, opt.min_triangulation_angle_deg, opt.min_init_angle_deg,
                                   refine_focal, refine_distortion, bundle_all_frames=opt.bundle_all_frames)
         m = solve_full(obs, cam, keyframes, init, settings, solve_progress, should_cancel, warnings)
+        m.xy_und = None  # solved: the output's copy of every observation is built next, this one is not needed
         rec = _full_reconstruction(m, fe, scale, info)
         moving = moving_tracks(m.obs, m.poses, m.cam, m.point_of_track >= 0)
         if len(moving):
