@@ -173,13 +173,13 @@ def test_a_look_alike_of_another_size_is_not_fitted_outside_the_scale_range(gall
     box to it (and would rescale the scene by 2.4); with the oriented scene's plausible range it stays unknown."""
     rng = np.random.default_rng(4)
     gel = gallery.load_model("ycbgelatinbox")
-    big = _pose(gel, 0, 30.0, (0.1, 0.1))
-    big[:3, :3] *= 2.4
+    big = _pose(gel, 0, 30.0, (0.05, 0.05))
+    big[:3] *= 2.4  # about the floor's origin: it still rests on the floor
     points, planes = _scene([(gel.points, big, 300)], rng)
     options = FitOptions(entries=["ycbgelatinbox"])
     free = fit_gallery(points, planes, gallery, scale_known=False, options=options)
     assert [f.gallery_id for f in free] == ["ycbgelatinbox"]
-    assert free[0].scale_m_per_unit == pytest.approx(1 / 2.4, rel=0.1)  # the look-alike sets the scene 2.4x off
+    assert free[0].scale_m_per_unit == pytest.approx(1 / 2.4, rel=0.03)  # the look-alike sets the scene 2.4x off
     options.scale_range = (1 / 1.6, 1.6)
     bounded = fit_gallery(points, planes, gallery, scale_known=False, options=options)
     assert [f.gallery_id for f in bounded] == [None]
