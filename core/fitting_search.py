@@ -210,6 +210,23 @@ def icp_on_plane_batch(model: GalleryModel, data: np.ndarray, rests: np.ndarray,
     return yaw, t_xy, scale
 
 
+def _distinct_starts(order: np.ndarray, k: np.ndarray, yaw: np.ndarray, scale: np.ndarray, n: int,
+                     yaw_tol: float) -> np.ndarray:
+    """The n best starts (`order`: best first) that are not within a yaw step of a quarter turn of a better one
+    on the same rest and scale. The winner's quarter turns are refitted anyway (`turned_alternatives`); as
+    separate starts they filled the refinement with one hypothesis (a box's yaws 105° and 285°), and the demo
+    clip's cracker box was fitted on 2 of 6 random streams."""
+    chosen: list[int] = []
+    for i in order.tolist():
+        turn = np.abs((yaw[i] - yaw[chosen] + np.pi / 4.0) % (np.pi / 2.0) - np.pi / 4.0)
+        same = (k[chosen] == k[i]) & (np.abs(np.log(scale[i] / scale[chosen])) < 0.05) & (turn <= yaw_tol * 1.001)
+        if not same.any():
+            chosen.append(i)
+            if len(chosen) == n:
+                break
+    return np.array(chosen, dtype=np.int64)
+
+
 def fit_on_plane(model: GalleryModel, data_plane: np.ndarray, scale: float | None, tau_m: float,
                  yaw_step_deg: float = 15.0, n_refine: int = 4, icp_iterations: int = 12,
                  max_coarse_points: int = 100, max_icp_points: int = 250, min_coarse_score: float = 0.12,
@@ -271,7 +288,7 @@ def fit_on_plane(model: GalleryModel, data_plane: np.ndarray, scale: float | Non
     best: PlaneFit | None = None
     order = np.argsort(-coarse_scores)
     ref_scale = ref_scale or float(scale_start[order[0]])
-    chosen = order[:n_refine]
+    chosen = _distinct_starts(order, k_start, yaw_start, scale_start, n_refine, np.radians(yaw_step_deg))
     yaws, t_xys, scales = icp_on_plane_batch(model, icp_data, model.stable_transforms[k_start[chosen]],
                                              yaw_start[chosen], t_start[chosen], scale_start[chosen], scale is None,
                                              tau_m, icp_iterations)

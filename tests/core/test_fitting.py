@@ -11,7 +11,7 @@ from core.camera import Intrinsics
 from core.errors import Cancelled
 from core.fitting import FitOptions, _fewer_blocked_z, fit_gallery, scene_scale_m_per_unit
 from core.fitting_cluster import cluster_radius, find_clusters, object_points
-from core.fitting_search import plane_from_object, surface_coverage
+from core.fitting_search import _distinct_starts, plane_from_object, surface_coverage
 from core.fitting_verify import free_space_violations
 from core.gallery import Gallery
 from core.gallery_symmetry import rotation_error_deg
@@ -99,6 +99,19 @@ def test_known_scale_fits_exact_poses_with_noise_and_outliers(gallery):
     report = by_id["ycbpowerdrill"].to_report()
     assert set(report) >= {"gallery_id", "world_from_object", "score", "inlier_ratio", "residual_m", "points", "bbox"}
     assert np.array(report["world_from_object"]).shape == (4, 4) and report["bbox"] is None
+
+
+def test_refinement_starts_skip_quarter_turns_of_a_better_start():
+    """The winner's quarter turns are refitted anyway: a start a quarter or half turn (± a yaw step) from a better
+    one on the same rest and scale is skipped; another rest, another scale or an eighth turn is not."""
+    step = np.radians(15.0)
+    yaw = np.radians([105.0, 285.0, 195.0, 120.0, 150.0, 105.0, 105.0, 80.0])
+    k = np.array([1, 1, 1, 1, 1, 0, 1, 1])
+    scale = np.array([1.1, 1.1, 1.1, 1.1, 1.1, 1.1, 1.3, 1.1])
+    order = np.arange(8)
+    assert _distinct_starts(order, k, yaw, scale, 4, step).tolist() == [0, 4, 5, 6]
+    assert _distinct_starts(order, k, yaw, scale, 8, step).tolist() == [0, 4, 5, 6, 7]
+    assert _distinct_starts(order[::-1], k, yaw, scale, 2, step).tolist() == [7, 6]
 
 
 def test_an_object_split_into_two_clusters_is_fitted_whole(gallery):
