@@ -29,14 +29,12 @@ from .camera import invert_rigid
 from .errors import GalleryError, PointCloudError
 from .fitting_cluster import Cluster, box_corners, find_clusters
 from .fitting_regroup import Regrouping
-from .fitting_search import PlaneFit, evaluate_fit, fit_on_plane, icp_on_plane, truncated_score, turned_alternatives
+from .fitting_search import (SCALE_WINDOW, PlaneFit, evaluate_fit, fit_on_plane, icp_on_plane, truncated_score,
+                             turned_alternatives)
 from .fitting_verify import free_space_violations, moving_frames
 from .gallery import Gallery, GalleryModel
 from .gallery_symmetry import continuous_axes
 from .progress import CancelFn, ProgressFn, check_cancel, never_cancel, no_progress, sub_progress
-
-#: Scales within ±5 % (in log scale) of each other are one vote, one consensus peak, one size.
-SCALE_WINDOW = 0.05
 
 
 @dataclass

@@ -210,6 +210,10 @@ def icp_on_plane_batch(model: GalleryModel, data: np.ndarray, rests: np.ndarray,
     return yaw, t_xy, scale
 
 
+#: Scales within ±5 % (in log scale) of each other are one size: one vote, one consensus peak, one start.
+SCALE_WINDOW = 0.05
+
+
 def _distinct_starts(order: np.ndarray, k: np.ndarray, yaw: np.ndarray, scale: np.ndarray, n: int,
                      yaw_tol: float) -> np.ndarray:
     """The n best starts (`order`: best first) that are not within a yaw step of a quarter turn of a better one
@@ -219,7 +223,8 @@ def _distinct_starts(order: np.ndarray, k: np.ndarray, yaw: np.ndarray, scale: n
     chosen: list[int] = []
     for i in order.tolist():
         turn = np.abs((yaw[i] - yaw[chosen] + np.pi / 4.0) % (np.pi / 2.0) - np.pi / 4.0)
-        same = (k[chosen] == k[i]) & (np.abs(np.log(scale[i] / scale[chosen])) < 0.05) & (turn <= yaw_tol * 1.001)
+        same_size = np.abs(np.log(scale[i] / scale[chosen])) < SCALE_WINDOW
+        same = (k[chosen] == k[i]) & same_size & (turn <= yaw_tol * 1.001)  # 1.001: a step's rounding
         if not same.any():
             chosen.append(i)
             if len(chosen) == n:

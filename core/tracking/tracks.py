@@ -53,10 +53,12 @@ class TrackTable:
 
     def in_frame(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
         """(xy, track ids) of the observations in one frame (a re-found track may appear twice)."""
-        parts = [(xy[frames == frame], ids[frames == frame]) for ids, frames, xy in self._filled()]
-        if not parts:
-            return np.zeros((0, 2), np.float32), np.zeros(0, np.int32)
-        return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+        xy_parts, id_parts = [np.zeros((0, 2), np.float32)], [np.zeros(0, np.int32)]
+        for ids, frames, xy in self._filled():
+            here = frames == frame
+            xy_parts.append(xy[here])
+            id_parts.append(ids[here])
+        return np.concatenate(xy_parts), np.concatenate(id_parts)
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(track ids, frames, xy) of every observation, sorted by frame then track id; one row per pair."""
