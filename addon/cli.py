@@ -86,7 +86,8 @@ def build_parser() -> argparse.ArgumentParser:
     ga.add_argument("--up", choices=("X", "Y", "Z", "-X", "-Y", "-Z"),
                     help="up axis of the file (default: Y for glTF/GLB, else Z)")
     ga.add_argument("--replace", action="store_true", help="rebuild an entry that already exists")
-    ga.add_argument("--symmetry", default="none", help="none | n-fold:AXIS:N | rotational:AXIS")
+    ga.add_argument("--symmetry", default="none",
+                    help="none | n-fold:AXIS:N | rotational:AXIS, comma-separated (AXIS: X, Y, Z or a direction x/y/z)")
     for name, helptext in (("list", "list the entries"), ("check", "verify every file and hash")):
         gp = gsub.add_parser(name, help=helptext)
         gp.add_argument("--gallery", metavar="DIR", required=True)

@@ -40,7 +40,8 @@ class AR_SCENE_OT_gallery_add(bpy.types.Operator):
     up: bpy.props.EnumProperty(name="Up Axis", default="Z", description="Which axis of the object points up",
                                items=[(a, a, f"{a} is up") for a in ("Z", "Y", "X", "-Z", "-Y", "-X")])
     symmetry: bpy.props.StringProperty(name="Symmetry", default="none",
-                                       description="none, n-fold:AXIS:N (e.g. n-fold:Z:4) or rotational:AXIS")
+                                       description="none, n-fold:AXIS:N (e.g. n-fold:Z:4) or rotational:AXIS; "
+                                                   "AXIS is X, Y, Z or a direction x/y/z")
     replace: bpy.props.BoolProperty(name="Replace", default=False, description="Rebuild entries that already exist")
 
     @classmethod

@@ -235,6 +235,38 @@ def test_symmetry_encoding():
         parse_symmetry("n-fold:Z:1")
 
 
+def test_symmetry_axis_may_be_a_direction():
+    from core.gallery_symmetry import normalise_symmetry
+    assert normalise_symmetry("n-fold:-0.6/-0.8/0:2") == "n-fold:0.6/0.8/0:2"  # a turn about -a is one about a
+    assert normalise_symmetry("rotational:0/0/3") == "rotational:Z"
+    (kind, axis, order), = parse_symmetry("n-fold:1/1/0:2")
+    np.testing.assert_allclose(axis, [2 ** -0.5, 2 ** -0.5, 0.0])
+    flip = trimesh.transformations.rotation_matrix(np.pi, [1, 1, 0])[:3, :3]
+    assert rotation_error_deg(flip, np.eye(3), "n-fold:1/1/0:2") < 1e-6
+    assert rotation_error_deg(flip, np.eye(3), "n-fold:X:2") == pytest.approx(90.0, abs=1e-6)
+    for bad in ("n-fold:0/0/0:2", "n-fold:1/2:2", "rotational:1/x/0", "n-fold:nan/0/1:2"):
+        with pytest.raises(GalleryError):
+            parse_symmetry(bad)
+
+
+def test_detected_symmetry_follows_a_box_that_is_not_aligned_with_its_file(tmp_path):
+    """A box turned 40° about Z in its file is still a box: its half turns about its own horizontal axes are found."""
+    from scipy.spatial import cKDTree
+    from core.gallery_symmetry import detect_symmetry
+    box = trimesh.creation.box((0.03, 0.08, 0.06))
+    box.apply_transform(trimesh.transformations.rotation_matrix(np.radians(40.0), [0, 0, 1]))
+    samples, _ = trimesh.sample.sample_surface(box, 20000, seed=0)
+    found = parse_symmetry(detect_symmetry(samples, cKDTree(samples), np.zeros(3), 0.0015))
+    axes = [a for kind, a, order in found if kind == "n-fold" and order == 2]
+    own = [trimesh.transformations.rotation_matrix(np.radians(40.0), [0, 0, 1])[:3, :3] @ e for e in np.eye(3)]
+    assert any(abs(a @ own[2]) > 0.999 for a in axes)  # Z, as before
+    assert any(abs(a @ own[0]) > 0.999 or abs(a @ own[1]) > 0.999 for a in axes)  # one of its turned axes
+    assert not any(abs(a @ [1.0, 0.0, 0.0]) > 0.99 for a in axes)  # the file's X is no symmetry axis of it
+    for a in axes:  # every term found is a true symmetry
+        turned = samples @ trimesh.transformations.rotation_matrix(np.pi, a)[:3, :3].T
+        assert np.mean(cKDTree(samples).query(turned)[0]) < 0.0015
+
+
 def test_solid_interior_is_the_solid_eroded_by_a_depth():
     from core.gallery_mesh import SolidGrid
     occupied = np.zeros((12, 12, 12), bool)
