@@ -262,11 +262,7 @@ class _ClusterFitter:
             warnings.append(f"yaw ambiguous: {model.entry.id} turned by {', '.join(f'{d}°' for d in ties)} about "
                             "the vertical fits the points almost as well")
         if turn in checks:
-            # Turns are compared on every sight line through them (an edge clipped by both cancels out); the
-            # pose kept is rejected only on sight lines passing clearly inside it (`free_space_violations`).
-            passing, blocked = free_space_violations(model, world_from_object, self.points, cluster.indices,
-                                                     self.cameras, self.observations, 2.0 * o.inlier_m,
-                                                     graze_m=o.inlier_m, rng=np.random.default_rng(o.seed))
+            passing, blocked = checks[turn]
             if blocked >= max(o.min_blocked, o.max_blocked_ratio * passing):
                 return _unknown(self.points, cluster.indices, cluster, [
                     f"best match {best.entry_id} would hide {blocked} of {passing} points the cameras saw behind it "

@@ -4,9 +4,6 @@ A point the cameras saw *through* the place where the fit puts a solid object co
 observation (point, frame) whose sight line from the camera crosses the object's bounding sphere, march the ray
 through the entry's solid voxels (mesh frame) and count the points seen clearly behind its first solid voxel.
 Targets inside the solid or within the margin of its surface are skipped: noisy points of the object itself.
-A sight line must also pass `graze_m` deep inside the solid to count: one that only clips an edge is within the
-fit's own uncertainty and the voxels' size (the demo's cracker box, rightly fitted, had 10 % of its sight lines
-clip a corner by 4-7 mm, from a dozen table points tracked over many frames, and was rejected on some seeds).
 """
 from __future__ import annotations
 
@@ -18,8 +15,7 @@ from .gallery import GalleryModel
 
 def free_space_violations(model: GalleryModel, world_from_object: np.ndarray, points_world: np.ndarray,
                           own_points: np.ndarray, cameras: list, observations: np.ndarray, margin_m: float,
-                          graze_m: float = 0.0, max_rays: int = 4000,
-                          rng: np.random.Generator | None = None) -> tuple[int, int]:
+                          max_rays: int = 4000, rng: np.random.Generator | None = None) -> tuple[int, int]:
     """(sight lines that pass the object, of which seen through it). `own_points` are skipped (they lie on it)."""
     obs = np.asarray(observations)
     if obs.ndim != 2 or len(obs) == 0:
@@ -65,7 +61,7 @@ def free_space_violations(model: GalleryModel, world_from_object: np.ndarray, po
     along = np.einsum("ij,ij->i", centre - o, direction)
     t_min = np.maximum(along - radius, 0.0)
     t_max = np.maximum(np.minimum(along + radius, length - margin_m), t_min)
-    first = model.solid.interior(graze_m).first_hit(o, direction, t_min, t_max)
+    first = model.solid.first_hit(o, direction, t_min, t_max)
     return int(len(o)), int(np.sum(first < length - margin_m))
 
 

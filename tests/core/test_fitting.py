@@ -375,28 +375,6 @@ def test_free_space_ignores_points_on_or_in_the_object(gallery):
     assert passing == 40 and blocked == 40
 
 
-def test_free_space_graze_depth_lets_sight_lines_clip_an_edge(gallery):
-    """A sight line that clips the object's side by less than graze_m is within the fit's uncertainty; one
-    passing well inside it is still seen through it."""
-    box = gallery.load_model("ycbgelatinbox")
-    world_from_object = _pose(box, 0, 0.0, (0.0, 0.0))
-    world = trimesh.transform_points(box.points, world_from_object)
-    centre = trimesh.transform_points(box.center[None], world_from_object)[0]
-    camera_y, behind_y = -0.5, 0.3
-    cameras = [_camera_looking_along_y(camera_y, centre[2])]
-    side_x = float(world[:, 0].max())
-    counts = {}
-    for depth_m in (0.004, 0.02):
-        # the ray from the camera (x = 0) to the point crosses the box's near face at x = side_x - depth_m
-        near_y = float(world[:, 1].min())
-        x = (side_x - depth_m) * (behind_y - camera_y) / (near_y - camera_y)
-        points = np.array([[x, behind_y, centre[2]]])
-        observations = np.array([[0, 1, 0.0, 0.0]])
-        counts[depth_m] = [free_space_violations(box, world_from_object, points, np.array([], dtype=int), cameras,
-                                                 observations, 0.012, graze_m=g)[1] for g in (0.0, 0.006)]
-    assert counts[0.004] == [1, 0]
-    assert counts[0.02] == [1, 1]
-
 def _candidate(entry, scale, rank, dist_units=None):
     from core.fitting import _Candidate
     from core.fitting_search import PlaneFit
