@@ -415,10 +415,11 @@ def write_report(path: Path, results: list, n_scenes: int, tracked: list[dict] =
               "distractors, ≤ 2 s per cluster.", "",
               "Reading the table: 'identified' counts gallery objects fitted to the right entry; 'within' counts those "
               "also inside all three pose targets. Rotation error is measured up to the declared symmetry and the "
-              "near-symmetries the gallery detects in each mesh (`detected_symmetry`). The objects over a target "
-              "(listed below) are nearly all 90°/180° turns of the two near-box shapes (foam brick, gelatin box) whose "
-              "turned surface lies within the noise of the cloud (ADD-S ≤ 3 mm): the fitter reports such ties as "
-              "'yaw ambiguous' warnings rather than a precise yaw. 'missed' objects are kept as unknown objects "
+              "near-symmetries the gallery detects in each mesh (`detected_symmetry`: turns about the mesh's axes and "
+              "about the axes of its minimum-volume box under which the surface moves less than the noise of a sparse "
+              "cloud, e.g. the half turns of the gelatin box and foam brick). The objects over a target are listed "
+              "below: on the thin clouds, flipped scissors (their blades' two sides) and a few poses 5–8° off. "
+              "'missed' objects are kept as unknown objects "
               "with a bounding box. s / cluster is wall time over all clusters (including unknown ones) on the "
               f"2-core machine (1-minute load average {os.getloadavg()[0]:.1f} when this table was written; "
               "the benchmark itself keeps both cores busy at times).", ""]
