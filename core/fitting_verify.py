@@ -4,10 +4,6 @@ A point the cameras saw *through* the place where the fit puts a solid object co
 observation (point, frame) whose sight line from the camera crosses the object's bounding sphere, march the ray
 through the entry's solid voxels (mesh frame) and count the points seen clearly behind its first solid voxel.
 Targets inside the solid or within the margin of its surface are skipped: noisy points of the object itself.
-The voxels count a cell as solid where it holds scan surface, so the solid stands up to a voxel (6-7 mm on a
-20 cm box) outside the surface: a sight line counts only where it also passes behind the surface itself
-(`_enters_surface`). Rightly fitted objects had 5-10 % of their sight lines blocked by that shell alone: table
-points seen just past their silhouette.
 """
 from __future__ import annotations
 
@@ -66,27 +62,7 @@ def free_space_violations(model: GalleryModel, world_from_object: np.ndarray, po
     t_min = np.maximum(along - radius, 0.0)
     t_max = np.maximum(np.minimum(along + radius, length - margin_m), t_min)
     first = model.solid.first_hit(o, direction, t_min, t_max)
-    hit = np.flatnonzero(first < length - margin_m)
-    blocked = _enters_surface(model, o[hit], direction[hit], first[hit], t_max[hit])
-    return int(len(o)), int(np.sum(blocked))
-
-
-def _enters_surface(model: GalleryModel, o: np.ndarray, direction: np.ndarray, t_start: np.ndarray,
-                    t_end: np.ndarray) -> np.ndarray:
-    """Whether each ray, marched from t_start to t_end, reaches a point inside the solid and behind the scan
-    surface (against its nearest sample's outward normal) or deeper than a voxel from it."""
-    if not len(o):
-        return np.zeros(0, bool)
-    step = 0.25 * model.solid.pitch
-    n = int(np.ceil(np.max(t_end - t_start) / step)) + 1
-    t = np.minimum(t_start[:, None] + step * np.arange(n)[None], t_end[:, None])
-    p = (o[:, None] + direction[:, None] * t[..., None]).reshape(-1, 3)
-    inside = model.solid.contains(p)
-    dist, i = model.tree.query(p[inside])
-    normal = model.outward_normals[i]
-    behind = np.einsum("ij,ij->i", p[inside] - model.points[i], normal) < 0.0
-    inside[inside] = behind | ~normal.any(axis=1) | (dist > model.solid.pitch)
-    return inside.reshape(len(o), n).any(axis=1)
+    return int(len(o)), int(np.sum(first < length - margin_m))
 
 
 def moving_frames(corners_world: np.ndarray, cameras: list, moving_observations: np.ndarray,

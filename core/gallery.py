@@ -160,16 +160,6 @@ class GalleryModel:
         return cKDTree(self.points)
 
     @cached_property
-    def outward_normals(self) -> np.ndarray:
-        """The sample normals turned to point out of the solid; zero where a voxel either side is solid too (a
-        part thinner than the voxels), so that the solid alone decides there."""
-        step = self.normals * self.solid.pitch
-        out_plus = ~self.solid.contains(self.points + step)
-        out_minus = ~self.solid.contains(self.points - step)
-        sign = np.where(out_plus & ~out_minus, 1.0, np.where(out_minus & ~out_plus, -1.0, 0.0))
-        return self.normals * sign[:, None]
-
-    @cached_property
     def coarse_points(self) -> np.ndarray:
         return self.points[::COARSE_STEP]
 
