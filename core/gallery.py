@@ -112,6 +112,8 @@ class GalleryEntry:
         """One line for `gallery list`."""
         ext = " × ".join(f"{e * 100:.1f}" for e in self.extents_m)
         sym = "" if self.symmetry == "none" else f"  symmetry {self.symmetry}"
+        if self.detected_symmetry != "none":
+            sym += f"  looks alike under {self.detected_symmetry}"
         return (f"{self.id:<24} {self.name!r:<26} {ext} cm  {self.n_faces} tris  {self.n_stable_poses} rest poses  "
                 f"proxy {self.proxy_method} ({len(self.paths('proxy'))} parts){sym}")
 

@@ -87,6 +87,7 @@ def test_formats_units_and_up_axis(tmp_path):
     e = g.add_mesh(box.vertices, box.faces, "Blender cube", source_label="Cube (Blender)", proxy="hull")
     assert e.id == "blender-cube" and e.source_file == "Cube (Blender)"
     assert e.detected_symmetry == "n-fold:X:2,n-fold:Y:2,n-fold:Z:2"
+    assert "looks alike under n-fold:X:2,n-fold:Y:2,n-fold:Z:2" in e.summary()
     assert [x.id for x in Gallery.open(g.root).entries] == [x.id for x in g.entries]
     assert g.check() == []
 
