@@ -31,6 +31,7 @@ from .depth_occluders import depth_cameras, fused_object_occluders
 from .depth_planes import refit_supports
 from .occluders import dilate, gallery_occluder, plane_occluder, under_outline, unknown_object_occluder
 from .orient import ScaleHint, orient_scene, relabel_planes, transform_plane
+from .focal_from_planes import square_room_focal
 from .planes import detect_planes
 from .sidecar_align import Alignment, align_to_frames, align_track, angular_speed_from_gyro
 from .sidecar_use import metric_scale_from_phone, refine_with_phone_priors, scale_hint_centres, sidecar_gravity
@@ -173,6 +174,12 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
     check_cancel(should_cancel)
     progress(0.0, "Detecting planes")
     detection = detect_planes(rec.points_xyz, progress=sub_progress(progress, 0.0, 0.3), should_cancel=should_cancel)
+    if rec.mode == "full" and rec.quality.get("focal_refined") and result.phone_track is None:
+        rec, squared = square_room_focal(rec, list(detection))
+        if squared is not None:
+            rec.quality["focal_from_planes"] = squared.to_report()
+            if squared.applied:
+                detection = detect_planes(rec.points_xyz, should_cancel=should_cancel)
     gravity, scale_hint = _sidecar_hints(result, rec, alignment)
     orientation = orient_scene(rec.points_xyz, list(detection), rec.world_from_cv_cam, scale=scale_hint,
                                gravity=gravity)
