@@ -40,6 +40,7 @@ from bench.clips import RECIPES, ensure_clip  # noqa: E402
 from bench.metrics import align_poses, rotation_angle_deg  # noqa: E402
 from core.camera import PHONE_FOCAL_MM, blender_from_opencv_cam, invert_rigid  # noqa: E402
 from core.footage import open_footage  # noqa: E402
+from core.focal_from_planes import square_room_focal  # noqa: E402
 from core.orient import ScaleHint, orient_scene  # noqa: E402
 from core.planes import detect_planes, fit_plane, label_planes  # noqa: E402
 from core.tracking import TrackOptions, track  # noqa: E402
@@ -267,6 +268,10 @@ def track_clip(clip: Path, system: str = "ours"):
         return run.reconstruction, gt, run.wall_s
     t0 = time.perf_counter()
     rec = track(open_footage(video), TrackOptions())
+    if rec.mode == "full" and rec.quality.get("focal_refined"):  # as `process` does before orienting the scene
+        rec, squared = square_room_focal(rec, list(detect_planes(rec.points_xyz)))
+        if squared is not None:
+            print(f"{clip.name}: focal from planes: {squared.reason}", flush=True)
     return rec, gt, time.perf_counter() - t0
 
 
@@ -373,8 +378,10 @@ def render_tracked(rows: list[dict]) -> list[str]:
     t = TARGETS
     lines = [
         "", "## Tracked clips (the camera tracker's sparse cloud)", "",
-        "`core.tracking.track` on each generated clip, then `detect_planes` on `rec.points_xyz` as the pipeline does "
-        "(no cameras given to the detector) and `orient_scene` for up. True surface of a tracked point: its 2D track "
+        "`core.tracking.track` on each generated clip, then, as the pipeline does, the focal that squares the room "
+        "where the planes of a self-calibrated solve come out off square (`core.focal_from_planes`, part of the "
+        "track time), `detect_planes` on `rec.points_xyz` (no cameras given to the detector) and `orient_scene` "
+        "for up. True surface of a tracked point: its 2D track "
         "triangulated with the true cameras, within 5 cm of a true plane (points off every true plane: objects, "
         "table legs, and tracks too noisy to place). A detected plane is the true surface that >= 60 % (and >= 10) "
         "of its inliers with a known surface lie on; spurious = matches none or a duplicate. Errors are the worst over the true planes "
