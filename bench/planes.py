@@ -268,10 +268,9 @@ def track_clip(clip: Path, system: str = "ours"):
         return run.reconstruction, gt, run.wall_s
     t0 = time.perf_counter()
     rec = track(open_footage(video), TrackOptions())
-    if rec.mode == "full" and rec.quality.get("focal_refined"):  # as `process` does before orienting the scene
-        rec, squared = square_room_focal(rec, list(detect_planes(rec.points_xyz)))
-        if squared is not None:
-            print(f"{clip.name}: focal from planes: {squared.reason}", flush=True)
+    rec, squared = square_room_focal(rec, list(detect_planes(rec.points_xyz)))  # as `process` does
+    if squared is not None:
+        print(f"{clip.name}: focal from planes: {squared.reason}", flush=True)
     return rec, gt, time.perf_counter() - t0
 
 

@@ -45,7 +45,10 @@ class FocalFromPlanes:
 
 
 def square_room_focal(rec: Reconstruction, planes: list) -> tuple[Reconstruction, FocalFromPlanes | None]:
-    """(reconstruction with the corrected focal, what was done); (rec, None) when the planes give no evidence."""
+    """(reconstruction with the corrected focal, what was done); (rec, None) when there is nothing to correct (a
+    tripod solve, a focal held as given) or the planes give no evidence."""
+    if rec.mode != "full" or not rec.quality.get("focal_refined"):
+        return rec, None
     big = sorted((p for p in planes if len(p.inlier_indices) >= MIN_INLIERS),
                  key=lambda p: -len(p.inlier_indices))[:MAX_PLANES]
     pairs = _square_pairs([np.asarray(p.normal, float) for p in big])
@@ -58,25 +61,26 @@ def square_room_focal(rec: Reconstruction, planes: list) -> tuple[Reconstruction
     inliers = [np.asarray(p.inlier_indices) for p in big]
 
     def evaluate(f: float) -> tuple[float, float, tuple]:
+        """(RMS deviation from square, reprojection cost, adjusted state) with the focal held at f."""
         state = solve.adjust(f)
-        X = state[3]
-        normals = [_plane_normal(X[idx]) for idx in inliers]
+        normals = [_plane_normal(state[3][idx]) for idx in inliers]
         return _rms_deviation(normals, pairs), solve.cost(state), state
 
     f0 = solve.cam.f
-    factors = np.linspace(1.0 - SEARCH, 1.0 + SEARCH, STEPS)
-    scores = [evaluate(f0 * k)[0] for k in factors]
+    factors = np.linspace(1.0 - SEARCH, 1.0 + SEARCH, STEPS)  # its middle one is the solve's own focal
+    grid = [evaluate(f0 * k) for k in factors]
+    scores = [score for score, _, _ in grid]
     best = int(np.argmin(scores))
     k = factors[best]
+    _, cost_after, state = grid[best]
     if 0 < best < STEPS - 1:  # a parabola through the best and its neighbours
         a, b, c = scores[best - 1], scores[best], scores[best + 1]
         denom = a - 2.0 * b + c
         if denom > 0:
             k += 0.5 * (a - c) / denom * (factors[1] - factors[0])
-    _, cost_before, _ = evaluate(f0)
-    _, cost_after, state = evaluate(f0 * k)
-    X = state[3]
-    worst_after = _worst_deviation([_plane_normal(X[idx]) for idx in inliers], pairs)
+            _, cost_after, state = evaluate(f0 * k)
+    cost_before = grid[STEPS // 2][1]
+    worst_after = _worst_deviation([_plane_normal(state[3][idx]) for idx in inliers], pairs)
     ratio = cost_after / max(cost_before, 1e-12)
     info = FocalFromPlanes(float(f0), float(f0 * k), float(worst_before), float(worst_after), float(ratio), False, "")
     if best in (0, STEPS - 1):
@@ -87,8 +91,8 @@ def square_room_focal(rec: Reconstruction, planes: list) -> tuple[Reconstruction
         info.reason = f"the images fit the squaring focal {ratio - 1.0:.1%} worse: kept"
     else:
         info.applied = True
-        info.reason = (f"planes {worst_before:.1f}° off square with the self-calibrated focal, {worst_after:.2f}° with "
-                       f"{f0 * k:.1f} px ({k - 1.0:+.1%})")
+        info.reason = (f"planes {worst_before:.1f}° off square with the self-calibrated focal, "
+                       f"{worst_after:.2f}° with {f0 * k:.1f} px ({k - 1.0:+.1%})")
         return solve.reconstruction(state), info
     return rec, info
 
@@ -118,8 +122,10 @@ def _rms_deviation(normals, pairs) -> float:
 
 
 def _plane_normal(points: np.ndarray) -> np.ndarray:
-    centred = points - np.median(points, axis=0)
-    return np.linalg.svd(centred, full_matrices=False)[2][2]
+    """Smallest principal direction about the median (`planes.fit_plane` centres on the mean, which a plane's
+    stray inliers in a low-resolution cloud pull: orbit_320's squared focal 231.5 px with the median, 232.5 with
+    the mean; truth 231.1)."""
+    return np.linalg.svd(points - np.median(points, axis=0), full_matrices=False)[2][2]
 
 
 class _Solve:
@@ -130,14 +136,12 @@ class _Solve:
         intr = rec.intrinsics
         k1 = float(intr.distortion_params[0]) if intr.distortion_model == "radial_k1" else 0.0
         self.cam = CameraModel(0.5 * (intr.fx + intr.fy), intr.cx, intr.cy, k1, intr.width, intr.height)
-        cam_from_world = np.stack([invert_rigid(m) for m in rec.world_from_cv_cam])
+        cam_from_world = invert_rigid(rec.world_from_cv_cam)
         self.R, self.t = cam_from_world[:, :3, :3], cam_from_world[:, :3, 3]
-        index = {int(f): i for i, f in enumerate(rec.frames)}
-        obs = rec.observations
-        keep = np.array([int(f) in index for f in obs[:, 1]], bool) if len(obs) else np.zeros(0, bool)
-        obs = obs[keep]
+        obs = rec.observations[np.isin(rec.observations[:, 1].astype(np.int64), rec.frames)]
+        order = np.argsort(rec.frames)
         self.obs_pt = obs[:, 0].astype(np.int64)
-        self.obs_cam = np.array([index[int(f)] for f in obs[:, 1]], np.int64)
+        self.obs_cam = order[np.searchsorted(rec.frames[order], obs[:, 1].astype(np.int64))]
         self.obs_xy = obs[:, 2:4].astype(np.float64)
 
     def adjust(self, f: float) -> tuple:
@@ -152,9 +156,9 @@ class _Solve:
 
     def reconstruction(self, state: tuple) -> Reconstruction:
         cam, R, t, X = state
-        world_from_cam = np.tile(np.eye(4), (len(R), 1, 1))
-        world_from_cam[:, :3, :3] = np.swapaxes(R, 1, 2)
-        world_from_cam[:, :3, 3] = -np.einsum("nji,nj->ni", R, t)
+        cam_from_world = np.tile(np.eye(4), (len(R), 1, 1))
+        cam_from_world[:, :3, :3], cam_from_world[:, :3, 3] = R, t
+        world_from_cam = invert_rigid(cam_from_world)
         err = reprojection_errors(cam, R, t, X, self.obs_cam, self.obs_pt, self.obs_xy)
         per_point = np.bincount(self.obs_pt, weights=np.where(np.isfinite(err), err, 0.0), minlength=len(X))
         counts = np.maximum(np.bincount(self.obs_pt, minlength=len(X)), 1)

@@ -118,11 +118,7 @@ def fold_about(text: str, axis: np.ndarray, tol_deg: float = 5.0) -> int:
 
 def rotation_error_deg(r_est: np.ndarray, r_true: np.ndarray, symmetry: str = "none") -> float:
     """Angle of r_true⁻¹·r_est, minimised over the object's symmetry rotations (mesh-frame rotations)."""
-    best = 180.0
-    for g in symmetry_rotations(symmetry, continuous_steps=360):
-        d = r_true.T @ r_est @ g.T
-        best = min(best, float(np.degrees(np.arccos(np.clip((np.trace(d) - 1.0) / 2.0, -1.0, 1.0)))))
-    return best
+    return min(_angle_deg(r_true, r_est @ g.T) for g in symmetry_rotations(symmetry, continuous_steps=360))
 
 
 def detect_symmetry(points: np.ndarray, tree, center: np.ndarray, tolerance_m: float) -> str:
@@ -169,6 +165,7 @@ def _candidate_axes(sample: np.ndarray, min_deg: float = 5.0) -> list[np.ndarray
 
 
 def _angle_deg(r_a: np.ndarray, r_b: np.ndarray) -> float:
+    """Angle of the rotation r_a⁻¹·r_b."""
     return float(np.degrees(np.arccos(np.clip((np.trace(r_a.T @ r_b) - 1.0) / 2.0, -1.0, 1.0))))
 
 

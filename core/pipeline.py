@@ -174,7 +174,7 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
     check_cancel(should_cancel)
     progress(0.0, "Detecting planes")
     detection = detect_planes(rec.points_xyz, progress=sub_progress(progress, 0.0, 0.3), should_cancel=should_cancel)
-    if rec.mode == "full" and rec.quality.get("focal_refined") and result.phone_track is None:
+    if result.phone_track is None:  # a phone-refined track was adjusted with its pose priors: not re-adjusted here
         rec, squared = square_room_focal(rec, list(detection))
         if squared is not None:
             rec.quality["focal_from_planes"] = squared.to_report()

@@ -4,23 +4,12 @@ import pytest
 
 from core.camera import Intrinsics, invert_rigid
 from core.focal_from_planes import square_room_focal
-from core.planes import Plane
+from core.planes import Plane, fit_plane
 from core.reconstruction import Reconstruction
 from core.tracking.bundle import CameraModel, bundle_adjust
+from tests.core.test_depth_fusion import _look_at
 
 F_TRUE, W, H = 300.0, 320, 240
-
-
-def _look_at(eye, target):
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    m = np.eye(4)
-    m[:3, :3] = np.column_stack([x, y, z])
-    m[:3, 3] = eye
-    return m
 
 
 def _room(rng):
@@ -54,9 +43,8 @@ def _solve(points, world_from_cams, obs, focal_px):
     cam = CameraModel(focal_px, W / 2 - 0.5, H / 2 - 0.5, 0.0, W, H)
     cam, R, t, X = bundle_adjust(cam, cam_from_world[:, :3, :3], cam_from_world[:, :3, 3], points,
                                  (obs[:, 1] - 1).astype(int), obs[:, 0].astype(int), obs[:, 2:], max_iterations=50)
-    world = np.tile(np.eye(4), (len(R), 1, 1))
-    world[:, :3, :3] = np.swapaxes(R, 1, 2)
-    world[:, :3, 3] = -np.einsum("nji,nj->ni", R, t)
+    cam_from_world[:, :3, :3], cam_from_world[:, :3, 3] = R, t
+    world = invert_rigid(cam_from_world)
     n = len(X)
     return Reconstruction(Intrinsics(focal_px, focal_px, W / 2 - 0.5, H / 2 - 0.5, W, H), np.arange(1, len(R) + 1),
                           world, np.zeros(len(R)), np.zeros(len(R)), X, np.zeros((n, 3)), np.zeros(n), obs,
@@ -67,9 +55,8 @@ def _planes(rec, labels):
     out = []
     for k in range(3):
         idx = np.flatnonzero(labels == k)
-        pts = rec.points_xyz[idx]
-        normal = np.linalg.svd(pts - pts.mean(axis=0), full_matrices=False)[2][2]
-        out.append(Plane(normal, float(-normal @ pts.mean(axis=0)), idx, np.zeros((0, 3)), 1.0))
+        normal, offset = fit_plane(rec.points_xyz[idx])
+        out.append(Plane(normal, offset, idx, np.zeros((0, 3)), 1.0))
     return out
 
 
