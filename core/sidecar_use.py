@@ -223,14 +223,22 @@ def _unit(v) -> np.ndarray:
     return v / n
 
 
-def refine_with_phone_priors(track, rec, alignment: Alignment | None = None, min_std_m: float = 0.005):
+#: The priors' σ over the RMS residual of the phone-onto-track similarity. That residual is both tracks' errors
+#: together, so σ near it weighs the phone about as much as it deserves; measured on the sidecar benchmark's
+#: three clips and seeds 0-2, refined ATE was lowest at 1-1.5 × (orbit_320 0.77-0.84 mm, walk_320 0.75-0.79,
+#: orbit_960d 0.18-0.19) and 10-25 % higher on the 320 px clips at the 3 × used before (a weak prior).
+PRIOR_STD_PER_RESIDUAL = 1.25
+
+
+def refine_with_phone_priors(track, rec, alignment: Alignment | None = None, min_std_m: float = 0.001):
     """The camera track bundle-adjusted with the phone's camera centres as weighted priors.
 
     Returns (Reconstruction in the phone's metric world, phone_world_from_tracker_world similarity, report dict).
     The track is first moved onto the phone's centres by the similarity `phone_from_tracker` fits, so the
-    result keeps the phone's metric scale and world; each prior then weighs with σ = 3 × that fit's RMS
-    residual (at least min_std_m): the phone's drift and jitter are what the residual measures, and the
-    images, which see them as reprojection error, correct them as far as a prior of that weight lets them.
+    result keeps the phone's metric scale and world; each prior then weighs with σ = PRIOR_STD_PER_RESIDUAL ×
+    that fit's RMS residual (at least min_std_m): the phone's drift and jitter are most of what the residual
+    measures, and the images, which see them as reprojection error, correct them as far as a prior of that
+    weight lets them.
     """
     from .tracking.bundle import CameraModel, bundle_adjust_with_position_priors  # pycolmap: only when refining
 
@@ -247,7 +255,7 @@ def refine_with_phone_priors(track, rec, alignment: Alignment | None = None, min
     cam_from_world = invert_rigid(moved.world_from_cv_cam)
     obs = moved.observations
     frame_index = np.searchsorted(moved.frames, obs[:, 1].astype(np.int64))
-    std = max(3.0 * residual, min_std_m)
+    std = max(PRIOR_STD_PER_RESIDUAL * residual, min_std_m)
     _, R, t, X = bundle_adjust_with_position_priors(
         cam, cam_from_world[:, :3, :3], cam_from_world[:, :3, 3], moved.points_xyz, frame_index,
         obs[:, 0].astype(np.int64), obs[:, 2:4], prior, std)

@@ -177,7 +177,7 @@ def test_phone_poses_as_bundle_adjustment_priors(capture, truth, frame_times):
     rec = track(open_footage(DATA / "clips" / "orbit_320" / "clip.mp4"))
     al = align_track(capture.track, frame_times)
     refined, _, report = refine_with_phone_priors(capture.track, rec, al)
-    assert report["prior_frames"] == len(rec.frames) and 0.005 <= report["prior_std_m"] < 0.05
+    assert report["prior_frames"] == len(rec.frames) and 0.001 <= report["prior_std_m"] < 0.02
     assert refined.quality["phone_priors"] == report
 
     def rigid_rmse(centres, frames):
