@@ -49,6 +49,8 @@ LONE_RESCALE_WARNING = 1.5
 #: How far off the oriented scene's metres may be (its scale from the default camera height assumes a phone held
 #: 1.4 m up: 0.7–2.8 m covers table-top to overhead shots); a gallery fit implying more is a look-alike's.
 SCENE_SCALE_SLACK = 2.0
+#: Fewest points an unknown object's occluder is built from.
+UNKNOWN_MIN_POINTS = 20
 
 
 @dataclass
@@ -356,12 +358,21 @@ def run_occluders(result: CoreResult, options: ProcessOptions) -> None:
             if not fused:
                 own = points[obj.point_indices]
                 # a table's edge and underside, clustered as an object on the floor: its holdout slab hides them
+                hidden_by = []
                 for other in supports.values():
                     if other is not support:
-                        own = own[~under_outline(own, other.polygon, other.normal, SUPPORT_HOLDOUT_DEPTH_M,
-                                                 SUPPORT_EDGE_MARGIN_M)]
+                        under = under_outline(own, other.polygon, other.normal, SUPPORT_HOLDOUT_DEPTH_M,
+                                              SUPPORT_EDGE_MARGIN_M)
+                        if under.any():
+                            hidden_by.append(other.label)
+                        own = own[~under]
+                if hidden_by and len(own) < UNKNOWN_MIN_POINTS:
+                    reasons.append(f"Unknown {i}: {len(obj.point_indices) - len(own)} of its {len(obj.point_indices)} "
+                                   f"points lie under the {' and '.join(hidden_by)} (an edge or underside, which "
+                                   "that surface's holdout already hides): no occluder of its own")
+                    continue
                 occ = unknown_object_occluder(own, support, (0.0, 0.0, 1.0), dilation_m, name=f"Unknown {i}",
-                                              reasons=reasons, sight_lines=sight_lines)
+                                              min_points=UNKNOWN_MIN_POINTS, reasons=reasons, sight_lines=sight_lines)
                 if occ is not None:
                     occluders.append(occ)
     if depth is not None:
