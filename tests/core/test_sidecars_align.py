@@ -153,7 +153,7 @@ def test_metric_scale_from_phone_poses(capture, frame_times, tracker):
     assert scale == pytest.approx(M_PER_UNIT, rel=0.01)
     assert residual < 0.03
     al = align_track(capture.track, frame_times)
-    assert metric_scale_from_phone(capture.track, rec, al)[0] == pytest.approx(scale, rel=1e-9)
+    assert metric_scale_from_phone(capture.track, rec, al)[0] == pytest.approx(scale, rel=1e-6)  # the same frames (the smoothing sees either clock)
     hint = ScaleHint(sidecar_cam_centres_m=scale_hint_centres(capture.track, rec, al))
     orientation = orient_scene(np.zeros((0, 3)), [], rec.world_from_cv_cam, scale=hint)
     assert orientation.scale_source == "sidecar_poses"
@@ -240,3 +240,19 @@ def test_a_capture_refits_its_supports_to_the_depth_and_keeps_the_floor_at_zero(
     assert np.abs(table.polygon @ table.normal + table.offset).max() < 1e-9  # its outline moved with it
     x, y, _ = table.polygon.mean(axis=0)
     assert abs(-(table.offset + table.normal[0] * x + table.normal[1] * y) / table.normal[2] - 0.75) < 0.003
+
+
+def test_phone_centres_smoothing_keeps_smooth_motion_and_cuts_jitter():
+    from core.sidecar_use import smoothed_centres
+
+    t = np.arange(300) / 30.0
+    path = np.stack([0.3 * t, 0.1 * t**2, np.full_like(t, 1.4)], axis=1)  # quadratic: kept exactly
+    np.testing.assert_allclose(smoothed_centres(t, path), path, atol=1e-9)
+    curve = np.stack([np.cos(t), np.sin(t), 0.05 * np.sin(6.0 * t)], axis=1)  # a 1 m turn, a 5 cm bob at 1 Hz
+    assert np.abs(smoothed_centres(t, curve) - curve).max() < 0.01 * 0.05  # under 1 % of the bob
+    jitter = np.random.default_rng(0).normal(0.0, 0.001, path.shape)
+    left = smoothed_centres(t, path + jitter) - path
+    assert np.std(left[10:-10]) < 0.6 * 0.001  # a 9-sample quadratic passes about half the white noise
+    sparse = np.arange(10) * 0.2  # fewer than 5 samples in every window: left as they are
+    raw = np.random.default_rng(1).normal(size=(10, 3))
+    np.testing.assert_array_equal(smoothed_centres(sparse, raw), raw)
