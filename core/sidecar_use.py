@@ -308,6 +308,7 @@ def refine_with_phone_priors(track, rec, alignment: Alignment | None = None, min
                              moved.frame_track_count, X, moved.points_rgb, moved.points_error_px, moved.observations,
                              moved.mode, dict(moved.quality), moved.moving_observations)
     report = {"prior_std_m": round(std, 4), "prior_frames": int(np.isfinite(prior[:, 0]).sum()),
-              "phone_fit_residual_m": round(residual, 4), "phone_fit_frames": used}
+              "phone_fit_residual_m": round(residual, 4), "phone_fit_frames": used,
+              "phone_smoothing_half_s": PHONE_SMOOTH_HALF_S}
     refined.quality["phone_priors"] = report
     return refined, m, report
