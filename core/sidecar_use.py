@@ -52,9 +52,9 @@ def _matched_pairs(track, rec, alignment: Alignment | None) -> tuple[np.ndarray,
 #: Half the time window over which the phone's camera centres are smoothed before they become priors.
 #: VIO poses jitter from frame to frame (the benchmark's simulated phone: 1 mm), while a hand-held camera's path
 #: over 0.3 s is close to a quadratic; what the smoothing takes from real fast motion, the images give back
-#: (the priors are soft). Measured on the sidecar benchmark's three clips, seeds 0-2: refined ATE 16-25 %
-#: lower on the 320 px clips with a 7-9 frame window, within ±7 % on orbit_960d; 11 frames and more
-#: flattened walk_320's bob (+13-42 %).
+#: (the priors are soft). Measured on the sidecar benchmark's three clips, seeds 0-2: refined ATE 15-23 %
+#: lower on the 320 px clips with a 7-9 frame window (30 fps), -22 to +6 % on orbit_960d; wider windows
+#: flatten walk_320's bob (11 frames: 0.74-0.84 mm against 0.62-0.64 at 9; 15 frames: 42 % worse than none).
 PHONE_SMOOTH_HALF_S = 0.15
 
 
