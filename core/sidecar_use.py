@@ -61,16 +61,18 @@ PHONE_SMOOTH_HALF_S = 0.15
 def smoothed_centres(times_s: np.ndarray, centres: np.ndarray, half_window_s: float = PHONE_SMOOTH_HALF_S):
     """Each centre (N, 3) replaced by the value at its own time of the quadratic fitted to the centres within
     ±half_window_s (Savitzky-Golay on uneven samples); a window holding fewer than 5 samples keeps the raw one."""
-    t = np.asarray(times_s, dtype=np.float64)
-    c = np.asarray(centres, dtype=np.float64)
-    out = c.copy()
-    for i in range(len(t)):
-        near = np.flatnonzero(np.abs(t - t[i]) <= half_window_s + 1e-9)
-        if len(near) < 5:
-            continue
-        dt = t[near] - t[i]
-        coef, *_ = np.linalg.lstsq(np.stack([np.ones_like(dt), dt, dt**2], axis=1), c[near], rcond=None)
-        out[i] = coef[0]
+    order = np.argsort(times_s, kind="stable")
+    t = np.asarray(times_s, dtype=np.float64)[order]
+    c = np.asarray(centres, dtype=np.float64)[order]
+    lo = np.searchsorted(t, t - half_window_s - 1e-9, side="left")
+    hi = np.searchsorted(t, t + half_window_s + 1e-9, side="right")
+    smooth = c.copy()
+    for i in np.flatnonzero(hi - lo >= 5):
+        dt = t[lo[i]:hi[i]] - t[i]
+        coef, *_ = np.linalg.lstsq(np.stack([np.ones_like(dt), dt, dt**2], axis=1), c[lo[i]:hi[i]], rcond=None)
+        smooth[i] = coef[0]
+    out = np.empty_like(smooth)
+    out[order] = smooth
     return out
 
 
@@ -100,14 +102,12 @@ def _smoothed_pairs(track, rec, alignment: Alignment | None):
     track cannot be matched to the phone's."""
     if rec.mode != "full":
         raise SidecarError("the camera track is rotation-only (tripod): its scale cannot be matched to the phone's")
-    pairs = _matched_pairs(track, rec, alignment)
-    ours = pairs[1]
+    frames, ours, phone, times = _matched_pairs(track, rec, alignment)
     if len(ours) < 3:
         raise SidecarError(f"{track.source or 'pose sidecar'}: only {len(ours)} tracked frames have a phone pose")
     src = ours[:, :3, 3]
     if np.linalg.norm(src - src.mean(axis=0), axis=1).max() < 1e-9:
         raise SidecarError("the tracked camera did not move: no scale can be matched to the phone's")
-    frames, _, phone, times = pairs
     return frames, ours, smoothed_centres(times, phone[:, :3, 3])
 
 
@@ -267,10 +267,12 @@ def _unit(v) -> np.ndarray:
     return v / n
 
 
-#: The priors' σ over the RMS residual of the phone-onto-track similarity. That residual is both tracks' errors
-#: together, so σ near it weighs the phone about as much as it deserves; measured on the sidecar benchmark's
-#: three clips and seeds 0-2, refined ATE was lowest at 1-1.5 × (orbit_320 0.77-0.84 mm, walk_320 0.75-0.79,
-#: orbit_960d 0.18-0.19) and 10-25 % higher on the 320 px clips at the 3 × used before (a weak prior).
+#: The priors' σ over the RMS residual of the phone-onto-track similarity (smoothed centres). That residual is
+#: both tracks' errors together, so σ near it weighs the phone about as much as it deserves. Measured on the
+#: sidecar benchmark's three clips and seeds 0-2: smaller factors help the 320 px clips (0.75 ×: orbit_320
+#: 0.46-0.58 mm against 0.61-0.68 at 1.25 ×) but leave orbit_960d worse than its image-only track on two
+#: seeds (0.25-0.31 against 0.22 mm); 1.25 × is the smallest tried that keeps every clip no worse than
+#: image-only. The 3 × used before (a weak prior) was 10-25 % worse on the 320 px clips.
 PRIOR_STD_PER_RESIDUAL = 1.25
 
 

@@ -30,7 +30,8 @@ def _scene():
     plane, just under the table top's outline), and a lone blob in mid-air beside the table."""
     rng = np.random.default_rng(0)
     box = rng.uniform([-0.05, -0.05, TABLE_Z], [0.05, 0.05, TABLE_Z + 0.1], (200, 3))
-    edge = np.column_stack([rng.uniform(-0.4, 0.4, 35), np.full(35, 0.49), rng.uniform(TABLE_Z - 0.03, TABLE_Z - 0.005, 35)])
+    edge = np.column_stack([rng.uniform(-0.4, 0.4, 35), np.full(35, 0.49),
+                            rng.uniform(TABLE_Z - 0.03, TABLE_Z - 0.005, 35)])
     blob = rng.normal([1.2, 0.0, 0.4], 0.03, (40, 3))
     points = np.vstack([box, edge, blob])
     intr = Intrinsics(100.0, 100.0, 47.5, 31.5, 96, 64)
@@ -43,9 +44,8 @@ def _scene():
               Plane(up, -TABLE_Z, np.arange(0), _square(0.5, TABLE_Z), 1.0, "table")]
     objects = [_unknown(np.arange(200), "table"), _unknown(np.arange(200, 235), None),
                _unknown(np.arange(235, 275), None)]
-    result = CoreResult(open_footage(DATA / "h264.mp4"), intr, "solved", (1, 1), reconstruction=rec, planes=planes,
-                        objects=objects)
-    return result
+    return CoreResult(open_footage(DATA / "h264.mp4"), intr, "solved", (1, 1), reconstruction=rec, planes=planes,
+                      objects=objects)
 
 
 def test_table_edge_cluster_is_left_to_the_table_holdout_and_says_so():
