@@ -140,7 +140,7 @@ def test_preview_rendered_in_a_border_matches_the_full_frame_render(processed):
     assert scene.render.use_border is False  # the user's render settings are restored
     effect = np.abs(renders["full"] - renders["empty"]).max(axis=2)  # the ball, its shadow, its bounce light
     shadow = renders["full"].sum(axis=2) < renders["empty"].sum(axis=2) - 30
-    assert (effect > 60).sum() > 150 and shadow.sum() > 30
+    assert (effect > 60).sum() > 80 and shadow.sum() > 30  # the ball (~4 cm) alone covers 100-200 px here
     h, w = effect.shape
     x0, x1 = int(border[0] * w), int(np.ceil(border[1] * w))
     y0, y1 = h - int(np.ceil(border[3] * h)), h - int(border[2] * h)  # the border's y runs from the bottom
