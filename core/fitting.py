@@ -243,7 +243,8 @@ class _ClusterFitter:
             for deg, alt in tied:
                 checks[deg] = free_space_violations(model, view.world_from_plane @ alt.plane_from_object, self.points,
                                                     cluster.indices, self.cameras, self.observations,
-                                                    2.0 * o.inlier_m, rng=np.random.default_rng(o.seed))
+                                                    2.0 * o.inlier_m, rng=np.random.default_rng(o.seed),
+                                                    graze_m=o.inlier_m)
             # Turns the surface cannot tell apart, the camera views can: a pose the cameras saw through
             # significantly more often than a tied one is refuted by it.
             z, settled = max((_fewer_blocked_z(checks[deg], checks[turn]), (deg, alt)) for deg, alt in tied)
@@ -262,12 +263,7 @@ class _ClusterFitter:
             warnings.append(f"yaw ambiguous: {model.entry.id} turned by {', '.join(f'{d}°' for d in ties)} about "
                             "the vertical fits the points almost as well")
         if turn in checks:
-            # Refuting the fit outright counts only the lines that cross its solid deeper than the noise: at its
-            # outline the noise decides (comparing turns above, it weighs on both alike, and grazing lines are
-            # what sets apart a bottle's spout turned round).
-            passing, blocked = free_space_violations(model, world_from_object, self.points, cluster.indices,
-                                                     self.cameras, self.observations, 2.0 * o.inlier_m,
-                                                     rng=np.random.default_rng(o.seed), graze_m=o.inlier_m)
+            passing, blocked = checks[turn]
             if blocked >= max(o.min_blocked, o.max_blocked_ratio * passing):
                 return _unknown(self.points, cluster.indices, cluster, [
                     f"best match {best.entry_id} would hide {blocked} of {passing} points the cameras saw behind it "
