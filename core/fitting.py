@@ -243,8 +243,7 @@ class _ClusterFitter:
             for deg, alt in tied:
                 checks[deg] = free_space_violations(model, view.world_from_plane @ alt.plane_from_object, self.points,
                                                     cluster.indices, self.cameras, self.observations,
-                                                    2.0 * o.inlier_m, rng=np.random.default_rng(o.seed),
-                                                    graze_m=o.inlier_m)
+                                                    2.0 * o.inlier_m, rng=np.random.default_rng(o.seed))
             # Turns the surface cannot tell apart, the camera views can: a pose the cameras saw through
             # significantly more often than a tied one is refuted by it.
             z, settled = max((_fewer_blocked_z(checks[deg], checks[turn]), (deg, alt)) for deg, alt in tied)

@@ -4,9 +4,6 @@ A point the cameras saw *through* the place where the fit puts a solid object co
 observation (point, frame) whose sight line from the camera crosses the object's bounding sphere, march the ray
 through the entry's solid voxels (mesh frame) and count the points seen clearly behind its first solid voxel.
 Targets inside the solid or within the margin of its surface are skipped: noisy points of the object itself.
-Lines that only graze the solid (passing within `graze_m` of its surface) are not counted as seen through: at
-the outline the fit's and the cloud's noise decide, not the fit (the demo clip's correct cracker-box fit: 13 %
-of the passing lines touched its solid, 4-6 % crossed it deeper than 6 mm).
 """
 from __future__ import annotations
 
@@ -18,10 +15,8 @@ from .gallery import GalleryModel
 
 def free_space_violations(model: GalleryModel, world_from_object: np.ndarray, points_world: np.ndarray,
                           own_points: np.ndarray, cameras: list, observations: np.ndarray, margin_m: float,
-                          max_rays: int = 4000, rng: np.random.Generator | None = None,
-                          graze_m: float = 0.0) -> tuple[int, int]:
-    """(sight lines that pass the object, of which seen through it: deeper than graze_m inside its solid).
-    `own_points` are skipped (they lie on it)."""
+                          max_rays: int = 4000, rng: np.random.Generator | None = None) -> tuple[int, int]:
+    """(sight lines that pass the object, of which seen through it). `own_points` are skipped (they lie on it)."""
     obs = np.asarray(observations)
     if obs.ndim != 2 or len(obs) == 0:
         return 0, 0
@@ -66,8 +61,7 @@ def free_space_violations(model: GalleryModel, world_from_object: np.ndarray, po
     along = np.einsum("ij,ij->i", centre - o, direction)
     t_min = np.maximum(along - radius, 0.0)
     t_max = np.maximum(np.minimum(along + radius, length - margin_m), t_min)
-    solid = model.solid.interior(graze_m) if graze_m > 0 else model.solid
-    first = solid.first_hit(o, direction, t_min, t_max)
+    first = model.solid.first_hit(o, direction, t_min, t_max)
     return int(len(o)), int(np.sum(first < length - margin_m))
 
 

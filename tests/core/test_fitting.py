@@ -375,30 +375,6 @@ def test_free_space_ignores_points_on_or_in_the_object(gallery):
     assert passing == 40 and blocked == 40
 
 
-def test_free_space_counts_lines_through_the_object_not_those_grazing_its_outline(gallery):
-    """Sight lines to points behind a box: through its middle they refute the box, and 3 mm inside its side
-    (within the fit's noise of the outline) they do not, unless grazing is allowed no depth."""
-    box = gallery.load_model("ycbgelatinbox")
-    world_from_object = _pose(box, 0, 0.0, (0.0, 0.0))
-    centre = trimesh.transform_points(box.center[None], world_from_object)[0]
-
-    def crosses_solid(x: float) -> bool:  # the line along y at (x, centre height) meets the solid
-        line = np.column_stack([np.full(400, x), np.linspace(-0.2, 0.2, 400), np.full(400, centre[2])])
-        return bool(box.solid.contains(trimesh.transform_points(line, np.linalg.inv(world_from_object))).any())
-
-    xs = centre[0] + np.arange(0.0, 0.2, 0.0005)
-    edge_x = xs[[crosses_solid(x) for x in xs].index(False)] - 0.003  # 3 mm inside the box's side
-    points = np.array([[centre[0], 0.3, centre[2]], [edge_x, 0.3, centre[2]]])
-    cameras = [_camera_looking_along_y(-0.5, centre[2]) for _ in points]
-    for (world_from_cam, _), x in zip(cameras, points[:, 0]):
-        world_from_cam[0, 3] = x  # each line runs along y
-    observations = np.array([[0, 1, 0.0, 0.0], [1, 2, 0.0, 0.0]])
-    assert free_space_violations(box, world_from_object, points, np.array([], dtype=int), cameras, observations,
-                                 0.012, graze_m=0.006) == (2, 1)
-    assert free_space_violations(box, world_from_object, points, np.array([], dtype=int), cameras, observations,
-                                 0.012) == (2, 2)
-
-
 def _candidate(entry, scale, rank, dist_units=None):
     from core.fitting import _Candidate
     from core.fitting_search import PlaneFit
