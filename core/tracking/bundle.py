@@ -66,11 +66,8 @@ def bundle_adjust(cam: CameraModel, R: np.ndarray, t: np.ndarray, X: np.ndarray,
                   obs_cam: np.ndarray, obs_pt: np.ndarray, obs_xy: np.ndarray, *,
                   constant_cams: np.ndarray | None = None, constant_points: np.ndarray | None = None,
                   refine_focal: bool = False, refine_k1: bool = False, loss_scale_px: float = 1.0,
-                  max_iterations: int = 50, fix_gauge: bool = True, function_tolerance: float = 1e-6):
+                  max_iterations: int = 50, fix_gauge: bool = True):
     """Refine poses, points and optionally f/k1 with a Cauchy loss; returns (cam, R, t, X) copies.
-
-    The solve ends after max_iterations or once an iteration lowers the cost by less than function_tolerance
-    (relative).
 
     constant_cams / constant_points are boolean masks; with no constant camera the gauge is fixed
     by COLMAP's two-camera rule. Cameras without observations and points seen once keep their values.
@@ -78,7 +75,7 @@ def bundle_adjust(cam: CameraModel, R: np.ndarray, t: np.ndarray, X: np.ndarray,
     problem = _Problem(cam, R, t, X, obs_cam, obs_pt, obs_xy, constant_cams, constant_points)
     if fix_gauge and not problem.constant_cams[np.unique(problem.obs_cam)].any():
         problem.config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
-    options = _options(refine_focal, refine_k1, loss_scale_px, max_iterations, problem, function_tolerance)
+    options = _options(refine_focal, refine_k1, loss_scale_px, max_iterations, problem)
     pycolmap.create_default_bundle_adjuster(options, problem.config, problem.rec).solve()
     return problem.read_back(cam, R, t, X)
 
@@ -169,8 +166,7 @@ class _Problem:
         return CameraModel(float(f), cam.cx, cam.cy, float(k1), cam.width, cam.height), R_out, t_out, X_out
 
 
-def _options(refine_focal, refine_k1, loss_scale_px, max_iterations, problem: _Problem,
-             function_tolerance: float = 1e-6):
+def _options(refine_focal, refine_k1, loss_scale_px, max_iterations, problem: _Problem):
     if not (refine_focal or refine_k1):
         problem.config.set_constant_cam_intrinsics(1)
     options = pycolmap.BundleAdjustmentOptions()
@@ -184,6 +180,6 @@ def _options(refine_focal, refine_k1, loss_scale_px, max_iterations, problem: _P
     # one thread: on these problem sizes (up to ~10^5 residuals) Ceres' second thread costs more in
     # overhead than it gains (orbit_960: 1.19 s of adjustment with two, 0.97 s with one)
     options.ceres.solver_options.num_threads = 1
-    options.ceres.solver_options.function_tolerance = float(function_tolerance)
+    options.ceres.solver_options.function_tolerance = 1e-6
     options.ceres.max_num_images_direct_dense_cpu_solver = 120  # dense Schur beats sparse up to ~120 views
     return options

@@ -17,10 +17,6 @@ from .bundle import CameraModel, bundle_adjust, reprojection_errors
 from .observations import Observations
 
 
-#: Relative cost change that ends the final adjustment (Ceres' default).
-FINAL_TOLERANCE = 1e-6
-
-
 @dataclass
 class MapperSettings:
     max_reprojection_px: float = 2.0
@@ -34,10 +30,6 @@ class MapperSettings:
     bundle_all_frames: bool = True
     final_window: int = 120  # frames one final adjustment varies: bounds its memory on long clips
     final_iterations: int = 10  # the final adjustment starts near its optimum: more changed no pose
-    # Relative cost change that ends an adjustment while the map grows; the final one, whose poses are the
-    # result, uses FINAL_TOLERANCE. 1e-4 against 1e-6: solve 10-40 % faster on the benchmark clips, ATE within
-    # +-3 % (shake_960 0.069 -> 0.067 %); 1e-3 cost orbit_960 +29 % ATE.
-    incremental_tolerance: float = 1e-4
     final_thin: int = 2  # observations of in-between frames the final adjustment solves with: 1 in final_thin
     final_thin_min_side_px: int = 640  # frames smaller than this are not thinned (each track's noise counts)
 
@@ -212,10 +204,8 @@ class Map:
 
     def adjust(self, variable_frames, constant_frames=(), refine_intrinsics: bool = False,
                max_iterations: int = 30, fix_gauge: bool = True, point_ids: np.ndarray | None = None,
-               thin: int = 1, tolerance: float | None = None) -> None:
+               thin: int = 1) -> None:
         """Bundle-adjust the points seen in variable_frames (or the given points); constant_frames only constrain.
-
-        tolerance: the relative cost change that ends the solve (default: settings.incremental_tolerance).
 
         thin > 1 solves with about 1/thin of the observations outside the keyframes (`_thinned`);
         the outlier filter still judges every row.
@@ -223,8 +213,7 @@ class Map:
         s = self.settings
         if not len(variable_frames) and point_ids is not None and len(point_ids) > self.points_per_chunk:
             for chunk in np.array_split(point_ids, int(np.ceil(len(point_ids) / self.points_per_chunk))):
-                self.adjust([], constant_frames, point_ids=chunk, max_iterations=max_iterations,
-                            tolerance=tolerance)
+                self.adjust([], constant_frames, point_ids=chunk, max_iterations=max_iterations)
             return  # structure only: every point is independent, so chunks bound the problem size
         if point_ids is None:
             var_rows = self.rows_with_points(variable_frames)
@@ -253,8 +242,7 @@ class Map:
         cam, R, t, X = bundle_adjust(
             self.cam, R, t, self.X[point_ids], obs_cam[solve], obs_pt[solve], self.obs.xy[rows[solve]],
             constant_cams=constant, refine_focal=refine and s.refine_focal, refine_k1=refine and s.refine_k1,
-            max_iterations=max_iterations, fix_gauge=fix_gauge,
-            function_tolerance=s.incremental_tolerance if tolerance is None else tolerance)
+            max_iterations=max_iterations, fix_gauge=fix_gauge)
         for f, i in frame_index.items():
             self.poses[f] = (R[i], t[i])
         self.X[point_ids] = X
@@ -461,7 +449,7 @@ def solve_full(obs: Observations, cam: CameraModel, keyframes: list[int], init: 
     if settings.bundle_all_frames:
         final_adjust(m, frames)
     elif len(m.X) > n_points:
-        m.adjust([], frames, point_ids=np.arange(n_points, len(m.X)), max_iterations=10, tolerance=FINAL_TOLERANCE)
+        m.adjust([], frames, point_ids=np.arange(n_points, len(m.X)), max_iterations=10)
     return m
 
 
@@ -488,13 +476,12 @@ def final_adjust(m: Map, frames: list[int]) -> None:
     video = len(between) >= 2 * (len(frames) - len(between))
     thin = s.final_thin if video and max(m.cam.width, m.cam.height) >= s.final_thin_min_side_px else 1
     if len(frames) <= s.final_window:
-        m.adjust(frames, refine_intrinsics=True, max_iterations=s.final_iterations, thin=thin,
-                 tolerance=FINAL_TOLERANCE)
+        m.adjust(frames, refine_intrinsics=True, max_iterations=s.final_iterations, thin=thin)
     else:
         held = max(1, s.final_window // 2)
         for start in range(0, len(frames), s.final_window):
             m.adjust(frames[start:start + s.final_window], frames[max(0, start - held):start],
-                     max_iterations=s.final_iterations, thin=thin, tolerance=FINAL_TOLERANCE)
+                     max_iterations=s.final_iterations, thin=thin)
     if thin > 1:
         m.refine_motion(between)
         m.refine_structure(frames)
