@@ -6,9 +6,8 @@ the support plane (the table or floor the object stands on) cuts the solid, and 
 are outside. A capture that orbits part way round never sees an object's back, and "hidden" would
 then fill the box behind it; so, with a support plane, the object's depth is bounded: seen from any
 view it reaches no farther back (horizontally, from its nearest point) than the widest it looked
-across any view, as cans, bottles and most boxes do, and its back is its front turned half way round
-(central symmetry in plan: a can's back comes out round, a box's square). Voxels a view sees hidden
-beyond that are outside. The surface is extracted with marching tetrahedra (each voxel cube split into six tetrahedra
+across any view, as cans, bottles and most boxes do. Voxels a view sees hidden beyond that are
+outside. The surface is extracted with marching tetrahedra (each voxel cube split into six tetrahedra
 along its main diagonal), which needs no lookup table and gives a watertight mesh whenever the field
 is outside on the box boundary.
 """
@@ -42,13 +41,11 @@ class TsdfVolume:
     """Voxel (i, j, k) has its centre at origin + voxel_m·(i, j, k). tsdf is the signed distance to the
     surface in units of trunc_m (positive in front) over the views that placed it within trunc_m of the surface,
     weight counts those views; free counts the views that saw it more than trunc_m in front of the surface (empty
-    space), behind the views that saw it hidden more than trunc_m behind it; depth_m is the largest, over
-    those views, of how far behind the object's nearest point (horizontally, along the view) the view placed
-    it plus how far behind that point the view saw the front at the reflected place across the view
-    (`_FrontProfile`), and width_m the widest the object looked across a view. support: (unit normal toward
-    the object, offset) of the plane the cropped object stands on, or None (no object: no depth bound).
-    is_object: which measured world points (N, 3) belong to the object, when the box holds more than it (None:
-    all above the plane).
+    space), behind the views that saw it hidden more than trunc_m behind it; depth_m is the farthest
+    behind the object's nearest point (horizontally, along the view) any such view placed it, and width_m
+    the widest the object looked across a view. support: (unit normal toward the object, offset) of the
+    plane the cropped object stands on, or None (no object: no depth bound). is_object: which measured
+    world points (N, 3) belong to the object, when the box holds more than it (None: all above the plane).
     thin_planes: (unit normal, offset) of detected planes (tables, floors, walls): slabs with nothing inside,
     so what a view sees hidden behind them is not counted as hidden."""
 
@@ -110,7 +107,7 @@ class TsdfVolume:
         extent, hides = None, valid  # hides: pixels whose surface hides what lies behind it (not a thin plane)
         if self.support is not None or self.thin_planes:
             pixels = pixel_points(depth, valid, intr, world_from_cv_cam)
-            extent = self._object_extent(pixels, intr, world_from_cv_cam, depth, valid)
+            extent = self._object_extent(pixels, intr, world_from_cv_cam)
             hides = valid.copy()
             v_px, u_px, pts = pixels
             for normal, offset in self.thin_planes:
@@ -144,25 +141,17 @@ class TsdfVolume:
             hid = idx[far[hides[v[far], u[far]]]]
             behind[hid] = np.minimum(behind[hid].astype(np.int64) + 1, np.iinfo(np.uint16).max)
             if extent is not None:
-                view_dir, nearest, across_dir, front = extent
-                centres = self.centres(hid)
-                depth_m[hid] = np.maximum(depth_m[hid], centres @ view_dir - nearest + front(centres @ across_dir))
+                view_dir, nearest = extent
+                depth_m[hid] = np.maximum(depth_m[hid], self.centres(hid) @ view_dir - nearest)
 
-    def _object_extent(self, pixels, intr: Intrinsics, world_from_cv_cam: np.ndarray, depth: np.ndarray,
-                       valid: np.ndarray):
-        """(horizontal direction from the camera to the object, the object's nearest coordinate along it, the
-        horizontal direction across the view, its front profile) as this view measured it, widening width_m to
-        the object's width across that direction. The profile maps a coordinate across the view to how far
-        behind the nearest point the object's front surface lies there (`_FrontProfile`). None without a
-        support plane, when the view measures too little of the object, or looks at it nearly straight down.
-        Where something in front hides one of the object's sides, or the image edge cuts it, or the object
-        spans fewer than MIN_PROFILE_PIXELS across, the view's profile is flat (front 0 everywhere: the bound
-        is the width alone), as its reflection would misplace the back or, from a silhouette a pixel or two
-        short on each side, cut it."""
+    def _object_extent(self, pixels, intr: Intrinsics, world_from_cv_cam: np.ndarray):
+        """(horizontal direction from the camera to the object, the object's nearest coordinate along it) as this
+        view measured it, widening width_m to the object's width across that direction. None without a support
+        plane, when the view measures too little of the object, or looks at it nearly straight down."""
         if self.support is None:
             return None
         up, offset = self.support
-        v_px, u_px, pts = pixels
+        _, _, pts = pixels
         hi = self.origin + self.voxel_m * (np.array(self.shape) - 1)
         on_object = (np.all((pts >= self.origin) & (pts <= hi), axis=1)
                      & (pts @ up + offset > max(OBJECT_MIN_HEIGHT_M, self.plane_band_m)))
@@ -177,25 +166,18 @@ class TsdfVolume:
         if np.linalg.norm(view_dir) < 0.3 * np.linalg.norm(to_object):
             return None
         view_dir /= np.linalg.norm(view_dir)
-        across_dir = np.cross(up, view_dir)
-        along, across = pts @ view_dir, pts @ across_dir
+        along, across = pts @ view_dir, pts @ np.cross(up, view_dir)
         pixel_m = float(np.median((pts - camera[:3, 3]) @ camera[:3, 2])) / intr.fx  # a pixel's footprint on it
         width = np.percentile(across, 99.5) - np.percentile(across, 0.5) + pixel_m
         self.width_m = max(self.width_m, float(width))
-        nearest = float(np.percentile(along, 2))
-        centre = 0.5 * float(np.percentile(across, 99.5) + np.percentile(across, 0.5))
-        front = along - nearest
-        if width < MIN_PROFILE_PIXELS * pixel_m or not _sides_in_view(v_px[on_object], u_px[on_object], depth,
-                                                                       valid, self.trunc_m):
-            front = np.zeros_like(front)
-        return view_dir, nearest, across_dir, _FrontProfile(across, front, max(self.voxel_m, pixel_m), centre)
+        return view_dir, float(np.percentile(along, 2))
 
     def closed_field(self) -> np.ndarray:
         """Signed field (negative inside, trunc units) that is outside on the box faces.
 
         Voxels never observed in front of the surface but seen hidden behind it, and by no view beyond the
-        object's depth bound (`depth_m`), are inside; with a support plane the solid is cut a fifth of a voxel
-        above it (above the plane's own noisy surface), closing the unseen underside, and a table top above that plane
+        object's depth bound, are inside; with a support plane the solid is cut a fifth of a voxel above it
+        (above the plane's own noisy surface), closing the unseen underside, and a table top above that plane
         is cut out with the slab under it (TABLE_TOP_M): its sides are the table's. Without one, the box
         holds structure (a table's legs and edges), and the thin planes' own measured slabs are cut out of it."""
         hidden = (self.behind > 0) & (self.depth_m <= self.width_m + self.voxel_m)
@@ -263,74 +245,6 @@ class TsdfVolume:
                 wanted = np.intersect1d(wanted, labels[keep])
             inner[(labels > 0) & ~np.isin(labels, wanted[wanted > 0])] = 1.0
         return marching_tetrahedra(field, self.origin - self.voxel_m, self.voxel_m)
-
-
-#: A view's object pixels whose left or right neighbours lie nearer than the object by more than the truncation
-#: (hidden behind something), or at the image edge, in more than this share of its rows: a side is out of view.
-MAX_HIDDEN_SIDE_ROWS = 0.05
-
-
-def _sides_in_view(v_px: np.ndarray, u_px: np.ndarray, depth: np.ndarray, valid: np.ndarray, trunc_m: float,
-                   reach_px: int = 2) -> bool:
-    """Whether an object's left and right outlines in a depth map are its own: in each image row its outermost
-    pixels have no nearer surface within reach_px beyond them and do not touch the image's sides."""
-    h, w = depth.shape
-    rows = np.unique(v_px)
-    left, right = np.full(h, w, np.int64), np.full(h, -1, np.int64)
-    np.minimum.at(left, v_px, u_px)
-    np.maximum.at(right, v_px, u_px)
-    hidden = np.zeros(len(rows), bool)
-    for end, step in ((left[rows], -1), (right[rows], 1)):
-        own = depth[rows, end]
-        for k in range(1, reach_px + 1):
-            u = end + step * k
-            inside = (u >= 0) & (u < w)
-            hidden |= ~inside
-            uu = np.clip(u, 0, w - 1)
-            hidden |= inside & valid[rows, uu] & (depth[rows, uu] < own - trunc_m)
-    return float(hidden.mean()) <= MAX_HIDDEN_SIDE_ROWS
-
-
-#: Fewest depth pixels an object must span across a view for its front profile to bound its back. Measured on
-#: the phone's 256 px depth maps (orbit_960d and orbit_320, product occluders, voxel IoU flat -> profile): objects
-#: 12-16 px across gained (master chef can 0.85 -> 0.88, rounded box 0.73 -> 0.77), a 7 px foam brick lost
-#: (0.79 -> 0.70) to a width the silhouette showed 15 % short.
-MIN_PROFILE_PIXELS = 10
-#: A front-profile bin holding fewer pixels than this share of the median bin's takes its neighbours' depth.
-MIN_BIN_SHARE = 0.5
-
-
-class _FrontProfile:
-    """How far behind its nearest point (metres, along the view) a view saw an object's front surface, by
-    horizontal position across the view, in bins of bin_m: a low percentile of the depth pixels in each bin
-    (robust to noise), bins with few pixels (under MIN_BIN_SHARE of the typical bin's: at the outline, where
-    pixels mixing the object and the background stand behind it) interpolated from their neighbours,
-    positions beyond the ends taking the end bins' values. Every error of this kind makes the front shallower,
-    so the back deeper: the bound errs on the side of a larger occluder.
-    Called with positions across the view, it returns the front's depth at their reflections through the
-    object's centre across the view (`centre`).
-
-    Why: the unseen back of an object is bounded by its front turned half way round. Most objects on a
-    table are centrally symmetric in plan (cans, boxes, bottles, a capsule lying down), so the back at
-    position c lies as far in front of the far end as the front at the reflected position lies behind the
-    near end: a voxel hidden d behind the nearest point is inside only while d + front(2 centre - c) <= the
-    object's width. A can's back then comes out round, a box's square, where a bound on d alone extrudes each
-    object's widest section straight back (orbit_320's soup can seen over a 30° arc: a footprint 1.8x the
-    can's)."""
-
-    def __init__(self, across: np.ndarray, behind_m: np.ndarray, bin_m: float, centre: float):
-        self.lo, self.bin_m, self.centre = float(across.min()), float(bin_m), float(centre)
-        bins = np.floor((across - self.lo) / self.bin_m).astype(np.int64)
-        order = np.lexsort((behind_m, bins))
-        counts = np.bincount(bins, minlength=int(bins.max()) + 1)
-        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        have = np.flatnonzero(counts >= MIN_BIN_SHARE * np.median(counts[counts > 0]))
-        low = behind_m[order][starts[have] + (0.1 * (counts[have] - 1)).astype(np.int64)]
-        self.front_m = np.maximum(np.interp(np.arange(len(counts)), have, low), 0.0)
-
-    def __call__(self, across: np.ndarray) -> np.ndarray:
-        bins = np.floor((2.0 * self.centre - np.asarray(across) - self.lo) / self.bin_m).astype(np.int64)
-        return self.front_m[np.clip(bins, 0, len(self.front_m) - 1)]
 
 
 def _unit_plane(plane) -> tuple[np.ndarray, float]:
