@@ -420,14 +420,9 @@ class _LazyList:
         return self._read(i)
 
 
-#: Depth frames a plane refit or an object search uses, evenly spread over those with a camera: neighbouring
-#: frames of a clip see the same surfaces, so more of them add time, not coverage.
+#: Depth frames a plane refit, an object search or an object's fusion uses, evenly spread over those with
+#: a camera: neighbouring frames of a clip see the same surfaces, so more of them add time, not coverage.
 FRAMES_USED = 24
-#: Depth frames an object's fusion uses: there each frame's independent noise averages out in the TSDF, so
-#: more frames give a truer surface. orbit_960d with exact poses, voxel IoU 24 -> 60 frames: foam brick
-#: 0.74 -> 0.81, capsule 0.74 -> 0.76, potted meat can 0.60 -> 0.62, master chef can 0.88 -> 0.89, for about
-#: 0.4 s more per object; the bound keeps a minutes-long capture's fusion time bounded.
-OBJECT_FRAMES_USED = 96
 
 
 def spread_frames(cameras: list, max_frames: int = FRAMES_USED) -> list[int]:

@@ -15,7 +15,7 @@ import numpy as np
 
 from scipy import ndimage
 
-from .depth_fusion import OBJECT_FRAMES_USED, fuse_volume, lazy_maps, spread_frames
+from .depth_fusion import fuse_volume, lazy_maps, spread_frames
 from .errors import SidecarError
 from .occluders import OccluderMesh
 from .reconstruction import Reconstruction
@@ -78,7 +78,7 @@ def fused_object_occluders(depth: DepthFrames, cameras: list, bbox_world, suppor
         plane = (normal, float(support_plane[1]) * m_per_unit)
         if abs(normal[2]) > 0.9:  # the box reaches 2 cm below the plane the object stands on (world z up)
             lo[2] = min(lo[2], -plane[1] / normal[2] - 0.02)
-    chosen = set(spread_frames(cameras, OBJECT_FRAMES_USED))
+    chosen = set(spread_frames(cameras))
     scaled = [_metric_camera(cam, m_per_unit) if i in chosen else None for i, cam in enumerate(cameras)]
     depths, confidences = lazy_maps(depth)
     thin = [(np.asarray(n, float), float(d) * m_per_unit) for n, d in planes]
