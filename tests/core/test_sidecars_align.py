@@ -153,7 +153,8 @@ def test_metric_scale_from_phone_poses(capture, frame_times, tracker):
     assert scale == pytest.approx(M_PER_UNIT, rel=0.01)
     assert residual < 0.03
     al = align_track(capture.track, frame_times)
-    assert metric_scale_from_phone(capture.track, rec, al)[0] == pytest.approx(scale, rel=1e-6)  # the same frames (the smoothing sees either clock)
+    # the same frames, matched by the alignment instead of frame numbers (the smoothing sees either clock)
+    assert metric_scale_from_phone(capture.track, rec, al)[0] == pytest.approx(scale, rel=1e-6)
     hint = ScaleHint(sidecar_cam_centres_m=scale_hint_centres(capture.track, rec, al))
     orientation = orient_scene(np.zeros((0, 3)), [], rec.world_from_cv_cam, scale=hint)
     assert orientation.scale_source == "sidecar_poses"
