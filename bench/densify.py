@@ -72,12 +72,11 @@ def bench_clip(name: str, variants: list[str]) -> list[dict]:
     s = float(np.cbrt(np.linalg.det(true_from_scene[:3, :3])))
     tracked = true_from_scene @ rec.world_from_cv_cam
     tracked[:, :3, :3] /= s
-    tracked_intr = rec.intrinsics
     sparse = trimesh.transform_points(rec.points_xyz, true_from_scene)
     table_top = float(gt["table"]["top_z"])
     objects = [(o["name"], trimesh.load(clip / o["mesh_world"], process=False)) for o in gt["objects"]]
     boxes = [(m.bounds[0] - BOX_MARGIN_M, m.bounds[1] + BOX_MARGIN_M) for _, m in objects]
-    runs = [("tracked", _with_cameras(rec, tracked, tracked_intr, sparse), DensifyOptions()),
+    runs = [("tracked", _with_cameras(rec, tracked, rec.intrinsics, sparse), DensifyOptions()),
             ("exact", _with_cameras(rec, true_cv, Intrinsics.from_dict(gt["intrinsics"]), sparse), DensifyOptions())]
     for v in variants:
         runs.append((f"exact, {v}", runs[1][1], parse_options(v)))
