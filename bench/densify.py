@@ -17,7 +17,7 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import fields
+from dataclasses import fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +32,6 @@ from bench.metrics import align_poses  # noqa: E402
 from core.camera import Intrinsics, opencv_from_blender_cam  # noqa: E402
 from core.densify import DensifyOptions, densify_regions  # noqa: E402
 from core.footage import open_footage  # noqa: E402
-from core.reconstruction import Reconstruction  # noqa: E402
 from core.tracking import track  # noqa: E402
 
 RESULTS = REPO / "bench" / "results" / "densify.md"
@@ -54,42 +53,31 @@ def parse_options(text: str) -> DensifyOptions:
     return DensifyOptions(**values)
 
 
-def _with_cameras(rec: Reconstruction, world_from_cv_cam: np.ndarray, intr: Intrinsics,
-                  points: np.ndarray) -> Reconstruction:
-    n = len(rec.frames)
-    return Reconstruction(intr, rec.frames, world_from_cv_cam, np.zeros(n), np.zeros(n, int), points,
-                          np.zeros((len(points), 3), np.uint8), np.zeros(len(points)), np.zeros((0, 4)))
-
-
 def bench_clip(name: str, variants: list[str]) -> list[dict]:
     clip = ensure_clip(name)
     gt = json.loads((clip / "ground_truth.json").read_text())
     info = open_footage(clip / (gt.get("video") or "clip.mp4"))
     rec = track(info)
-    true_all = opencv_from_blender_cam(np.array([f["world_from_cam"] for f in gt["frames"]]))
-    true_cv = true_all[rec.frames - 1]
-    true_from_scene = align_poses(rec.world_from_cv_cam, true_cv)
-    s = float(np.cbrt(np.linalg.det(true_from_scene[:3, :3])))
-    tracked = true_from_scene @ rec.world_from_cv_cam
-    tracked[:, :3, :3] /= s
-    sparse = trimesh.transform_points(rec.points_xyz, true_from_scene)
+    true_cv = opencv_from_blender_cam(np.array([f["world_from_cam"] for f in gt["frames"]]))[rec.frames - 1]
+    tracked = rec.transformed(align_poses(rec.world_from_cv_cam, true_cv))  # the tracked solve in the true world
+    exact = replace(tracked, intrinsics=Intrinsics.from_dict(gt["intrinsics"]), world_from_cv_cam=true_cv)
     table_top = float(gt["table"]["top_z"])
     objects = [(o["name"], trimesh.load(clip / o["mesh_world"], process=False)) for o in gt["objects"]]
     boxes = [(m.bounds[0] - BOX_MARGIN_M, m.bounds[1] + BOX_MARGIN_M) for _, m in objects]
-    runs = [("tracked", _with_cameras(rec, tracked, rec.intrinsics, sparse), DensifyOptions()),
-            ("exact", _with_cameras(rec, true_cv, Intrinsics.from_dict(gt["intrinsics"]), sparse), DensifyOptions())]
+    surfaces = [cKDTree(trimesh.sample.sample_surface(m, 40000, seed=0)[0]) for _, m in objects]
+    runs = [("tracked", tracked, DensifyOptions()), ("exact", exact, DensifyOptions())]
     for v in variants:
-        runs.append((f"exact, {v}", runs[1][1], parse_options(v)))
+        runs.append((f"exact, {v}", exact, parse_options(v)))
     rows = []
     for label, r, opts in runs:
         t0 = time.perf_counter()
         dense = densify_regions(info, r, boxes, opts)
         seconds = time.perf_counter() - t0
-        for (obj, mesh), d in zip(objects, dense):
+        for (obj, _), surface, d in zip(objects, surfaces, dense):
             p = d.points_xyz[d.points_xyz[:, 2] > table_top + TABLE_CLEARANCE_M]
             row = {"clip": name, "object": obj, "cameras": label, "points": int(len(p)), "seconds": seconds}
             if len(p):
-                dist, _ = cKDTree(trimesh.sample.sample_surface(mesh, 40000, seed=0)[0]).query(p)
+                dist, _ = surface.query(p)
                 row.update({f"p{q}_mm": float(np.percentile(dist, q) * 1000) for q in (50, 75, 90)})
                 row["within_3mm"] = float(np.mean(dist < 0.003))
             rows.append(row)
@@ -112,9 +100,8 @@ def write_markdown(rows: list[dict], path: Path) -> None:
         lines.append(f"| {r['clip']} | {r['object']} | {r['cameras']} | {r['points']} | {r['p50_mm']:.1f} | "
                      f"{r['p75_mm']:.1f} | {r['p90_mm']:.1f} | {r['within_3mm']:.0%} |")
     labels = list(dict.fromkeys(r["cameras"] for r in rows))
-    scored = {(r["clip"], r["object"]) for r in rows if r["points"]}
-    common = {k for k in scored if all(any(r["points"] and (r["clip"], r["object"]) == k and r["cameras"] == lab
-                                           for r in rows) for lab in labels)}
+    common = set.intersection(*({(r["clip"], r["object"]) for r in rows if r["points"] and r["cameras"] == label}
+                                for label in labels))
     lines += ["", f"Per setting, over the {len(common)} objects that have points under every setting: the median of "
               "their median distances and the mean of their shares within 3 mm.", "",
               "| cameras | points | median of medians (mm) | mean within 3 mm |", "|---|---|---|---|"]
