@@ -57,19 +57,23 @@ class DensifyOptions:
 
 @dataclass
 class DenseResult:
-    """Points in the reconstruction's world; points_error_px is the largest reprojection error over the views."""
+    """Points in the reconstruction's world; points_error_px is the largest reprojection error over the views.
+    view_frames (N, K) holds the frames each point was matched in (-1 pads): the cameras that saw it, whose
+    lines of sight to it the occluders use as free-space evidence."""
 
     points_xyz: np.ndarray
     points_rgb: np.ndarray
     points_error_px: np.ndarray
     n_views: np.ndarray
     triangulation_angle_deg: np.ndarray
+    view_frames: np.ndarray
     reference_frames: list[int] = field(default_factory=list)
     frames_used: list[int] = field(default_factory=list)
 
     @classmethod
     def empty(cls) -> "DenseResult":
-        return cls(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros(0), np.zeros(0, np.int64), np.zeros(0))
+        return cls(np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros(0), np.zeros(0, np.int64), np.zeros(0),
+                   np.zeros((0, 1), np.int64))
 
     def __len__(self) -> int:
         return len(self.points_xyz)
@@ -78,8 +82,8 @@ class DenseResult:
         """The points higher than `floor_z` (Z-up world)."""
         keep = self.points_xyz[:, 2] > floor_z
         return DenseResult(self.points_xyz[keep], self.points_rgb[keep], self.points_error_px[keep],
-                           self.n_views[keep], self.triangulation_angle_deg[keep], self.reference_frames,
-                           self.frames_used)
+                           self.n_views[keep], self.triangulation_angle_deg[keep], self.view_frames[keep],
+                           self.reference_frames, self.frames_used)
 
 
 @dataclass
@@ -273,7 +277,8 @@ def _densify_chain(cams: _Cameras, chain: _Chain, images: dict, colour: dict, sc
     keep = ((seen.sum(axis=1) >= opts.min_views) & (err <= opts.max_reprojection_px)
             & (angle >= opts.min_angle_deg) & np.all((points >= lo) & (points <= hi), axis=1))
     rgb = _sample_rgb(colour[ref_frame], ref_uv[keep])
-    return DenseResult(points[keep], rgb, err[keep], seen[keep].sum(axis=1), angle[keep])
+    view_frames = np.where(seen[keep], cams.frames[views][None, :], -1).astype(np.int64)
+    return DenseResult(points[keep], rgb, err[keep], seen[keep].sum(axis=1), angle[keep], view_frames)
 
 
 def _box_mask(work: Intrinsics, cam_from_world: np.ndarray, lo, hi, shape) -> np.ndarray:
@@ -508,4 +513,14 @@ def _concatenate(parts: list[DenseResult]) -> DenseResult:
     if not parts:
         return DenseResult.empty()
     return DenseResult(*(np.concatenate([getattr(p, f) for p in parts]) for f in
-                         ("points_xyz", "points_rgb", "points_error_px", "n_views", "triangulation_angle_deg")))
+                         ("points_xyz", "points_rgb", "points_error_px", "n_views", "triangulation_angle_deg")),
+                       dense_view_frames(parts))
+
+
+def dense_view_frames(results: list[DenseResult]) -> np.ndarray:
+    """The results' view_frames stacked in the order with_dense_points appends their points (-1 pads)."""
+    parts = [r.view_frames for r in results if len(r)]
+    if not parts:
+        return np.zeros((0, 1), np.int64)
+    width = max(v.shape[1] for v in parts)
+    return np.concatenate([np.pad(v, ((0, 0), (0, width - v.shape[1])), constant_values=-1) for v in parts])

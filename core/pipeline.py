@@ -21,7 +21,7 @@ from .footage import FootageInfo, open_footage
 from .progress import CancelFn, ProgressFn, check_cancel, never_cancel, no_progress, sub_progress
 from .reconstruction import Reconstruction
 from .report import STAGE_NAMES, StageStatus
-from .densify import boxes_above_supports, densify_regions, with_dense_points
+from .densify import boxes_above_supports, dense_view_frames, densify_regions, with_dense_points
 from .fitting import FitOptions, fit_gallery, scale_setting_fits, scene_scale_m_per_unit
 from .fitting_cluster import cluster_boxes
 from .gallery import Gallery
@@ -84,6 +84,8 @@ class CoreResult:
     world_from_recon: np.ndarray | None = None  # similarity from the tracker's frame to the oriented world
     gallery: Gallery | None = None
     occluders: list = field(default_factory=list)
+    # the frames that saw each densified point (the last len(...) points of reconstruction), -1 pads
+    dense_view_frames: np.ndarray | None = None
     phone_track: PhoneTrack | None = None  # from a capture folder or --sidecar
     imu: ImuLog | None = None
     depth: DepthFrames | None = None  # a LiDAR capture's depth maps
@@ -214,7 +216,9 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
         boxes = cluster_boxes(rec.points_xyz, planes, np.array([0.0, 0.0, 1.0]), False, fit_options.min_cluster_points)
         objects_dense = densify_regions(result.footage, rec, boxes, progress=sub_progress(progress, 0.35, 0.4),
                                         should_cancel=should_cancel)
-        rec = with_dense_points(rec, [d.above(lo[2]) for d, (lo, _) in zip(objects_dense, boxes)])
+        objects_dense = [d.above(lo[2]) for d, (lo, _) in zip(objects_dense, boxes)]
+        rec = with_dense_points(rec, objects_dense)
+        result.dense_view_frames = dense_view_frames(dense + objects_dense)
         cameras = [None] * result.footage.frame_count
         for frame, pose in zip(rec.frames, rec.world_from_cv_cam):
             cameras[frame - 1] = (pose, rec.intrinsics)
@@ -331,7 +335,7 @@ def run_occluders(result: CoreResult, options: ProcessOptions) -> None:
                                             name=f"Plane {i} ({plane.label}) holdout"))
     supports = {p.label: p for p in result.planes if p.label in ("floor", "table")}
     points = result.reconstruction.points_xyz
-    sight_lines = _sight_lines(result.reconstruction)
+    sight_lines = _sight_lines(result.reconstruction, result.dense_view_frames)
     depth = _depth_cameras(result, result.reconstruction, reasons)
     found = _depth_objects(result, depth) if depth is not None else []  # (support label, lo, hi) per object
     used: set[int] = set()
@@ -384,12 +388,24 @@ def run_occluders(result: CoreResult, options: ProcessOptions) -> None:
     result.stages["occluders"] = StageStatus(status, reason, time.perf_counter() - t0)
 
 
-def _sight_lines(rec, max_lines: int = 40000) -> tuple[np.ndarray, np.ndarray]:
-    """(camera centres, the points they saw) of up to max_lines observations, evenly strided."""
-    obs = rec.observations[:: max(1, int(np.ceil(len(rec.observations) / max_lines)))]
-    index = np.searchsorted(rec.frames, obs[:, 1].astype(np.int64))
-    ok = (index < len(rec.frames)) & (rec.frames[np.minimum(index, len(rec.frames) - 1)] == obs[:, 1])
-    return rec.world_from_cv_cam[index[ok], :3, 3], rec.points_xyz[obs[ok, 0].astype(np.int64)]
+def _sight_lines(rec, dense_view_frames: np.ndarray | None = None,
+                 max_lines: int = 80000) -> tuple[np.ndarray, np.ndarray]:
+    """(camera centres, the points they saw) of up to max_lines lines of sight, evenly strided: the tracked
+    points' observations, and the densified points (the last len(dense_view_frames) points) from each frame
+    they were matched in. The dense lines are most of the evidence near objects: a sparse cloud has few points
+    on the table around and behind an object, a dense one thousands."""
+    point = rec.observations[:, 0].astype(np.int64)
+    frame = rec.observations[:, 1].astype(np.int64)
+    if dense_view_frames is not None and len(dense_view_frames):
+        first = len(rec.points_xyz) - len(dense_view_frames)
+        rows, cols = np.nonzero(dense_view_frames >= 0)
+        point = np.concatenate([point, first + rows])
+        frame = np.concatenate([frame, dense_view_frames[rows, cols]])
+    pick = slice(None, None, max(1, int(np.ceil(len(point) / max_lines))))
+    point, frame = point[pick], frame[pick]
+    index = np.searchsorted(rec.frames, frame)
+    ok = (index < len(rec.frames)) & (rec.frames[np.minimum(index, len(rec.frames) - 1)] == frame)
+    return rec.world_from_cv_cam[index[ok], :3, 3], rec.points_xyz[point[ok]]
 
 
 def _depth_objects(result: CoreResult, depth) -> list:

@@ -5,6 +5,7 @@ cameras are exact; the cameras are given to densify as a solved Reconstruction.
 """
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -12,7 +13,8 @@ import numpy as np
 import pytest
 
 from core.camera import Intrinsics, invert_rigid
-from core.densify import DensifyOptions, boxes_above_supports, densified_points, densify_region, with_dense_points
+from core.densify import (DensifyOptions, boxes_above_supports, dense_view_frames, densified_points, densify_region,
+                          with_dense_points)
 from core.errors import Cancelled
 from core.footage import open_footage
 from core.planes import Plane
@@ -216,3 +218,26 @@ def test_cancel_stops_before_any_result(textured):
     with pytest.raises(Cancelled):
         densify_region(info, rec, (BOX_LO, BOX_HI), progress=lambda f, m: seen.append(f), should_cancel=lambda: True)
     assert seen == [0.0]
+
+
+def test_each_point_lists_the_frames_that_saw_it(textured):
+    info, rec = textured
+    dense = densify_region(info, rec, (BOX_LO, BOX_HI))
+    views = dense.view_frames
+    assert views.shape[0] == len(dense) and np.array_equal((views >= 0).sum(axis=1), dense.n_views)
+    assert set(np.unique(views[views >= 0])) <= set(dense.frames_used)
+    # a point on one of the box's side faces was seen only by cameras on that side of it (the orbit sees both)
+    centres = {int(f): p[:3, 3] for f, p in zip(rec.frames, rec.world_from_cv_cam)}
+    for x_face, sign in ((BOX_LO[0], -1.0), (BOX_HI[0], 1.0)):
+        xyz = dense.points_xyz
+        on_face = np.flatnonzero((np.abs(xyz[:, 0] - x_face) < 0.002) & (xyz[:, 1] > BOX_LO[1] + 0.02)
+                                 & (xyz[:, 2] < BOX_HI[2] - 0.02))  # off the edges (outline points straddle them)
+        assert len(on_face) >= 5
+        assert all(sign * (centres[int(f)][0] - x_face) > 0 for i in on_face for f in views[i] if f >= 0)
+    # results with different numbers of views stack, -1 padded, in the order with_dense_points appends them
+    narrow = replace(dense.above(float(np.median(dense.points_xyz[:, 2]))))
+    narrow.view_frames = narrow.view_frames[:, :2]
+    stacked = dense_view_frames([dense, dense.empty(), narrow])
+    assert stacked.shape == (len(dense) + len(narrow), views.shape[1])
+    assert np.array_equal(stacked[:len(dense)], views) and np.array_equal(stacked[len(dense):, :2], narrow.view_frames)
+    assert np.all(stacked[len(dense):, 2:] == -1)
