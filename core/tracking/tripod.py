@@ -262,8 +262,7 @@ def _mean_rays(obs: Observations, cam: CameraModel, rotations: dict) -> np.ndarr
     rows = np.concatenate([obs.rows(f) for f in rotations])
     R = np.stack([rotations[int(f)] for f in obs.frame[rows]])
     world = np.einsum("nji,nj->ni", R, _rays(cam, obs.xy[rows]))
-    acc = np.zeros((obs.n_tracks, 3))
-    np.add.at(acc, obs.track[rows], world)
+    acc = np.column_stack([np.bincount(obs.track[rows], world[:, i], obs.n_tracks) for i in range(3)])
     norm = np.linalg.norm(acc, axis=1, keepdims=True)
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where(norm > 0, acc / norm, np.nan)
