@@ -7,7 +7,7 @@ PLATFORM := $(shell $(PY) -c "import platform as p; s={'Linux':'linux','Windows'
 ZIP := dist/ar_scene_author-$(VERSION)-$(PLATFORM).zip
 SOURCES := $(shell find __init__.py blender_manifest.toml addon operators panels core blend_assets -type f -not -path '*/__pycache__/*' 2>/dev/null)
 
-.PHONY: venv dist dist-all demo test test-core bench-clips bench-tracking bench-memory bench-planes bench-gallery bench-occlusion bench-sidecars bench-drift bench-densify clean
+.PHONY: venv dist dist-all demo test test-core bench-clips bench-tracking bench-memory bench-planes bench-gallery bench-occlusion bench-occlusion-raycast bench-sidecars bench-drift bench-densify clean
 
 venv: $(VENV)/.stamp
 $(VENV)/.stamp: requirements.lock
@@ -51,6 +51,9 @@ bench-gallery: $(VENV)/.stamp
 
 bench-occlusion: $(VENV)/.stamp
 	$(VPY) bench/occlusion.py
+
+bench-occlusion-raycast: $(VENV)/.stamp
+	$(VPY) bench/occlusion_raycast.py
 
 bench-sidecars: $(VENV)/.stamp
 	$(VPY) bench/sidecars.py
