@@ -26,6 +26,9 @@ TRACKING_CLIPS = {
                       motion_blur=True, noise=0.01),
     "orbit_1080": dict(width=1920, height=1080, frames=40, motion="orbit", focal_mm=29.9, seed=16, samples=2,
                        noise=0.005),
+    # a second blurred shake: what is tuned on shake_960 is checked here
+    "shake_b_960": dict(width=960, height=540, frames=60, motion="shake", focal_mm=26.0, seed=41, samples=4,
+                        motion_blur=True, noise=0.01),
 }
 QUICK_CLIPS = {
     "quick_orbit_640": dict(width=640, height=360, frames=40, motion="orbit", focal_mm=22.1, seed=21, samples=6),

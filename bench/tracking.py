@@ -1,7 +1,7 @@
 """Camera-tracking benchmark → bench/results/tracking.md and tracking.json.
 
 Clips are rendered by tools/gen_clip.py with exact ground truth (cached under bench/work/clips/, re-rendered
-only when their recipe changes): orbit, walk, pan (tripod), pure rotation (tripod) and a fast shake with motion
+only when their recipe changes): orbit, walk, pan (tripod), pure rotation (tripod) and two fast shakes with motion
 blur, at 960×540 plus one 1920×1080, with true focal lengths up to ±15 % off the 26 mm phone default that
 every system is given as its initial guess. Systems: ours (`core.tracking.track`), Blender's libmv and COLMAP
 (bench/anchors.py), each in its own subprocess so wall time and peak RSS are its own.

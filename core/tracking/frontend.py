@@ -66,6 +66,10 @@ class FrontEnd:
     #: 1-4 % of their tracks a frame, shake_960's blurred frames 5-70 % (median 16 %).
     FRAME_WIDE_LOSS = 0.08
     RETRY_FRAMES = 4
+    #: From the first frame-wide loss on, the front end keeps this many times more tracks: a blurred frame keeps
+    #: only a fraction of them, and the poses around it rest on what survives (shake_960: ATE 0.080 -> 0.061 %
+    #: of the path, COLMAP's 0.068 %, for about twice the tracking time). Clips without blur never reach it.
+    BLUR_BUDGET_FACTOR = 5.0 / 3.0
 
     def __init__(self, width: int, height: int, max_tracks: int = 900, cells_long_side: int = 20,
                  fb_max_px: float = 0.7, relocalize_frames: int = 30, agree_px: float = 1.0,
@@ -73,9 +77,8 @@ class FrontEnd:
         self.size = (width, height)
         self.cell = max(width, height) / cells_long_side
         self.grid = (int(np.ceil(width / self.cell)), int(np.ceil(height / self.cell)))
-        self.per_cell = max(1, int(round(max_tracks / (self.grid[0] * self.grid[1]))))
-        self.min_dist = max(4.0, self.cell / (2.0 * np.sqrt(self.per_cell)))
-        self.max_tracks = max_tracks
+        self._set_budget(max_tracks)
+        self.budget_raised = False
         self._row_cell = np.minimum((np.arange(height) / self.cell).astype(int), self.grid[1] - 1)
         self._col_cell = np.minimum((np.arange(width) / self.cell).astype(int), self.grid[0] - 1)
         self.fb_max_px = fb_max_px
@@ -161,8 +164,17 @@ class FrontEnd:
             self.pts, self.ids = self.pts[keep], self.ids[keep]
             self.patches = self.patches.take(keep)
         if lost.sum() >= self.FRAME_WIDE_LOSS * len(start_xy):  # a batch `_retry` can continue
+            if not self.budget_raised:
+                self._set_budget(int(round(self.max_tracks * self.BLUR_BUDGET_FACTOR)))
+                self.budget_raised = True
             self.suspended.append(_Suspended(self.prev_frame, self.prev_gray, start_xy[lost], start_ids[lost],
                                              start_patches.take(lost), self.table.next_id))
+
+    def _set_budget(self, max_tracks: int) -> None:
+        """Up to max_tracks live tracks, spread over the grid cells (`per_cell` each, `min_dist` apart)."""
+        self.max_tracks = max_tracks
+        self.per_cell = max(1, int(round(max_tracks / (self.grid[0] * self.grid[1]))))
+        self.min_dist = max(4.0, self.cell / (2.0 * np.sqrt(self.per_cell)))
 
     def _retry(self, frame: int, gray: np.ndarray) -> None:
         """Track each suspended batch from its last good view into this frame and re-confirm it against its

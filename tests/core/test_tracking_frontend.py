@@ -179,3 +179,15 @@ def test_a_local_loss_ends_its_tracks():
     lost = before - set(ids[frames == 10].tolist())
     assert 0 < len(lost) < FrontEnd.FRAME_WIDE_LOSS * len(before)
     assert not lost & set(ids[frames == 11].tolist())
+
+
+def test_a_blurred_frame_raises_the_track_budget_and_a_local_loss_does_not():
+    blurred, occluded = FrontEnd(320, 180, 300, 10), FrontEnd(320, 180, 300, 10)
+    _blur_clip(blurred)
+    ids, frames, _ = _blur_clip(occluded, occlude=30)
+    assert occluded.max_tracks == 300 and not occluded.budget_raised
+    assert blurred.budget_raised and blurred.max_tracks == 500 and blurred.per_cell > occluded.per_cell
+    # the frames after the blur hold more tracks than before it
+    b_ids, b_frames, _ = blurred.table.arrays()
+    assert np.sum(b_frames == 16) > 1.2 * np.sum(b_frames == 9)
+    assert np.sum(frames == 16) < 1.1 * np.sum(frames == 9)
