@@ -16,6 +16,15 @@ from . import geometry
 from .bundle import CameraModel, bundle_adjust, reprojection_errors
 from .observations import Observations
 
+#: A frame's PnP pose is accepted when at least this share of its 2D-3D matches agree with it ...
+MIN_INLIER_SHARE = 0.5
+#: ... or when at least BLURRED_MIN_INLIERS agree and they are at least BLURRED_MIN_SHARE of the matches: in a
+#: blurred stretch, half of the tracks drift past the inlier threshold while a hundred still fix the pose, and
+#: rejecting such a keyframe left every later one without triangulated points (shake_b_960: 39 of 60 frames
+#: registered, 60 of 60 with it; no clean clip has a keyframe below half).
+BLURRED_MIN_INLIERS = 60
+BLURRED_MIN_SHARE = 0.3
+
 
 @dataclass
 class MapperSettings:
@@ -181,7 +190,8 @@ class Map:
         if res is None:
             return False
         R, t, inliers = res
-        if inliers.mean() < 0.5:
+        share = inliers.mean()
+        if share < MIN_INLIER_SHARE and not (inliers.sum() >= BLURRED_MIN_INLIERS and share >= BLURRED_MIN_SHARE):
             return False
         self.poses[frame] = (R, t)
         self.bad_obs[rows[~inliers]] = True

@@ -245,3 +245,22 @@ def test_undistort_inverts_the_radial_model(k1):
     R, t = np.broadcast_to(np.eye(3), (200, 3, 3)), np.zeros((200, 3))
     rays = np.column_stack([(cam.undistort(pts) - [cam.cx, cam.cy]) / cam.f, np.ones(200)])
     assert np.abs(cam.project(R, t, rays) - pts).max() < 1e-6
+
+
+@pytest.mark.parametrize("n_points, outlier_share, registered", [(400, 0.3, True), (400, 0.6, True), (120, 0.6, False),
+                                                                  (400, 0.8, False)])
+def test_a_frame_registers_on_enough_agreeing_matches_even_when_half_are_off(n_points, outlier_share, registered):
+    """Blurred frames: 60 % of the tracks drifted by a few pixels still leave 160 that fix the pose; 48 of 120
+    (or a fifth of the matches) are too few to trust."""
+    rng = np.random.default_rng(4)
+    X = _scene(rng, n_points)
+    R, t = _orbit(2, step_deg=2.0)
+    oc, op, uv = _observe(CAM, R, t, X, rng, noise_px=0.3)
+    off = (oc == 1) & (rng.random(len(oc)) < outlier_share)
+    uv[off] += rng.normal(0, 1.0, (off.sum(), 2)) * 4.0 + np.sign(rng.normal(size=(off.sum(), 2))) * 4.0
+    m = Map(CAM, Observations(op, oc + 1, uv, len(X)), MapperSettings())
+    m.poses = {1: (R[0], t[0])}
+    m.add_points(np.arange(len(X)), X)
+    assert m.register(2) == registered
+    if registered:
+        assert _rotation_deg(m.poses[2][0], R[1]) < 0.05 and np.linalg.norm(m.poses[2][1] - t[1]) < 0.01
