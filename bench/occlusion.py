@@ -144,6 +144,15 @@ def place_probes(truth: Truth, mid_frame: int, solids: list[Solid]) -> tuple[lis
     return probes, skipped
 
 
+def map_probes(probes: list[Probe], kinds: dict[str, str], est_from_gt: np.ndarray, scale: float) -> None:
+    """Each probe's object kind, and its centre and radius in the estimated world (`scale`: true metres per
+    estimated unit)."""
+    for p in probes:
+        p.kind = kinds[p.object_name]
+        p.centre_est = est_from_gt[:3, :3] @ p.centre_gt + est_from_gt[:3, 3]
+        p.radius_est = PROBE_RADIUS_M / scale
+
+
 def box_cover(vertices: np.ndarray, other: np.ndarray) -> float:
     """Fraction of the bounding box of `vertices` inside the bounding box of `other` (both world points)."""
     lo, hi = vertices.min(axis=0), vertices.max(axis=0)
@@ -220,20 +229,27 @@ def add_holdout(bpy, mods, name: str, vertices, faces, collection) -> object:
     return obj
 
 
-def truth_scene(bpy, mods, truth: Truth, samples: int):
-    """A clean scene of the true camera and the true meshes as holdouts (floor and walls as thin slabs)."""
+def truth_holdouts(truth: Truth) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """(name, vertices, faces) of everything real that hides a probe: the objects, the table, and the floor and
+    walls as 5 cm slabs."""
     from core.occluders import plane_occluder
 
-    scene = bpy.data.scenes.new("AR Bench Truth")
-    coll = bpy.data.collections.new("Truth Holdouts")
-    scene.collection.children.link(coll)
-    for obj in truth.objects + [truth.table]:
-        add_holdout(bpy, mods, f"Truth {obj.name}", obj.vertices, obj.faces, coll)
+    out = [(f"Truth {obj.name}", obj.vertices, obj.faces) for obj in truth.objects + [truth.table]]
     for i, plane in enumerate(truth.planes):
         if plane["label"] in ("floor", "wall"):
             slab = plane_occluder(np.array(plane["polygon"]), np.array(plane["normal"]), thickness_m=0.05,
                                   name=f"truth {i}")
-            add_holdout(bpy, mods, f"Truth plane {i} ({plane['label']})", slab.vertices, slab.faces, coll)
+            out.append((f"Truth plane {i} ({plane['label']})", slab.vertices, slab.faces))
+    return out
+
+
+def truth_scene(bpy, mods, truth: Truth, samples: int):
+    """A clean scene of the true camera and the true meshes as holdouts (floor and walls as thin slabs)."""
+    scene = bpy.data.scenes.new("AR Bench Truth")
+    coll = bpy.data.collections.new("Truth Holdouts")
+    scene.collection.children.link(coll)
+    for name, vertices, faces in truth_holdouts(truth):
+        add_holdout(bpy, mods, name, vertices, faces, coll)
     cam = bpy.data.objects.new("Truth Camera", bpy.data.cameras.new("Truth Camera"))
     scene.collection.objects.link(cam)
     mods["scene_writer"].apply_intrinsics(cam, None, truth.intrinsics)
@@ -333,6 +349,12 @@ def probe_scores(p: Probe, est: dict, gt: dict, silhouettes: dict) -> dict:
     in_view = [f for f in gt if free["gt"][f].any()]  # of the frames where the probe is in the picture
     scores["visible_fraction_gt"] = float(np.mean([gt[f].sum() / free["gt"][f].sum() for f in in_view])) if in_view else 0.0
     return scores
+
+
+def probe_row(p: Probe, kind: str, scores: dict) -> dict:
+    """A probe's scores as the results JSON holds them."""
+    return {"name": p.name, "object": p.object_name, "placement": p.placement, "kind": kind,
+            **{k: v for k, v in scores.items() if k != "iou"}, "iou": {str(f): v for f, v in scores["iou"].items()}}
 
 
 def add_oracle_occluders(bpy, mods, scene, result, truth: Truth, est_from_gt: np.ndarray,
@@ -554,10 +576,7 @@ def evaluate_clip(bpy, mods, folder: Path, args, side_by_side_path: Path | None,
     solids = {o.name: Solid(o.vertices, o.faces) for o in truth.objects}
     mid = frames_all[len(frames_all) // 2]
     probes, skipped = place_probes(truth, mid, list(solids.values()) + [Solid(truth.table.vertices, truth.table.faces)])
-    for p in probes:
-        p.kind = kinds[p.object_name]
-        p.centre_est = est_from_gt[:3, :3] @ p.centre_gt + est_from_gt[:3, 3]
-        p.radius_est = PROBE_RADIUS_M / scale
+    map_probes(probes, kinds, est_from_gt, scale)
 
     scene_gt, _ = truth_scene(bpy, mods, truth, args.samples)
     mods["compositing"].setup_render(scene, args.samples)
@@ -620,13 +639,8 @@ def evaluate_clip(bpy, mods, folder: Path, args, side_by_side_path: Path | None,
         "stages": {k: {"status": v.status, "reason": v.reason} for k, v in result.stages.items()},
         "objects": kinds, "occluders": [{"name": o.name, "kind": o.kind} for o in result.occluders],
         "planes": [p.label for p in result.planes], "skipped_probes": skipped,
-        "probes": [{"name": p.name, "object": p.object_name, "placement": p.placement, "kind": p.kind,
-                    **{k: v for k, v in p.scores.items() if k != "iou"},
-                    "iou": {str(f): v for f, v in p.scores["iou"].items()}} for p in probes],
-        "oracle_probes": [{"name": p.name, "object": p.object_name, "placement": p.placement,
-                           "kind": "fitted (oracle pose)", **{k: v for k, v in oracle[p.name].items() if k != "iou"},
-                           "iou": {str(f): v for f, v in oracle[p.name]["iou"].items()}}
-                          for p in probes if p.name in oracle],
+        "probes": [probe_row(p, p.kind, p.scores) for p in probes],
+        "oracle_probes": [probe_row(p, "fitted (oracle pose)", oracle[p.name]) for p in probes if p.name in oracle],
         "physics": physics, "preview": preview,
     }
 

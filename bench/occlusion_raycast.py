@@ -27,9 +27,10 @@ if str(REPO) not in sys.path:
 sys.path.insert(0, str(REPO / "tools"))
 
 from bench.clips import ensure_clip  # noqa: E402
-from bench.occlusion import (GALLERY, PROBE_RADIUS_M, RESULTS, TARGETS, WORK, align_worlds, classify_objects,  # noqa: E402
-                             fmt, load_truth, place_probes)
-from bench.occlusion_metric import Solid, pixel_rays, score_frames, sphere_mask  # noqa: E402
+from bench.occlusion import (GALLERY, PROBE_RADIUS_M, RESULTS, TARGETS, WORK, align_worlds,  # noqa: E402
+                             classify_objects, fmt, load_truth, map_probes, place_probes, probe_row, probe_scores,
+                             probe_silhouettes, truth_holdouts)
+from bench.occlusion_metric import Solid, pixel_rays  # noqa: E402
 from core.camera import invert_rigid, opencv_from_blender_cam  # noqa: E402
 
 CLIPS = ["demo_480", "orbit_320", "orbit_960d", "orbit_960", "walk_960", "orbit_640d", "orbit_1080"]
@@ -48,11 +49,11 @@ def bvh(meshes):
                                 [tuple(t) for t in np.concatenate(faces)])
 
 
-def visible_mask(tree, intr, cam_from_world: np.ndarray, centre, radius: float, rays: np.ndarray) -> np.ndarray:
-    """The sphere's pixels whose ray reaches the sphere before any surface of `tree`."""
+def visible_mask(tree, cam_from_world: np.ndarray, centre, radius: float, rays: np.ndarray,
+                 silhouette: np.ndarray) -> np.ndarray:
+    """The pixels of the sphere's `silhouette` whose ray reaches the sphere before any surface of `tree`."""
     from mathutils import Vector
 
-    silhouette = sphere_mask(intr, cam_from_world, centre, radius, rays)
     out = np.zeros_like(silhouette)
     world_from_cam = invert_rigid(cam_from_world)
     origin = Vector(world_from_cam[:3, 3])
@@ -65,18 +66,6 @@ def visible_mask(tree, intr, cam_from_world: np.ndarray, centre, radius: float, 
     return out
 
 
-def truth_tree(truth):
-    """The true meshes as bench/occlusion.py's truth scene holds them: objects, table, floor and wall slabs."""
-    from core.occluders import plane_occluder
-
-    meshes = [(o.vertices, o.faces) for o in truth.objects + [truth.table]]
-    for plane in truth.planes:
-        if plane["label"] in ("floor", "wall"):
-            slab = plane_occluder(np.array(plane["polygon"]), np.array(plane["normal"]), thickness_m=0.05)
-            meshes.append((slab.vertices, slab.faces))
-    return bvh(meshes)
-
-
 def evaluate_clip(folder: Path, frame_step: int) -> dict:
     from core.pipeline import ProcessOptions, run_core
 
@@ -87,32 +76,25 @@ def evaluate_clip(folder: Path, frame_step: int) -> dict:
     rec = result.reconstruction
     frames_all = [int(f) for f in rec.frames if int(f) in truth.world_from_blender_cam]
     gt_from_est = align_worlds(rec, frames_all, truth)
-    scale = float(np.cbrt(np.linalg.det(gt_from_est[:3, :3])))
-    est_from_gt = invert_rigid(gt_from_est)
     kinds = classify_objects(truth, result, gt_from_est)
     solids = [Solid(o.vertices, o.faces) for o in truth.objects + [truth.table]]
     probes, skipped = place_probes(truth, frames_all[len(frames_all) // 2], solids)
+    map_probes(probes, kinds, invert_rigid(gt_from_est), float(np.cbrt(np.linalg.det(gt_from_est[:3, :3]))))
     est_tree = bvh([(o.vertices, o.faces) for o in result.occluders if len(o.faces)])
-    gt_tree = truth_tree(truth)
+    gt_tree = bvh([(v, f) for _, v, f in truth_holdouts(truth)])
     frames = frames_all[::frame_step]
     rays_est, rays_gt = pixel_rays(rec.intrinsics), pixel_rays(truth.intrinsics)
     est_cams = {int(f): invert_rigid(p) for f, p in zip(rec.frames, rec.world_from_cv_cam)}
     gt_cams = {f: invert_rigid(opencv_from_blender_cam(truth.world_from_blender_cam[f])) for f in frames}
+    silhouettes = probe_silhouettes(probes, frames, est_cams, gt_cams, rec.intrinsics, truth.intrinsics)
     rows = []
     for p in probes:
-        centre_est = est_from_gt[:3, :3] @ p.centre_gt + est_from_gt[:3, 3]
-        est = {f: visible_mask(est_tree, rec.intrinsics, est_cams[f], centre_est, PROBE_RADIUS_M / scale, rays_est)
+        sil = silhouettes[p.name]
+        est = {f: visible_mask(est_tree, est_cams[f], p.centre_est, p.radius_est, rays_est, sil["est"][f])
                for f in frames}
-        gt = {f: visible_mask(gt_tree, truth.intrinsics, gt_cams[f], p.centre_gt, PROBE_RADIUS_M, rays_gt)
+        gt = {f: visible_mask(gt_tree, gt_cams[f], p.centre_gt, PROBE_RADIUS_M, rays_gt, sil["gt"][f])
               for f in frames}
-        free = {f: sphere_mask(truth.intrinsics, gt_cams[f], p.centre_gt, PROBE_RADIUS_M, rays_gt) for f in frames}
-        scores = score_frames(est, gt)
-        in_view = [f for f in frames if free[f].any()]
-        rows.append({"object": p.object_name, "placement": p.placement, "kind": kinds[p.object_name],
-                     "iou": {int(f): float(v) for f, v in scores["iou"].items()}, "min_iou": scores["min_iou"],
-                     "mean_iou": scores["mean_iou"], "leak_frames": scores["leak_frames"],
-                     "visible_fraction_gt": float(np.mean([gt[f].sum() / free[f].sum() for f in in_view]))
-                     if in_view else 0.0})
+        rows.append(probe_row(p, p.kind, probe_scores(p, est, gt, silhouettes)))
     return {"clip": folder.name, "resolution": [truth.intrinsics.width, truth.intrinsics.height],
             "frames_scored": len(frames), "process_s": process_s, "objects": kinds, "skipped_probes": skipped,
             "probes": rows}
