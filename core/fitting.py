@@ -49,6 +49,9 @@ class FitOptions:
     max_above_ratio: float = 0.05  # of the cluster, at most this fraction may stand 1.5 cm above the model's top
     max_outside_ratio: float = 0.1  # ... and this fraction outside it beyond the noise, in groups
     ambiguity_margin: float = 0.04  # the best entry must beat the runner-up by this score
+    # ... unless its points pile up on its surface this many times as sharply (`surface_concentration`): a few
+    # hundred points measure the ratio to about ±15 %, so 1.3 is twice that apart
+    concentration_tie_ratio: float = 1.3
     turn_margin: float = 0.02  # a turned pose scoring within this of the best makes the yaw ambiguous
     max_blocked_ratio: float = 0.1  # of the sight lines passing the object, at most this many may go through it
     min_blocked: int = 3
@@ -226,18 +229,23 @@ class _ClusterFitter:
         elif f.outside_ratio > o.max_outside_ratio:
             why = (f"best match {best.entry_id} is too small or the wrong shape: {f.outside_ratio:.0%} of the points "
                    "stand outside it in groups")
-        elif len(found) > 1 and best.rank - found[1].rank < o.ambiguity_margin:
+        tie = len(found) > 1 and best.rank - found[1].rank < o.ambiguity_margin
+        if why is None and tie and not _piles_up_sharper(best, found[1], o):
             why = (f"ambiguous: {best.entry_id} (rank {best.rank:.2f}) and {found[1].entry_id} "
                    f"({found[1].rank:.2f}) fit equally well")
         if why is not None:
             return _unknown(self.points, cluster.indices, cluster, [why])
+        warnings = []
+        if tie:
+            warnings.append(f"{best.entry_id} and {found[1].entry_id} explain the points about equally well; "
+                            f"they lie on {best.entry_id}'s surface {f.concentration / found[1].fit.concentration:.1f}x "
+                            "as sharply")
         model = self.models[best.entry_id]
         # Near-symmetric objects: try the pose turned about the vertical; keep the best, report the ties.
         turned = turned_alternatives(model, view.data, f, o.inlier_m, free_scale, cams_plane=view.cams_plane)
         poses = [(0.0, f)] + [(deg, alt) for deg, alt in turned if not free_scale or self.plausible(alt.scale)]
         turn, f = max(poses, key=lambda p: p[1].score)
         tied = [(deg, alt) for deg, alt in poses if alt.score >= f.score - o.turn_margin]
-        warnings = []
         checks = {}  # turn → (sight lines passing the object, of which seen through it)
         if self.cameras is not None and self.observations is not None:
             for deg, alt in tied:
@@ -270,6 +278,13 @@ class _ClusterFitter:
         return FittedObject(best.entry_id, world_from_object, f.score, f.inlier_ratio, f.residual_m,
                             view.idx[f.dist_m < 2.0 * f.noise_tau_m], warnings=warnings,
                             support_plane=cluster.support.label, stable_pose=f.stable_index)
+
+
+def _piles_up_sharper(best: _Candidate, other: _Candidate, o: FitOptions) -> bool:
+    """Whether `best`'s points gather on its surface clearly more sharply than `other`'s: entries that explain
+    as many points and cover as much surface (a box and a can, each at its own size, on a noisy cloud of the box)
+    still differ in how their residuals pile up at zero, a wrong shape only cuts through the real surface."""
+    return best.fit.concentration >= o.concentration_tie_ratio * other.fit.concentration
 
 
 def _fewer_blocked_z(candidate: tuple[int, int], reference: tuple[int, int]) -> float:

@@ -533,3 +533,33 @@ def test_either_of_two_nearby_rests_of_a_domed_base_is_fitted_untilted(ycb_dir, 
         points, planes = _scene([(bottle.points, truth, 250)], np.random.default_rng(k))
         (fit,) = [f for f in fit_gallery(points, planes, g, scale_known=True) if f.gallery_id]
         _assert_pose(bottle, fit, truth, rot_deg=1.5)
+
+
+@pytest.mark.parametrize("runner_up_concentration, expected", [(0.5, "ycbgelatinbox"), (0.9, None)])
+def test_a_tie_in_rank_goes_to_the_entry_whose_points_pile_up_sharper(gallery, runner_up_concentration, expected):
+    """Two entries that explain as many points and cover as much surface (ranks within the ambiguity margin) are
+    told apart by how sharply the points gather on each surface: a runner-up at half the best's concentration
+    loses (the best is fitted), one at nine tenths of it leaves the cluster ambiguous (unknown)."""
+    from dataclasses import replace
+
+    from core.fitting import _Candidate, _ClusterFitter
+
+    rng = np.random.default_rng(3)
+    box = gallery.load_model("ycbgelatinbox")
+    points, planes = _scene([(box.points, _pose(box, 0, 30.0, (0.0, 0.0)), 200)], rng)
+    options = FitOptions(entries=["ycbgelatinbox", "ycbtomatosoupcan"])
+    cluster = [c for c in find_clusters(points, planes, np.array([0.0, 0.0, 1.0]), True, 20) if c.support][0]
+    fitter = _ClusterFitter(points, gallery, options.entries, options, None, None)
+    view, found = fitter.candidates(cluster, 1.0, lambda: False)
+    best = next(c for c in found if c.entry_id == "ycbgelatinbox")
+    # the can as the box's twin in every score but the concentration, and a hair less of the rank
+    twin = replace(best.fit, score=best.fit.score - 0.01,
+                   concentration=runner_up_concentration * best.fit.concentration)
+    tied = [best, _Candidate("ycbtomatosoupcan", twin)]
+    assert tied[0].rank - tied[1].rank < options.ambiguity_margin
+    decided = fitter.decide(cluster, view, tied, False)
+    assert decided.gallery_id == expected
+    if expected is None:
+        assert "ambiguous" in decided.warnings[0]
+    else:  # the report says the decision was close, and what settled it
+        assert any("about equally well" in w and "2.0x as sharply" in w for w in decided.warnings), decided.warnings
