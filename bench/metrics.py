@@ -199,3 +199,53 @@ def evaluate(frames: np.ndarray, est_world_from_cam: np.ndarray, est_intr: Intri
     slide = ar_sliding(pinned, est_intr, est, anchor_points_world, true_intr, true)
     out["drift_px"], out["jitter_px"] = slide["drift_px"], slide["jitter_px"]
     return out
+
+
+def _true_cameras(gt: dict) -> tuple[Intrinsics, np.ndarray]:
+    """The clip's true intrinsics and OpenCV world_from_cam per frame (row f - 1 for 1-based frame f)."""
+    from core.camera import opencv_from_blender_cam
+
+    return (Intrinsics.from_dict(gt["intrinsics"]),
+            opencv_from_blender_cam(np.array([f["world_from_cam"] for f in gt["frames"]])))
+
+
+def true_track_points(rec, gt: dict) -> np.ndarray:
+    """(N, 3) metric position of each of the reconstruction's tracks: its 2D observations triangulated (DLT) with
+    the TRUE cameras (NaN where they do not determine it)."""
+    intr, true_cv = _true_cameras(gt)
+    proj = np.einsum("ij,fjk->fik", intr.K, invert_rigid(true_cv)[:, :3, :])
+    obs = rec.observations
+    pid, frame = obs[:, 0].astype(int), obs[:, 1].astype(int)
+    p = proj[frame - 1]
+    rows = np.concatenate([obs[:, 2:3] * p[:, 2] - p[:, 0], obs[:, 3:4] * p[:, 2] - p[:, 1]])
+    a = np.zeros((len(rec.points_xyz), 4, 4))
+    np.add.at(a, np.concatenate([pid, pid]), np.einsum("ni,nj->nij", rows, rows))
+    h = np.linalg.eigh(a)[1][:, :, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return h[:, :3] / h[:, 3:]
+
+
+def reprojection_px(rec, intr: Intrinsics, world_from_cv_cam: np.ndarray, points: np.ndarray) -> float:
+    """Mean reprojection error (px) of the reconstruction's observations under the given cameras (row f - 1 for
+    1-based frame f) and points (one per track)."""
+    obs = rec.observations
+    pid, frame = obs[:, 0].astype(int), obs[:, 1].astype(int)
+    cam_from_world = invert_rigid(world_from_cv_cam)
+    err = np.full(len(obs), np.nan)
+    for f in np.unique(frame):
+        rows = np.flatnonzero(frame == f)
+        err[rows] = np.linalg.norm(project(intr, cam_from_world[f - 1], points[pid[rows]]) - obs[rows, 2:4], axis=1)
+    return float(np.nanmean(err))
+
+
+def track_reprojection_px(rec, gt: dict, true_points: np.ndarray | None = None) -> tuple[float, float]:
+    """(solve, truth): the mean reprojection error of a solve's own tracks under the solve, and under the TRUE
+    cameras with each track triangulated by them (`true_track_points`). A truth no better than the solve means the
+    tracks do not prefer the true scene to the solve: what still separates the two is beyond what they measure."""
+    intr, true_cv = _true_cameras(gt)
+    ours = np.repeat(np.eye(4)[None], len(true_cv), axis=0)
+    ours[rec.frames - 1] = rec.world_from_cv_cam
+    if true_points is None:
+        true_points = true_track_points(rec, gt)
+    return (reprojection_px(rec, rec.intrinsics, ours, rec.points_xyz),
+            reprojection_px(rec, intr, true_cv, true_points))

@@ -37,8 +37,8 @@ sys.path.insert(0, str(REPO))
 
 from bench.anchors import run_system  # noqa: E402
 from bench.clips import RECIPES, ensure_clip  # noqa: E402
-from bench.metrics import align_poses, rotation_angle_deg  # noqa: E402
-from core.camera import PHONE_FOCAL_MM, blender_from_opencv_cam, invert_rigid  # noqa: E402
+from bench.metrics import align_poses, rotation_angle_deg, track_reprojection_px, true_track_points  # noqa: E402
+from core.camera import PHONE_FOCAL_MM, blender_from_opencv_cam  # noqa: E402
 from core.footage import open_footage  # noqa: E402
 from core.focal_from_planes import square_room_focal  # noqa: E402
 from core.orient import ScaleHint, orient_scene  # noqa: E402
@@ -208,23 +208,6 @@ def table_faces(clip: Path, gt: dict, listed: list[TruePlane]) -> list[TruePlane
 
 # --- tracked clips: the camera tracker's sparse cloud -----------------------------------------------
 
-def true_track_points(rec, gt: dict) -> np.ndarray:
-    """(N, 3) metric position of each tracked point: its 2D track triangulated (DLT) with the true cameras."""
-    k = gt["intrinsics"]
-    intr = np.array([[k["fx"], 0.0, k["cx"]], [0.0, k["fy"], k["cy"]], [0.0, 0.0, 1.0]])
-    true_cv = blender_from_opencv_cam(np.array([f["world_from_cam"] for f in gt["frames"]]))
-    proj = np.einsum("ij,fjk->fik", intr, invert_rigid(true_cv)[:, :3, :])
-    obs = rec.observations
-    pid, frame = obs[:, 0].astype(int), obs[:, 1].astype(int)
-    p = proj[frame - 1]
-    rows = np.concatenate([obs[:, 2:3] * p[:, 2] - p[:, 0], obs[:, 3:4] * p[:, 2] - p[:, 1]])
-    a = np.zeros((len(rec.points_xyz), 4, 4))
-    np.add.at(a, np.concatenate([pid, pid]), np.einsum("ni,nj->nij", rows, rows))
-    h = np.linalg.eigh(a)[1][:, :, 0]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return h[:, :3] / h[:, 3:]
-
-
 def surface_labels(points_m: np.ndarray, truth: list[TruePlane], tol=0.05) -> np.ndarray:
     """Index of the true plane each point lies on (within `tol` and inside its outline), -1 for none."""
     labels = np.full(len(points_m), -1)
@@ -300,7 +283,9 @@ def tracked_case(clip: Path, system: str = "ours") -> dict | None:
     metric_from_rec = align_poses(rec.world_from_cv_cam, true_cv)
     s = float(np.cbrt(np.linalg.det(metric_from_rec[:3, :3])))
     rot, shift = metric_from_rec[:3, :3] / s, metric_from_rec[:3, 3]
-    labels = surface_labels(true_track_points(rec, gt), truth)
+    true_points = true_track_points(rec, gt)
+    labels = surface_labels(true_points, truth)
+    reproj_ours_px, reproj_truth_px = track_reprojection_px(rec, gt, true_points)
     aligned = rec.points_xyz @ metric_from_rec[:3, :3].T + shift
     normals_l = np.array([truth[i].normal for i in labels[labels >= 0]]).reshape(-1, 3)
     offsets_l = np.array([truth[i].offset for i in labels[labels >= 0]])
@@ -359,6 +344,7 @@ def tracked_case(clip: Path, system: str = "ours") -> dict | None:
         "det_normal_deg": max(det_n, default=float("nan")), "det_offset_m": max(det_d, default=float("nan")),
         "up_deg": up_err, "up_det_deg": up_det, "band_m": planes.distance_threshold * s,
         "time_s": time_s, "cpu_s": cpu_s, "track_s": track_s,
+        "reproj_ours_px": reproj_ours_px, "reproj_truth_px": reproj_truth_px,
         "per_plane": per_plane, "offsets_mm": sorted(offsets_mm),
         "wrong_labels": [oriented[j].label for i, (j, _) in owner.items() if oriented[j].label != truth[i].label],
         "cloud_err_m": float(np.median(np.abs(np.sum(aligned[labels >= 0] * normals_l, axis=1) + offsets_l))),
@@ -370,7 +356,8 @@ def tracked_case(clip: Path, system: str = "ours") -> dict | None:
 TRACKED_HEADER = (
     "| case | points (on a true plane) | true planes | found | spurious | normal err e2e / tracker limit / "
     "detector (deg) | offset err e2e / tracker limit / detector (mm) | up err e2e / detector (deg) | band (mm) "
-    "| labels | cloud off its surfaces (mm) | camera rotation err (deg) | detect time (s) | track time (s) |")
+    "| labels | cloud off its surfaces (mm) | camera rotation err (deg) | reproj px ours / true cameras "
+    "| detect time (s) | track time (s) |")
 
 
 def render_tracked(rows: list[dict]) -> list[str]:
@@ -392,10 +379,13 @@ def render_tracked(rows: list[dict]) -> list[str]:
         "fitted plane (metres via that Sim(3)'s scale). Up (detector): angle between the up found and the fitted "
         "floor plane's normal. *Cloud off its surfaces*: median distance of the tracked points (after the "
         "alignment) from the true plane they were seen on; *camera rotation err*: median angle between the "
-        "aligned and true camera orientations (both are tracker errors, not detector errors).", "",
+        "aligned and true camera orientations (both are tracker errors, not detector errors). *Reproj px ours / true "
+        "cameras*: the mean reprojection error of the tracks under our solve, and under the true cameras with each "
+        "track triangulated by them (`bench.metrics.track_reprojection_px`): where the truth's is no lower, the "
+        "tracks do not prefer the true scene to the solve, and the tracker-limit error is the footage's.", "",
         f"Targets (end to end): normal <= {t['normal_deg']} deg, offset <= {t['offset_m'] * 100:.0f} cm, no spurious "
         f"plane, up <= {t['up_deg']} deg.", "",
-        TRACKED_HEADER, "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        TRACKED_HEADER, "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     lines += [_tracked_row(r) for r in rows]
     ok = [r for r in rows if r["found"] == r["true"] and not r["spurious"] and r["e2e_normal_deg"] <= t["normal_deg"]
@@ -415,7 +405,8 @@ def _tracked_row(r: dict) -> str:
             f"| {r['e2e_offset_m'] * 1000:.0f} / {r['ref_offset_m'] * 1000:.0f} / {r['det_offset_m'] * 1000:.1f} "
             f"| {r['up_deg']:.2f} / {r['up_det_deg']:.2f} | {r['band_m'] * 1000:.0f} "
             f"| {'ok' if not r['wrong_labels'] else 'wrong: ' + ', '.join(r['wrong_labels'])} "
-            f"| {r['cloud_err_m'] * 1000:.0f} | {r['cam_rot_deg']:.2f} | {r['time_s']:.2f} | {r['track_s']:.1f} |")
+            f"| {r['cloud_err_m'] * 1000:.0f} | {r['cam_rot_deg']:.2f} "
+            f"| {r['reproj_ours_px']:.3f} / {r['reproj_truth_px']:.3f} | {r['time_s']:.2f} | {r['track_s']:.1f} |")
 
 
 def render_anchor(ours: list[dict], anchor: list[dict]) -> list[str]:
@@ -426,7 +417,7 @@ def render_anchor(ours: list[dict], anchor: list[dict]) -> list[str]:
              "guess) on the clips it registers fully, its sparse cloud scored exactly as ours above: what the "
              "footage allows a mature SfM. The end-to-end offset of each plane (mm) is listed under the table, "
              "COLMAP's beside ours.", "",
-             TRACKED_HEADER, "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             TRACKED_HEADER, "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     lines += [_tracked_row(r) for r in anchor]
     lines.append("")
     for r in anchor:

@@ -28,7 +28,7 @@ if str(REPO) not in sys.path:
 
 from bench.clips import CLIPS_DIR, QUICK_CLIPS, TRACKING_CLIPS as FULL_CLIPS, ensure_clip  # noqa: E402
 from bench.anchors import run_system  # noqa: E402
-from bench.metrics import evaluate  # noqa: E402
+from bench.metrics import evaluate, track_reprojection_px  # noqa: E402
 from core.atomic import write_json, write_text  # noqa: E402
 from core.camera import PHONE_FOCAL_MM, Intrinsics, opencv_from_blender_cam  # noqa: E402
 
@@ -90,6 +90,8 @@ def score(run, gt: dict, tripod: bool) -> dict:
     errs = rec.frame_error_px[np.isfinite(rec.frame_error_px)]
     row.update(metrics, reprojection_px=float(errs.mean()) if len(errs) else None, mode=rec.mode,
                focal_px=rec.intrinsics.fx, true_focal_px=gt["intrinsics"]["fx"])
+    if rec.mode == "full" and len(rec.observations):  # a tripod solve's tracks have no depth to triangulate
+        row["truth_reprojection_px"] = track_reprojection_px(rec, gt)[1]
     return row
 
 
@@ -113,18 +115,23 @@ def write_report(rows: list[dict]) -> None:
              "mean / frame to frame). "
              "Tripod clips report rotation error relative to frame 1 instead of ATE. Blender gets its tripod solver on "
              "tripod clips, as a user would pick it; ours and COLMAP decide alone. Reprojection error is as each "
-             "system reports it.", ""]
-    header = ("| system | registered % | ATE % path | reproj px | focal err % | wall s | fps | peak MB | drift px "
-              "| jitter px | tripod rot med/max ° | note |")
+             "system reports it; *true cams*: the mean reprojection error of the same system's tracks under the TRUE "
+             "cameras, each track triangulated by them (`bench.metrics.track_reprojection_px`): where it is no lower "
+             "than the solve's own, the tracks do not prefer the true poses to the solve, and errors against the truth "
+             "(ATE, drift, jitter) are beyond what the footage measures (motion blur moves a feature to where it was "
+             "over the exposure, not at the frame's instant).", ""]
+    header = ("| system | registered % | ATE % path | reproj px | reproj px true cams | focal err % | wall s | fps "
+              "| peak MB | drift px | jitter px | tripod rot med/max ° | note |")
     for clip in dict.fromkeys(r["clip"] for r in rows):
         rs = [r for r in rows if r["clip"] == clip]
-        lines += [f"## {clip} — {rs[0]['description']}", "", header, "|" + "---|" * 12]
+        lines += [f"## {clip} — {rs[0]['description']}", "", header, "|" + "---|" * 13]
         for r in rs:
             rot = (f"{_fmt(r.get('rotation_median_deg'))} / {_fmt(r.get('rotation_max_deg'))}"
                    if r.get("rotation_median_deg") is not None else "–")
             note = (r.get("error") or "")[:120].replace("|", "/") or (f"mode {r['mode']}" if r.get("mode") else "")
             lines.append(f"| {r['system']} | {_fmt(r.get('frames_registered_pct'), 1)} | {_fmt(r.get('ate_pct'), 3)} | "
-                         f"{_fmt(r.get('reprojection_px'))} | {_fmt(r.get('focal_error_pct'), 1)} | "
+                         f"{_fmt(r.get('reprojection_px'))} | {_fmt(r.get('truth_reprojection_px'))} | "
+                         f"{_fmt(r.get('focal_error_pct'), 1)} | "
                          f"{_fmt(r.get('wall_s'), 1)} | {_fmt(r.get('fps'))} | {_fmt(r.get('peak_mb'))} | "
                          f"{_fmt(r.get('drift_px'))} | {_fmt(r.get('jitter_px'))} | {rot} | {note} |")
         lines.append("")

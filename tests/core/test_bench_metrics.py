@@ -162,3 +162,46 @@ def test_a_wrong_solve_is_scored_not_refused():
     wrong[20:, :3, :3] = true[20:, :3, :3]
     res = evaluate(np.arange(1, 41), wrong, INTR, np.arange(1, 41), true, INTR, STRAIGHT_POINTS, tripod=False)
     assert res["ate_pct"] is not None
+
+
+def _tracked(true_cv: np.ndarray, points: np.ndarray, noise_px: float, seed: int = 0):
+    """A solve that is the truth itself, its tracks the true projections with noise; and its ground truth dict."""
+    from core.camera import blender_from_opencv_cam, invert_rigid, project
+    from core.reconstruction import Reconstruction
+
+    rng = np.random.default_rng(seed)
+    obs = []
+    for f, pose in enumerate(true_cv, start=1):
+        uv = project(INTR, invert_rigid(pose), points) + rng.normal(0.0, noise_px, (len(points), 2))
+        obs += [[i, f, u, v] for i, (u, v) in enumerate(uv)]
+    frames = np.arange(1, len(true_cv) + 1)
+    rec = Reconstruction(INTR, frames, true_cv.copy(), np.zeros(len(frames)), np.full(len(frames), len(points)),
+                         points.copy(), np.zeros((len(points), 3), np.uint8), np.zeros(len(points)), np.array(obs))
+    gt = {"intrinsics": INTR.to_dict(),
+          "frames": [{"frame": int(f), "world_from_cam": blender_from_opencv_cam(p).tolist()}
+                     for f, p in zip(frames, true_cv)]}
+    return rec, gt
+
+
+def test_track_reprojection_tells_a_solve_the_tracks_prefer_from_one_they_do_not():
+    """Exact tracks: truth and solve both reproject at ~0. A solve with one camera turned by 0.3 degrees reprojects
+    worse than the true cameras on the same tracks. On tracks with 0.5 px noise the true cameras reproject at about
+    the noise: their DLT points absorb a little of it, so they beat a solve that keeps the noise-free points."""
+    from bench.metrics import track_reprojection_px, true_track_points
+
+    true_cv = _orbit(12)
+    rng = np.random.default_rng(1)
+    points = np.column_stack([rng.uniform(-0.5, 0.5, (60, 2)), rng.uniform(0.0, 0.4, 60)])
+    rec, gt = _tracked(true_cv, points, 0.0)
+    assert np.allclose(true_track_points(rec, gt), points, atol=1e-6)
+    solve, truth = track_reprojection_px(rec, gt)
+    assert solve < 1e-6 and truth < 1e-6
+    turned = rec.world_from_cv_cam.copy()
+    turned[5, :3, :3] = turned[5, :3, :3] @ Rotation.from_euler("y", 0.3, degrees=True).as_matrix()
+    rec.world_from_cv_cam = turned
+    solve, truth = track_reprojection_px(rec, gt)
+    assert solve > 0.2 and truth < 1e-6
+    noisy, gt = _tracked(true_cv, points, 0.5)
+    solve, truth = track_reprojection_px(noisy, gt)
+    assert 0.3 < truth < 0.7  # the points triangulated from the noisy tracks absorb a little of the noise
+    assert solve > truth  # the solve's points are the noise-free ones, its cameras the true ones
