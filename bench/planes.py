@@ -391,9 +391,14 @@ def render_tracked(rows: list[dict]) -> list[str]:
     ok = [r for r in rows if r["found"] == r["true"] and not r["spurious"] and r["e2e_normal_deg"] <= t["normal_deg"]
           and r["e2e_offset_m"] <= t["offset_m"] and r["up_deg"] <= t["up_deg"]]
     found_all = [r for r in rows if r["found"] == r["true"] and not r["spurious"]]
+    full = [r for r in rows if r["true"]]  # tripod solves place no planes (and their tracks triangulate to nothing)
+    unpreferred = [r for r in full if r["reproj_truth_px"] >= r["reproj_ours_px"]]
     lines += ["", f"End-to-end targets met: {len(ok)}/{len(rows)} clips; all true planes found with no spurious "
               f"plane: {len(found_all)}/{len(rows)}. The end-to-end errors are bounded below by the tracker limit "
-              "column: the tracked cloud is not a similarity of the true scene."]
+              "column: the tracked cloud is not a similarity of the true scene. On "
+              f"{len(unpreferred)}/{len(full)} clips with planes the true cameras explain the tracks no better than "
+              "our solve does (reproj column), so there the tracker-limit error is what these tracks determine, "
+              "not a fault of the solve: only more accurate or longer tracks would shrink it."]
     return lines
 
 
