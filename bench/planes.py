@@ -251,7 +251,8 @@ def track_clip(clip: Path, system: str = "ours"):
         return run.reconstruction, gt, run.wall_s
     t0 = time.perf_counter()
     rec = track(open_footage(video), TrackOptions())
-    rec, squared = square_room_focal(rec, list(detect_planes(rec.points_xyz)))  # as `process` does
+    rec, squared = square_room_focal(rec, list(detect_planes(rec.points_xyz, view_dirs=rec.view_directions())))
+    # ^ as `process` does
     if squared is not None:
         print(f"{clip.name}: focal from planes: {squared.reason}", flush=True)
     return rec, gt, time.perf_counter() - t0
@@ -292,7 +293,7 @@ def tracked_case(clip: Path, system: str = "ours") -> dict | None:
     wanted = [i for i in range(len(truth)) if np.sum(labels == i) >= MIN_SUPPORT]
 
     t0, c0 = time.perf_counter(), time.process_time()
-    planes = detect_planes(rec.points_xyz)
+    planes = detect_planes(rec.points_xyz, view_dirs=rec.view_directions())  # as `process` does
     time_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
     # a detected plane is the true surface most of its inliers with a known surface lie on
     owner = {}
@@ -366,7 +367,8 @@ def render_tracked(rows: list[dict]) -> list[str]:
         "", "## Tracked clips (the camera tracker's sparse cloud)", "",
         "`core.tracking.track` on each generated clip, then, as the pipeline does, the focal that squares the room "
         "where the planes of a self-calibrated solve come out off square (`core.focal_from_planes`, part of the "
-        "track time), `detect_planes` on `rec.points_xyz` (no cameras given to the detector) and `orient_scene` "
+        "track time), `detect_planes` on `rec.points_xyz` with the points' directions of sight "
+        "(`Reconstruction.view_directions`, as `process` gives them) and `orient_scene` "
         "for up. True surface of a tracked point: its 2D track "
         "triangulated with the true cameras, within 5 cm of a true plane (points off every true plane: objects, "
         "table legs, and tracks too noisy to place). A detected plane is the true surface that >= 60 % (and >= 10) "

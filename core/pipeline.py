@@ -177,13 +177,14 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
     rec, phone_from_tracked = _refine_with_phone(result, result.tracked, alignment)
     check_cancel(should_cancel)
     progress(0.0, "Detecting planes")
-    detection = detect_planes(rec.points_xyz, progress=sub_progress(progress, 0.0, 0.3), should_cancel=should_cancel)
+    detection = detect_planes(rec.points_xyz, progress=sub_progress(progress, 0.0, 0.3), should_cancel=should_cancel,
+                              view_dirs=rec.view_directions())
     if result.phone_track is None:  # a phone-refined track was adjusted with its pose priors: not re-adjusted here
         rec, squared = square_room_focal(rec, list(detection))
         if squared is not None:
             rec.quality["focal_from_planes"] = squared.to_report()
             if squared.applied:
-                detection = detect_planes(rec.points_xyz, should_cancel=should_cancel)
+                detection = detect_planes(rec.points_xyz, should_cancel=should_cancel, view_dirs=rec.view_directions())
     gravity, scale_hint = _sidecar_hints(result, rec, alignment)
     orientation = orient_scene(rec.points_xyz, list(detection), rec.world_from_cv_cam, scale=scale_hint,
                                gravity=gravity)

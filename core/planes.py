@@ -76,6 +76,12 @@ class PlaneOptions:
     max_detect_points: int = 50_000
     max_planes: int = 40
     seed: int = 0
+    #: With the points' directions of sight given: a plane whose points the cameras saw (median) more than this
+    #: far from its normal is dropped. A surface seen that edge-on is foreshortened to a sixth of its size in
+    #: every view and carries almost no tracks; points that line up in such a plane are the depth noise of a
+    #: far surface smeared along the lines of sight (walk_960's far floor: a 76-point plane seen at 84°, while
+    #: the tracked clips' real planes are seen at 73° or less).
+    max_view_angle_deg: float = 82.0
 
 
 class PlaneDetection(list):
@@ -250,15 +256,21 @@ def _msac_plane(points: np.ndarray, threshold: float, rng: np.random.Generator, 
 # --- detection --------------------------------------------------------------------------------
 
 def detect_planes(points_xyz, options: PlaneOptions | None = None, up=None,
-                  progress: ProgressFn = no_progress, should_cancel: CancelFn = never_cancel) -> PlaneDetection:
+                  progress: ProgressFn = no_progress, should_cancel: CancelFn = never_cancel,
+                  view_dirs: np.ndarray | None = None) -> PlaneDetection:
     """Find the real planes of a cloud; never invents one (an empty result carries the reason).
 
     up: world up vector if known (labels floor/table/wall from it); None estimates it
-    from the planes themselves (`up_from_planes`).
+    from the planes themselves (`up_from_planes`). view_dirs: (N, 3) each point's direction of sight from
+    the cameras (`Reconstruction.view_directions`), NaN where unknown; with it, planes the cameras saw only
+    edge-on are dropped (`PlaneOptions.max_view_angle_deg`).
     """
     opts = options or PlaneOptions()
     points = np.asarray(points_xyz, dtype=np.float64).reshape(-1, 3)
-    points = points[np.isfinite(points).all(axis=1)]
+    finite = np.isfinite(points).all(axis=1)
+    points = points[finite]
+    if view_dirs is not None:
+        view_dirs = np.asarray(view_dirs, dtype=np.float64).reshape(-1, 3)[finite]
     n_all = len(points)
     if n_all < max(opts.min_support, 4):
         return PlaneDetection(warnings=[f"only {n_all} points: a plane needs at least {opts.min_support}"])
@@ -332,6 +344,9 @@ def detect_planes(points_xyz, options: PlaneOptions | None = None, up=None,
     progress(0.8, "assigning points")
     planes = _assign_all(points, sub_index, found, spacing, opts.min_support)
     warnings = []
+    if view_dirs is not None:
+        planes, edge_on = _faced_planes(planes, view_dirs, opts.max_view_angle_deg)
+        warnings += edge_on
     if not planes:
         warnings.append(f"no plane with at least {opts.min_support} supporting points "
                         f"(band {threshold:.3g} units, {n_all} points)")
@@ -345,6 +360,22 @@ def detect_planes(points_xyz, options: PlaneOptions | None = None, up=None,
         planes = [_orient_towards(p, points.mean(axis=0)) for p in planes]
     progress(1.0, f"{len(planes)} planes")
     return PlaneDetection(planes, warnings, threshold, spacing, up)
+
+
+def _faced_planes(planes: list, view_dirs: np.ndarray, max_view_angle_deg: float) -> tuple[list, list[str]]:
+    """The planes the cameras faced (median angle between their points' sight lines and the normal within
+    max_view_angle_deg), and a warning for each one dropped; planes with too few known directions stay."""
+    kept, warnings = [], []
+    for p in planes:
+        cos = np.abs(view_dirs[p.inlier_indices] @ p.normal)
+        cos = cos[np.isfinite(cos)]
+        angle = float(np.degrees(np.arccos(np.median(cos)))) if len(cos) >= 0.5 * len(p.inlier_indices) else 0.0
+        if angle > max_view_angle_deg:
+            warnings.append(f"dropped a plane of {len(p.inlier_indices)} points that the cameras saw only edge-on "
+                            f"({angle:.0f}° from its normal): depth noise of a far surface along the lines of sight")
+        else:
+            kept.append(p)
+    return kept, warnings
 
 
 def _band(opts: PlaneOptions, rms: np.ndarray, spacing: float, extent: float) -> float:

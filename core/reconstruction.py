@@ -72,6 +72,22 @@ class Reconstruction:
         idx = np.flatnonzero(self.frames == frame)
         return self.world_from_cv_cam[idx[0]] if len(idx) else None
 
+    def view_directions(self) -> np.ndarray:
+        """(N, 3) unit direction from the cameras to each point: the mean of its observations' lines of sight
+        (NaN for a point no registered frame observed). Tells a surface the cameras faced from one seen edge-on."""
+        pid = self.observations[:, 0].astype(np.int64)
+        index = np.searchsorted(self.frames, self.observations[:, 1].astype(np.int64))
+        ok = (index < len(self.frames)) & (self.frames[np.minimum(index, len(self.frames) - 1)]
+                                           == self.observations[:, 1].astype(np.int64))
+        pid, index = pid[ok], index[ok]
+        sight = self.points_xyz[pid] - self.world_from_cv_cam[index, :3, 3]
+        sight /= np.maximum(np.linalg.norm(sight, axis=1, keepdims=True), 1e-300)
+        total = np.zeros((len(self.points_xyz), 3))
+        np.add.at(total, pid, sight)
+        norm = np.linalg.norm(total, axis=1, keepdims=True)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(norm > 0, total / norm, np.nan)
+
     def transformed(self, new_from_old: np.ndarray) -> "Reconstruction":
         """The same reconstruction in another world frame (a similarity: rotation, translation, scale)."""
         m = np.asarray(new_from_old, dtype=np.float64)

@@ -256,3 +256,44 @@ def test_a_real_ramp_is_kept_but_a_slab_through_clutter_is_not():
     assert not _tilted_slab(np.tile(tilted, (60, 1)), tilted, families, families[0])  # a real slope
     assert not _tilted_slab(mixed, np.array([0, 1.0, 0]), families, families[0])  # upright: perpendicular to the floor
     assert not _tilted_slab(mixed, tilted, [families[0], tilted], families[0])  # parallel to a plane found
+
+
+def test_a_plane_the_cameras_saw_only_edge_on_is_dropped():
+    """Points lined up in a plane that contains their own lines of sight are a far surface's depth noise smeared
+    along them (walk_960's far floor), not a surface: with the points' directions of sight given, such a plane is
+    dropped with a warning, while the floor, wall and table the cameras faced (60-75° off their normals) stay."""
+    rng = np.random.default_rng(0)
+    pts, truth = room(rng, noise=0.002)
+    u, v = np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.8, 0.3])  # a ramp-like patch, 20° from level
+    patch = rectangle(rng, 400, [2.4, 2.9, 0.15], u, v, 0.002)
+    cloud = np.concatenate([pts, patch])
+    camera = np.array([2.0, -0.5, 1.5])
+    sight = cloud - camera
+    sight /= np.linalg.norm(sight, axis=1, keepdims=True)
+    along = v / np.linalg.norm(v) + rng.normal(0.0, 0.02, (len(patch), 3))  # the patch's sight lines lie in it
+    sight[len(pts):] = along / np.linalg.norm(along, axis=1, keepdims=True)
+
+    blind = detect_planes(cloud)
+    tilted = np.cross(u, v) / np.linalg.norm(np.cross(u, v))
+    assert any(abs(p.normal @ tilted) > 0.99 for p in blind)  # without directions it is taken for a surface
+    seen = detect_planes(cloud, view_dirs=sight)
+    assert not any(abs(p.normal @ tilted) > 0.99 for p in seen)
+    assert any("edge-on" in w for w in seen.warnings)
+    for normal, label, centre in truth:
+        assert match(seen, normal, centre) is not None, label
+
+
+def test_view_directions_are_the_mean_lines_of_sight():
+    from core.camera import Intrinsics
+    from core.reconstruction import Reconstruction
+
+    poses = np.repeat(np.eye(4)[None], 2, axis=0)
+    poses[1, :3, 3] = [2.0, 0.0, 0.0]
+    points = np.array([[1.0, 0.0, 1.0], [0.0, 0.0, 5.0], [3.0, 3.0, 3.0]])
+    obs = np.array([[0, 1, 0, 0], [0, 2, 0, 0], [1, 1, 0, 0], [2, 7, 0, 0]], float)  # frame 7 is not registered
+    rec = Reconstruction(Intrinsics.phone_default(64, 48), [1, 2], poses, np.zeros(2), np.zeros(2), points,
+                         np.zeros((3, 3), np.uint8), np.zeros(3), obs)
+    dirs = rec.view_directions()
+    assert np.allclose(dirs[0], [0.0, 0.0, 1.0])  # seen from either side: the two sight lines average to +z
+    assert np.allclose(dirs[1], [0.0, 0.0, 1.0])
+    assert np.isnan(dirs[2]).all()
