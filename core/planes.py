@@ -270,7 +270,10 @@ def detect_planes(points_xyz, options: PlaneOptions | None = None, up=None,
     finite = np.isfinite(points).all(axis=1)
     points = points[finite]
     if view_dirs is not None:
-        view_dirs = np.asarray(view_dirs, dtype=np.float64).reshape(-1, 3)[finite]
+        view_dirs = np.asarray(view_dirs, dtype=np.float64).reshape(-1, 3)
+        if len(view_dirs) != len(finite):
+            raise ValueError(f"view_dirs has {len(view_dirs)} rows for {len(finite)} points: one direction per point")
+        view_dirs = view_dirs[finite]
     n_all = len(points)
     if n_all < max(opts.min_support, 4):
         return PlaneDetection(warnings=[f"only {n_all} points: a plane needs at least {opts.min_support}"])

@@ -281,6 +281,8 @@ def test_a_plane_the_cameras_saw_only_edge_on_is_dropped():
     assert any("edge-on" in w for w in seen.warnings)
     for normal, label, centre in truth:
         assert match(seen, normal, centre) is not None, label
+    with pytest.raises(ValueError, match="one direction per point"):
+        detect_planes(cloud, view_dirs=sight[:-1])
 
 
 def test_view_directions_are_the_mean_lines_of_sight():
