@@ -404,8 +404,7 @@ def _sight_lines(rec, dense_view_frames: np.ndarray | None = None,
         frame = np.concatenate([frame, dense_view_frames[rows, cols]])
     pick = slice(None, None, max(1, int(np.ceil(len(point) / max_lines))))
     point, frame = point[pick], frame[pick]
-    index = np.searchsorted(rec.frames, frame)
-    ok = (index < len(rec.frames)) & (rec.frames[np.minimum(index, len(rec.frames) - 1)] == frame)
+    index, ok = rec.frame_index(frame)
     return rec.world_from_cv_cam[index[ok], :3, 3], rec.points_xyz[point[ok]]
 
 

@@ -72,14 +72,20 @@ class Reconstruction:
         idx = np.flatnonzero(self.frames == frame)
         return self.world_from_cv_cam[idx[0]] if len(idx) else None
 
+    def frame_index(self, frame_numbers) -> tuple[np.ndarray, np.ndarray]:
+        """(row of each frame number in `frames`, whether that frame is registered); rows of unregistered
+        frames are meaningless."""
+        frame_numbers = np.asarray(frame_numbers, dtype=np.int64)
+        index = np.searchsorted(self.frames, frame_numbers)
+        registered = (index < len(self.frames)) & (self.frames[np.minimum(index, len(self.frames) - 1)]
+                                                   == frame_numbers)
+        return index, registered
+
     def view_directions(self) -> np.ndarray:
         """(N, 3) unit direction from the cameras to each point: the mean of its observations' lines of sight
         (NaN for a point no registered frame observed). Tells a surface the cameras faced from one seen edge-on."""
-        pid = self.observations[:, 0].astype(np.int64)
-        index = np.searchsorted(self.frames, self.observations[:, 1].astype(np.int64))
-        ok = (index < len(self.frames)) & (self.frames[np.minimum(index, len(self.frames) - 1)]
-                                           == self.observations[:, 1].astype(np.int64))
-        pid, index = pid[ok], index[ok]
+        index, ok = self.frame_index(self.observations[:, 1])
+        pid, index = self.observations[ok, 0].astype(np.int64), index[ok]
         sight = self.points_xyz[pid] - self.world_from_cv_cam[index, :3, 3]
         sight /= np.maximum(np.linalg.norm(sight, axis=1, keepdims=True), 1e-300)
         total = np.zeros((len(self.points_xyz), 3))
