@@ -52,6 +52,10 @@ SCENE_CLIPS = {
                        depth=True, masks=True),
     "walk_320": dict(width=320, height=180, frames=40, seed=1, motion="walk", objects="3", distractors=1,
                      depth=True, masks=True),
+    # the demo's scene (the sample gallery's three objects) as a LiDAR capture: gallery fits checked by depth
+    "demo_640d": dict(width=640, height=360, frames=48, fps=24, seed=3, motion="orbit", noise=0.01, samples=6,
+                      objects="YcbMustardBottle,YcbCrackerBox,YcbTomatoSoupCan", distractors=1, depth=True,
+                      masks=True),
 }
 
 

@@ -6,7 +6,7 @@ have exact ground truth. Measured: time offsets recovered (rotation-speed correl
 up direction from IMU gravity (phone world and tracker world), metric scale from the phone poses against
 the tracker, and occluders fused from depth (voxel IoU against the ground-truth object meshes, with the
 phone's poses and with exact ones). Mesh occupancy is by ray parity (no rtree/embree needed).
-Run: `python bench/sidecars.py [--clips orbit_320,walk_320,orbit_960d]` (clips must exist under bench/work/clips with depth).
+Run: `python bench/sidecars.py [--clips orbit_320,walk_320,orbit_960d,demo_640d]` (clips must exist under bench/work/clips with depth).
 """
 from __future__ import annotations
 
@@ -302,7 +302,7 @@ def write_markdown(results: list[dict], path: Path) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--clips", default="orbit_320,walk_320,orbit_960d")
+    ap.add_argument("--clips", default="orbit_320,walk_320,orbit_960d,demo_640d")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     results = []

@@ -163,3 +163,17 @@ def fusion_crops(cluster_box, support, found: list, used: set, supports: dict) -
 def boxes_overlap(a, b) -> bool:
     """Whether boxes a and b, each (lo, hi), share a point."""
     return bool(np.all(np.asarray(a[0]) <= b[1]) and np.all(np.asarray(a[1]) >= b[0]))
+
+
+def boxes_mostly_inside(found: list, box, min_fraction: float = 0.5) -> list[int]:
+    """Indices of the `found` boxes ((support label, lo, hi)) at least min_fraction of whose volume lies in box
+    ((lo, hi)): the same object. A box two objects share (the fitted one and a neighbour touching it) is
+    mostly outside either's own box, and is kept."""
+    lo, hi = (np.asarray(b, float) for b in box)
+    out = []
+    for k, (_, f_lo, f_hi) in enumerate(found):
+        f_lo, f_hi = np.asarray(f_lo, float), np.asarray(f_hi, float)
+        common = np.prod(np.clip(np.minimum(hi, f_hi) - np.maximum(lo, f_lo), 0.0, None))
+        if common >= min_fraction * np.prod(f_hi - f_lo):
+            out.append(k)
+    return out

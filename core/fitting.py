@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .camera import invert_rigid
+from .depth_fit_check import DepthViews, top_gap
 from .errors import GalleryError, PointCloudError
 from .fitting_cluster import Cluster, box_corners, find_clusters
 from .fitting_regroup import Regrouping
@@ -56,6 +57,12 @@ class FitOptions:
     max_blocked_ratio: float = 0.1  # of the sight lines passing the object, at most this many may go through it
     min_blocked: int = 3
     free_space_z: float = 3.0  # a tied turn seen through this many standard errors less often settles the yaw
+    # With depth maps (`core.depth_fit_check`): a fit whose top stands this far above the measured top is
+    # refuted (the check's own bias is 2–5 mm: the solid's voxels, depth noise, the fit's few-mm pose error),
+    # judged on at least top_check_points depth points measured by cameras looking down on the object
+    max_top_gap_m: float = 0.01
+    top_check_points: int = 50
+    top_view_elevation_deg: float = 15.0
     yaw_step_deg: float = 15.0
     n_refine: int = 3
     max_cluster_points: int = 500  # larger clusters are subsampled for speed
@@ -168,12 +175,14 @@ def _symmetry_warnings(model: GalleryModel, fit: PlaneFit) -> list[str]:
 
 
 class _ClusterFitter:
-    def __init__(self, points, gallery: Gallery, ids: list[str], options: FitOptions, cameras, observations):
+    def __init__(self, points, gallery: Gallery, ids: list[str], options: FitOptions, cameras, observations,
+                 depth_views: DepthViews | None = None):
         self.points = points
         self.models = {i: gallery.load_model(i) for i in ids}
         self.opts = options
         self.cameras = cameras
         self.observations = observations
+        self.depth_views = depth_views
         self.rng = np.random.default_rng(options.seed)
 
     def candidates(self, cluster: Cluster, scale: float | None, should_cancel) -> tuple[_View, list[_Candidate]]:
@@ -275,6 +284,13 @@ class _ClusterFitter:
                 return _unknown(self.points, cluster.indices, cluster, [
                     f"best match {best.entry_id} would hide {blocked} of {passing} points the cameras saw behind it "
                     "(free-space violation)"])
+        if self.depth_views is not None:
+            top = top_gap(model, world_from_object, cluster.support.normal, cluster.support.offset,
+                          self.depth_views, o.top_view_elevation_deg)
+            if top.points >= o.top_check_points and top.gap_m > o.max_top_gap_m:
+                return _unknown(self.points, cluster.indices, cluster, [
+                    f"best match {best.entry_id} stands {top.gap_m * 1000:.0f} mm taller than the top the depth "
+                    f"maps measured ({top.points} points seen from above): the cameras saw through it"])
         return FittedObject(best.entry_id, world_from_object, f.score, f.inlier_ratio, f.residual_m,
                             view.idx[f.dist_m < 2.0 * f.noise_tau_m], warnings=warnings,
                             support_plane=cluster.support.label, stable_pose=f.stable_index)
@@ -301,13 +317,14 @@ def _fewer_blocked_z(candidate: tuple[int, int], reference: tuple[int, int]) -> 
 def fit_gallery(points_xyz, planes: list, gallery: Gallery, cameras: list | None = None, observations=None,
                 scale_known: bool = True, up=(0.0, 0.0, 1.0), options: FitOptions | None = None,
                 progress: ProgressFn = no_progress, should_cancel: CancelFn = never_cancel,
-                moving_observations=None) -> list[FittedObject]:
+                moving_observations=None, depth_views: DepthViews | None = None) -> list[FittedObject]:
     """Gallery fits and unknown objects for the clusters of `points_xyz` that rest on `planes`.
 
     cameras: per frame (1-based frame f → cameras[f − 1]) a (world_from_cv_cam 4×4, Intrinsics) or None;
     observations: (M, 4) rows [point index, frame, x, y]. Both enable the free-space check.
     moving_observations: (K, 4) rows [track, frame, x, y] of tracks that moved by themselves
     (`Reconstruction.moving_observations`): objects they cover in some frames are marked `moving`.
+    depth_views: a LiDAR capture's depth maps in this world; fits standing taller than they measured are refuted.
     """
     opts = options or FitOptions()
     points = np.asarray(points_xyz, dtype=np.float64).reshape(-1, 3)
@@ -323,7 +340,7 @@ def fit_gallery(points_xyz, planes: list, gallery: Gallery, cameras: list | None
     obs = None if observations is None else np.asarray(observations)
     progress(0.0, "clustering points off the planes")
     clusters = find_clusters(points, planes, up, scale_known, opts.min_cluster_points)
-    fitter = _ClusterFitter(points, gallery, ids, opts, cameras, obs)
+    fitter = _ClusterFitter(points, gallery, ids, opts, cameras, obs, depth_views)
     supported = [c for c in clusters if c.support is not None]
     results: dict[int, FittedObject] = {
         i: _unknown(points, c.indices, c, ["rests on no detected plane: fitted only as an unknown object"])

@@ -25,8 +25,9 @@ from .densify import boxes_above_supports, dense_view_frames, densify_regions, w
 from .fitting import FitOptions, fit_gallery, scale_setting_fits, scene_scale_m_per_unit
 from .fitting_cluster import cluster_boxes
 from .gallery import Gallery
+from .depth_fit_check import DepthViews
 from .depth_fusion import lazy_maps
-from .depth_objects import boxes_overlap, fusion_crops, object_boxes
+from .depth_objects import boxes_mostly_inside, boxes_overlap, fusion_crops, object_boxes
 from .depth_occluders import depth_cameras, fused_object_occluders
 from .depth_planes import refit_supports
 from .occluders import dilate, gallery_occluder, plane_occluder, under_outline, unknown_object_occluder
@@ -223,10 +224,14 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
         cameras = [None] * result.footage.frame_count
         for frame, pose in zip(rec.frames, rec.world_from_cv_cam):
             cameras[frame - 1] = (pose, rec.intrinsics)
+        depth = _depth_cameras(result, rec, [])  # why depth is unusable, if it is, the occluder stage reports
+        depth_views = None if depth is None else DepthViews.load(*lazy_maps(result.depth), result.depth.intrinsics,
+                                                                 *depth)
+
         def fit(scale_known: bool, prog):
             return fit_gallery(rec.points_xyz, planes, gallery, cameras, rec.observations, scale_known=scale_known,
                                options=fit_options, progress=prog, should_cancel=should_cancel,
-                               moving_observations=rec.moving_observations)
+                               moving_observations=rec.moving_observations, depth_views=depth_views)
 
         objects = fit(False, sub_progress(progress, 0.4, 0.9))
         factor = scene_scale_m_per_unit(objects)
@@ -339,13 +344,20 @@ def run_occluders(result: CoreResult, options: ProcessOptions) -> None:
     sight_lines = _sight_lines(result.reconstruction, result.dense_view_frames)
     depth = _depth_cameras(result, result.reconstruction, reasons)
     found = _depth_objects(result, depth) if depth is not None else []  # (support label, lo, hi) per object
-    used: set[int] = set()
+    fitted = {}
     for i, obj in enumerate(result.objects):
         if obj.gallery_id is not None:
             entry = result.gallery.get(obj.gallery_id)
             mesh = result.gallery.load_model(obj.gallery_id).occluder
-            occluders.append(gallery_occluder(mesh.vertices, mesh.faces, obj.world_from_object, dilation_m,
-                                              name=entry.name, gallery_id=entry.id))
+            fitted[i] = gallery_occluder(mesh.vertices, mesh.faces, obj.world_from_object, dilation_m,
+                                         name=entry.name, gallery_id=entry.id)
+    # what the depth found where a fit stands is that object: a piece of its cluster left unknown must not
+    # fuse it again as a second, looser occluder
+    used = {k for occ in fitted.values() for k in boxes_mostly_inside(found, (occ.vertices.min(axis=0),
+                                                                              occ.vertices.max(axis=0)))}
+    for i, obj in enumerate(result.objects):
+        if i in fitted:
+            occluders.append(fitted[i])
         else:
             support = supports.get(obj.support_plane)
             fused = []
@@ -353,7 +365,7 @@ def run_occluders(result: CoreResult, options: ProcessOptions) -> None:
                 cameras, m_per_unit = depth
                 crops = fusion_crops(obj.bbox_world, support, found, used, supports)
                 if not crops:
-                    continue  # what depth found inside it was fused for an earlier cluster
+                    continue  # what depth found inside it is a fit's, or was fused for an earlier cluster
                 for j, (on, box) in enumerate(crops):
                     fused += fused_object_occluders(result.depth, cameras, box,
                                                     None if on is None else (on.normal, on.offset), m_per_unit,

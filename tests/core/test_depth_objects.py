@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.depth_objects import fusion_crops, object_boxes
+from core.depth_objects import boxes_mostly_inside, fusion_crops, object_boxes
 from core.planes import Plane
 from tests.core.test_depth_fusion import BOX_HI, BOX_LO, INTR, _look_at, _ray_cast
 
@@ -79,3 +79,14 @@ def test_a_cluster_spanning_strays_is_fused_in_the_depth_boxes_inside_it():
     # a cluster where the depth found nothing keeps its own box
     elsewhere = (np.array([2.0, 2.0, 0.0]), np.array([2.2, 2.2, 0.1]))
     assert fusion_crops(elsewhere, None, found, set(), {"floor": FLOOR}) == [(None, elsewhere)]
+
+
+def test_depth_boxes_where_a_fit_stands_are_that_object():
+    """The depth box of the fitted object (a few mm larger than its occluder: depth noise) is that object's; a
+    box it shares with a touching neighbour, or a box elsewhere, is not."""
+    fit_box = (np.array([0.0, 0.0, 0.0]), np.array([0.10, 0.08, 0.05]))
+    found = [("table", np.array([-0.004, -0.003, 0.0]), np.array([0.104, 0.083, 0.054])),
+             ("table", np.array([0.05, 0.0, 0.0]), np.array([0.30, 0.08, 0.12])),  # it and a neighbour
+             ("table", np.array([0.5, 0.5, 0.0]), np.array([0.6, 0.6, 0.1]))]
+    assert boxes_mostly_inside(found, fit_box) == [0]
+    assert boxes_mostly_inside([], fit_box) == []

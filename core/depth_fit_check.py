@@ -1,0 +1,126 @@
+"""A gallery fit checked against a LiDAR capture's depth maps: does the fitted model stand taller than what
+the phone measured there?
+
+A sparse cloud is a thin sample of an object's surface; a look-alike at its true size (a soup can lying where
+a foam brick stands, 1.7 cm taller) explains the points about as well, and the few hundred sight lines past it
+seldom cross the narrow band between the two tops. The depth maps measured the object's top from above in
+many frames: where the fitted model's upper surface stands clearly above the measured one, the cameras saw
+through it. Upper percentiles of the two heights over the same measured points are compared, so a fit a few
+millimetres or degrees off (whose edges overhang the table) is not refuted by its edges.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .camera import Intrinsics
+from .gallery import GalleryModel
+from .depth_fusion import pixel_points, spread_frames
+from .depth_planes import MIN_CONFIDENCE
+
+
+@dataclass
+class DepthViews:
+    """Depth maps (metres, NaN = none) with their confidence maps (or None), intrinsics at the depth resolution,
+    a world_from_cv_cam per map (world units; None: no camera) and the phone metres per world unit."""
+
+    depths: list
+    confidences: list | None
+    intrinsics: Intrinsics
+    cameras: list
+    m_per_unit: float
+
+    @classmethod
+    def load(cls, depths, confidences, intrinsics: Intrinsics, cameras: list, m_per_unit: float,
+             max_frames: int = 24) -> "DepthViews":
+        """At most max_frames of the maps, evenly spread over those with a camera, read once."""
+        use = spread_frames(cameras, max_frames)
+        return cls([depths[k] for k in use], None if confidences is None else [confidences[k] for k in use],
+                   intrinsics, [cameras[k] for k in use], m_per_unit)
+
+    def sight_lines(self, centre_world, radius_world: float) -> tuple[np.ndarray, np.ndarray]:
+        """(origins, targets), world (N, 3) each: every confident depth pixel whose ray passes within
+        radius_world of centre_world, from its camera centre to the surface it measured."""
+        centre = np.asarray(centre_world, float)
+        intr = self.intrinsics
+        origins, targets = [], []
+        for k, world_from_cam in enumerate(self.cameras):
+            pose = np.asarray(world_from_cam, float)
+            c = pose[:3, :3].T @ (centre - pose[:3, 3])
+            if c[2] <= radius_world:
+                continue  # the sphere reaches behind the camera: its image is not a box
+            depth = np.asarray(self.depths[k], np.float32)
+            h, w = depth.shape
+            # the sphere's image lies within this box (its centre's projection ± the radius at its near side)
+            reach_px = max(intr.fx, intr.fy) * radius_world / (c[2] - radius_world)
+            u0, v0 = intr.fx * c[0] / c[2] + intr.cx, intr.fy * c[1] / c[2] + intr.cy
+            cols = slice(max(int(u0 - reach_px), 0), min(int(np.ceil(u0 + reach_px)) + 1, w))
+            rows = slice(max(int(v0 - reach_px), 0), min(int(np.ceil(v0 + reach_px)) + 1, h))
+            valid = np.zeros(depth.shape, bool)
+            valid[rows, cols] = True
+            valid &= np.isfinite(depth) & (depth > 0)
+            if self.confidences is not None:
+                valid &= np.asarray(self.confidences[k]) >= MIN_CONFIDENCE
+            if not valid.any():
+                continue
+            _, _, points = pixel_points(depth.astype(np.float64) / self.m_per_unit, valid, intr, pose)
+            targets.append(points)
+            origins.append(np.broadcast_to(pose[:3, 3], points.shape))
+        if not targets:
+            return np.zeros((0, 3)), np.zeros((0, 3))
+        return np.concatenate(origins), np.concatenate(targets)
+
+
+@dataclass
+class TopCheck:
+    """How far the fitted model's top stands above the measured top (metres; negative: below), over `points`
+    depth points measured on or over its footprint by cameras looking down on it."""
+
+    gap_m: float
+    points: int
+
+
+def top_gap(model: GalleryModel, world_from_object: np.ndarray, up, support_offset: float, views: DepthViews,
+            min_elevation_deg: float, percentile: float = 95.0) -> TopCheck:
+    """The model's upper surface against the depth maps, at the measured points over its footprint.
+
+    up: unit world up (the support plane's normal), support_offset: the plane's `up · x + offset = 0`. Only
+    cameras that look down on the model's top at min_elevation_deg or more count: the highest surfaces they
+    measured over its footprint are its top (a camera level with it sees only its sides). Each point's model
+    height is found by a vertical ray from above (`SolidGrid.first_hit`)."""
+    up = np.asarray(up, float)
+    world_from_object = np.asarray(world_from_object, float)
+    scale = float(np.cbrt(np.linalg.det(world_from_object[:3, :3])))
+    surface = model.points @ world_from_object[:3, :3].T + world_from_object[:3, 3]
+    top = float(np.max(surface @ up)) + support_offset
+    centre = world_from_object[:3, :3] @ model.center + world_from_object[:3, 3]
+    radius = 0.5 * float(np.linalg.norm(model.extents)) * scale
+    top_centre = centre + (top - (centre @ up + support_offset)) * up
+    above = []
+    for k, cam in enumerate(views.cameras):
+        sight = np.asarray(cam, float)[:3, 3] - top_centre
+        rise = float(sight @ up)
+        if rise > np.tan(np.radians(min_elevation_deg)) * float(np.linalg.norm(sight - rise * up)):
+            above.append(k)
+    looking_down = DepthViews([views.depths[k] for k in above],
+                              None if views.confidences is None else [views.confidences[k] for k in above],
+                              views.intrinsics, [views.cameras[k] for k in above], views.m_per_unit)
+    _, measured = looking_down.sight_lines(centre, radius)
+    if len(measured) == 0:
+        return TopCheck(0.0, 0)
+    # each vertical ray starts above the model's top, over the measured point
+    height = measured @ up + support_offset
+    start = measured + np.outer(top + radius - height, up)
+    object_from_world = np.linalg.inv(world_from_object)
+    origins = start @ object_from_world[:3, :3].T + object_from_world[:3, 3]
+    down = -(object_from_world[:3, :3] @ up) * scale  # unit length in the object frame
+    n = len(origins)
+    travel = model.solid.first_hit(origins, np.broadcast_to(down, origins.shape), np.zeros(n),
+                                   np.full(n, 2.0 * radius / scale))
+    hit = np.isfinite(travel)
+    if not hit.any():
+        return TopCheck(0.0, 0)
+    model_height = (top + radius) - travel[hit] * scale
+    gap = np.percentile(model_height, percentile) - np.percentile(height[hit], percentile)
+    return TopCheck(float(gap) * views.m_per_unit, int(hit.sum()))
