@@ -199,13 +199,14 @@ def bench_clip(name: str, seed: int = 0) -> dict:
             row[f"fuse_s_{label}"] = time.perf_counter() - t0
         objects.append(row)
     res["objects"] = objects
-    res["product"] = _product_occluders(out / "stray", gt, clip_cv, clip)
+    res["product"] = _product(out / "stray", gt, clip_cv, clip)
     return res
 
 
-def _product_occluders(capture: Path, gt: dict, clip_cv: np.ndarray, clip: Path) -> list[dict]:
-    """`process CAPTURE --gallery` end to end (the sample gallery, so most objects stay unknown): for each
-    true object, the union of the object occluders the product built (after a Sim(3) of the cameras onto
+def _product(capture: Path, gt: dict, clip_cv: np.ndarray, clip: Path) -> dict:
+    """`process CAPTURE --gallery` end to end (the sample gallery, so most objects stay unknown): the final
+    scene's metric scale error (the Sim(3) of its cameras onto the truth) and its source, and for each
+    true object the union of the object occluders the product built (after a Sim(3) of the cameras onto
     the truth, `bench.metrics.align_poses`) against the true mesh, by voxel IoU within the object's box grown by 2 cm — one cluster
     may hold two objects standing close, so occluders are not matched one to one."""
     import trimesh
@@ -233,7 +234,9 @@ def _product_occluders(capture: Path, gt: dict, clip_cv: np.ndarray, clip: Path)
                      "kind": ", ".join(sorted({o.kind if o.kind != "unknown" else o.source.get("method", "unknown")
                                                for o, _ in covering})) or "none",
                      "iou": float((ours & truth).sum() / union) if union else None})
-    return rows
+    scale = float(np.cbrt(np.linalg.det(gt_from_est[:3, :3])))
+    return {"occluders": rows, "scale_err_pct": 100.0 * abs(scale - 1.0),
+            "scale_source": result.orientation["scale"]["source"]}
 
 
 def write_markdown(results: list[dict], path: Path) -> None:
@@ -279,10 +282,15 @@ def write_markdown(results: list[dict], path: Path) -> None:
               "depth maps with the refined cameras; gallery fits; the height field where depth gives no closed "
               "surface), after a Sim(3) of the cameras onto the truth (their centres and a point 1.5 m ahead of each); voxel IoU (4 mm) of all object "
               "occluders against the true mesh inside the object's box + 2 cm. 'none': no occluder reaches the "
-              "object's box (no cluster was found there).", "",
-              "| clip | object | occluder | IoU |", "|---|---|---|---|"]
+              "object's box (no cluster was found there). Scale error: of the final scene's metres (the Sim(3)'s "
+              "scale), and where the scale came from.", "",
+              "| clip | scale err % (source) |", "|---|---|"]
     for r in results:
-        for o in r.get("product", []):
+        p = r["product"]
+        lines.append(f"| {r['clip']} | {p['scale_err_pct']:.2f} ({p['scale_source']}) |")
+    lines += ["", "| clip | object | occluder | IoU |", "|---|---|---|---|"]
+    for r in results:
+        for o in r["product"]["occluders"]:
             lines.append(f"| {r['clip']} | {o['name']} | {o['kind']} | "
                          f"{'-' if o['iou'] is None else format(o['iou'], '.3f')} |")
     lines += ["", f"## Occluders fused from LiDAR depth (the product's {VOXEL_M * 1000:.0f} mm voxels, "

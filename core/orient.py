@@ -6,8 +6,8 @@ camera when the axis misses the floor), and the first camera looking along +Y.
 Metric scale comes from the best source the caller has, in this order: a fitted
 gallery object of known size, a distance the user typed between two points, a plane
 of known area, the phone's metric poses, and last a default average camera height of
-1.4 m above the floor (a hand-held phone). The report says which one was used. (The pipeline does not let
-gallery fits overrule a measured scale they contradict: `pipeline.SCALE_AGREEMENT`.)
+1.4 m above the floor (a hand-held phone). The report says which one was used. (The pipeline fits the gallery at the phone's
+scale when it has one, and only lets fits set the scale otherwise: `pipeline.MEASURED_SCALES`.)
 """
 from __future__ import annotations
 

@@ -41,10 +41,10 @@ from .tracking import TrackOptions, track
 
 
 
-#: Scale sources measured in the scene (not a default): gallery fits that disagree with one by more than
-#: SCALE_AGREEMENT are refitted at it rather than rescaling the scene.
-MEASURED_SCALES = ("user_distance", "plane_size", "sidecar_poses")
-SCALE_AGREEMENT = 0.1
+#: Scale sources the gallery is fitted at rather than refining them: the phone's poses are metric to a fraction
+#: of a percent (its IMU measured them; the sidecar benchmark: 0.01–0.6 %), what a free-scale fit implies only to
+#: a few (demo_640d's cracker box 1.7 %, orbit_960d's foam brick 6 %), and a look-alike of another size not at all.
+MEASURED_SCALES = ("sidecar_poses",)
 #: One object alone rescaling the scene by more than this is flagged for the user to check.
 LONE_RESCALE_WARNING = 1.5
 #: How far off the oriented scene's metres may be (its scale from the default camera height assumes a phone held
@@ -169,9 +169,10 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
                        should_cancel: CancelFn = never_cancel) -> None:
     """Planes → Z-up metric world → gallery fits; a fitted known-size object sets the final scale.
 
-    The first orientation uses the best scale known without the gallery (default camera
-    height); fits are made with unknown scale in that frame, and the scale they imply is then
-    applied about the origin (which lies on the floor, so the floor stays at z = 0).
+    The first orientation uses the best scale known without the gallery (the phone's poses, else the
+    default camera height). With the phone's metric scale the gallery is fitted at it; otherwise fits are
+    made with unknown scale in that frame, and the scale they imply is then applied about the origin (which
+    lies on the floor, so the floor stays at z = 0).
     """
     t0 = time.perf_counter()
     alignment = result.alignment = _sidecar_alignment(result, result.tracked)
@@ -227,22 +228,13 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
         depth = _depth_cameras(result, rec, [])  # why depth is unusable, if it is, the occluder stage reports
         depth_views = None if depth is None else DepthViews.load(*lazy_maps(result.depth), result.depth.intrinsics,
                                                                  *depth)
-
-        def fit(scale_known: bool, prog):
-            return fit_gallery(rec.points_xyz, planes, gallery, cameras, rec.observations, scale_known=scale_known,
-                               options=fit_options, progress=prog, should_cancel=should_cancel,
-                               moving_observations=rec.moving_observations, depth_views=depth_views)
-
-        objects = fit(False, sub_progress(progress, 0.4, 0.9))
-        factor = scene_scale_m_per_unit(objects)
-        note = ""
-        if factor and orientation.scale_source in MEASURED_SCALES and abs(np.log(factor)) > np.log(1 + SCALE_AGREEMENT):
-            # A measured scale (the phone's metric poses) is off by a percent or two; fits that imply a very
-            # different one are wrong fits (a few points taken for a small object), so they do not rescale the
-            # scene: the gallery is fitted again at the measured scale.
-            note = (f"; the gallery fits implied {factor:.3g}× the {orientation.scale_source} scale, so they were "
-                    f"refitted at that scale")
-            objects, factor = fit(True, sub_progress(progress, 0.9, 1.0)), None
+        measured = orientation.scale_source in MEASURED_SCALES
+        objects = fit_gallery(rec.points_xyz, planes, gallery, cameras, rec.observations, scale_known=measured,
+                              options=fit_options, progress=sub_progress(progress, 0.4, 1.0),
+                              should_cancel=should_cancel, moving_observations=rec.moving_observations,
+                              depth_views=depth_views)
+        factor = None if measured else scene_scale_m_per_unit(objects)
+        note = f"; fitted at the {orientation.scale_source} scale" if measured else ""
         if factor:
             rescale = np.diag([factor, factor, factor, 1.0])
             rec = rec.transformed(rescale)

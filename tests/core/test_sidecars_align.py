@@ -199,10 +199,10 @@ def test_phone_poses_as_bundle_adjustment_priors(capture, truth, frame_times):
     assert np.median(np.linalg.norm(uv - obs[:, 2:4], axis=1)) < 0.5
 
 
-def test_gallery_fits_that_contradict_the_phone_scale_do_not_rescale_the_scene(monkeypatch):
-    """A free-scale fit of a few points can take a real object for a gallery entry 20 times too small (this
-    capture once gave such a fit). The phone's metric poses say otherwise, so the scene keeps the phone's scale
-    and the gallery is refitted at it."""
+def test_a_capture_fits_its_gallery_at_the_phone_scale_and_keeps_it(monkeypatch):
+    """The phone's poses are metric to a fraction of a percent; a free-scale fit's implied scale is good to a
+    few percent at best, and a few points can pass for an entry 20 times too small (this capture once gave such
+    a fit). So the gallery is fitted once, at the phone's scale, and the scene keeps it."""
     import core.pipeline as pipeline
     from core.fitting import FittedObject
 
@@ -210,20 +210,18 @@ def test_gallery_fits_that_contradict_the_phone_scale_do_not_rescale_the_scene(m
 
     def fit_gallery(points, *args, scale_known, **kwargs):
         calls.append(scale_known)
-        if scale_known:
-            return []
-        false_fit = FittedObject("mustard", np.eye(4), 0.6, 0.8, 0.001, np.arange(19), scale_m_per_unit=0.05)
-        return [false_fit]
+        return [FittedObject("ycbmustardbottle", np.eye(4), 0.6, 0.8, 0.001, np.arange(30))]
 
     monkeypatch.setattr(pipeline, "fit_gallery", fit_gallery)
     gallery = Path(__file__).resolve().parents[2] / "blend_assets" / "gallery"
     result = pipeline.run_core(FIXTURE / "stray", pipeline.ProcessOptions(gallery_dir=str(gallery)))
-    assert calls == [False, True]
+    assert calls == [True]
     assert result.orientation["scale"]["source"] == "sidecar_poses"
     assert abs(result.orientation["scale"]["value"] - 1.0) < 1e-6  # the phone's metres
-    assert "refitted" in result.stages["gallery_fit"].reason
+    assert "fitted at the sidecar_poses scale" in result.stages["gallery_fit"].reason
     centres = result.reconstruction.world_from_cv_cam[:, :3, 3]
-    assert 0.2 < np.ptp(centres, axis=0).max() < 5.0  # a room-sized orbit in metres, not 20 times smaller
+    assert 0.2 < np.ptp(centres, axis=0).max() < 5.0  # a room-sized orbit in metres
+
 
 def test_a_capture_refits_its_supports_to_the_depth_and_keeps_the_floor_at_zero():
     """The sparse floor of this 320 px capture is a centimetre off what the LiDAR measured; orientation re-fits
