@@ -24,6 +24,7 @@ for _p in (str(REPO), str(REPO / "tools")):
         sys.path.insert(0, _p)
 
 from bench.clips import CLIPS_DIR, RECIPES, ensure_clip  # noqa: E402
+from bench.gallery import CACHE as YCB_GALLERY, YCB, build_ycb_gallery  # noqa: E402
 from core.depth_occluders import VOXEL_M  # noqa: E402  (the product's fusion voxel, used here too)
 
 WORK = REPO / "bench" / "work" / "sidecars"
@@ -199,13 +200,15 @@ def bench_clip(name: str, seed: int = 0) -> dict:
             row[f"fuse_s_{label}"] = time.perf_counter() - t0
         objects.append(row)
     res["objects"] = objects
-    res["product"] = _product(out / "stray", gt, clip_cv, clip)
+    res["product"] = {"sample": _product(out / "stray", gt, clip_cv, clip, REPO / "blend_assets" / "gallery")}
+    if YCB.is_dir():
+        res["product"]["ycb"] = _product(out / "stray", gt, clip_cv, clip, build_ycb_gallery(YCB_GALLERY).root)
     return res
 
 
-def _product(capture: Path, gt: dict, clip_cv: np.ndarray, clip: Path) -> dict:
-    """`process CAPTURE --gallery` end to end (the sample gallery, so most objects stay unknown): the final
-    scene's metric scale error (the Sim(3) of its cameras onto the truth) and its source, and for each
+def _product(capture: Path, gt: dict, clip_cv: np.ndarray, clip: Path, gallery_dir: Path) -> dict:
+    """`process CAPTURE --gallery DIR` end to end (the sample gallery, where most objects stay unknown, or the
+    ten YCB scans): the final scene's metric scale error (the Sim(3) of its cameras onto the truth) and its source, and for each
     true object the union of the object occluders the product built (after a Sim(3) of the cameras onto
     the truth, `bench.metrics.align_poses`) against the true mesh, by voxel IoU within the object's box grown by 2 cm — one cluster
     may hold two objects standing close, so occluders are not matched one to one."""
@@ -214,7 +217,7 @@ def _product(capture: Path, gt: dict, clip_cv: np.ndarray, clip: Path) -> dict:
     from bench.metrics import align_poses
     from core.pipeline import ProcessOptions, run_core
 
-    result = run_core(capture, ProcessOptions(gallery_dir=str(REPO / "blend_assets" / "gallery")))
+    result = run_core(capture, ProcessOptions(gallery_dir=str(gallery_dir)))
     rec = result.reconstruction
     gt_from_est = align_poses(rec.world_from_cv_cam, clip_cv[rec.frames - 1])
     built = [(occ, occ.vertices @ gt_from_est[:3, :3].T + gt_from_est[:3, 3]) for occ in result.occluders
@@ -277,22 +280,30 @@ def write_markdown(results: list[dict], path: Path) -> None:
             f"{1000 * r['image_only_ate_m']:.2f}" if "image_only_ate_m" in r else "-",
             f"{1000 * r['refined_ate_m']:.2f} ({r['refined_ate_m'] / r['phone_ate_m']:.2f})" if "refined_ate_m" in r else "-",
             f"{1000 * r['refined_metric_rmse_m']:.2f}" if "refined_metric_rmse_m" in r else "-"]) + " |")
-    lines += ["", "## The product: `process CAPTURE --gallery` (sample gallery: most objects stay unknown)", "",
-              "Each true object's occluder as `process` builds it from the capture (unknown objects fused from the "
-              "depth maps with the refined cameras; gallery fits; the height field where depth gives no closed "
-              "surface), after a Sim(3) of the cameras onto the truth (their centres and a point 1.5 m ahead of each); voxel IoU (4 mm) of all object "
-              "occluders against the true mesh inside the object's box + 2 cm. 'none': no occluder reaches the "
-              "object's box (no cluster was found there). Scale error: of the final scene's metres (the Sim(3)'s "
-              "scale), and where the scale came from.", "",
-              "| clip | scale err % (source) |", "|---|---|"]
+    lines += ["", "## The product: `process CAPTURE --gallery DIR`", "",
+              "With the sample gallery (`blend_assets/gallery`: mustard bottle, cracker box, soup can; most objects "
+              "stay unknown) and with the ten YCB scans. Each true object's occluder as `process` builds it from "
+              "the capture (unknown objects fused from the depth maps with the refined cameras; gallery fits; the "
+              "height field where depth gives no closed surface), after a Sim(3) of the cameras onto the truth "
+              "(their centres and a point 1.5 m ahead of each); voxel IoU (4 mm) of all object occluders against "
+              "the true mesh inside the object's box + 2 cm. 'none': no occluder reaches the object's box (no "
+              "cluster was found there). Scale error: of the final scene's metres (the Sim(3)'s scale), and where "
+              "the scale came from.", "",
+              "| clip | gallery | scale err % (source) |", "|---|---|---|"]
     for r in results:
-        p = r["product"]
-        lines.append(f"| {r['clip']} | {p['scale_err_pct']:.2f} ({p['scale_source']}) |")
-    lines += ["", "| clip | object | occluder | IoU |", "|---|---|---|---|"]
+        for gallery, p in r["product"].items():
+            lines.append(f"| {r['clip']} | {gallery} | {p['scale_err_pct']:.2f} ({p['scale_source']}) |")
+    galleries = sorted({g for r in results for g in r["product"]}, key=["sample", "ycb"].index)
+    lines += ["", "| clip | object | " + " | ".join(f"occluder ({g}) | IoU ({g})" for g in galleries) + " |",
+              "|---|---|" + "---|---|" * len(galleries)]
     for r in results:
-        for o in r["product"]["occluders"]:
-            lines.append(f"| {r['clip']} | {o['name']} | {o['kind']} | "
-                         f"{'-' if o['iou'] is None else format(o['iou'], '.3f')} |")
+        for k, o in enumerate(r["product"]["sample"]["occluders"]):
+            cells = []
+            for g in galleries:
+                row = r["product"][g]["occluders"][k] if g in r["product"] else None
+                cells += ["-", "-"] if row is None else [
+                    row["kind"], "-" if row["iou"] is None else format(row["iou"], ".3f")]
+            lines.append(f"| {r['clip']} | {o['name']} | " + " | ".join(cells) + " |")
     lines += ["", f"## Occluders fused from LiDAR depth (the product's {VOXEL_M * 1000:.0f} mm voxels, "
               f"{3 * VOXEL_M * 100:.1f} cm truncation, crop = object box + 1 cm, closed on the support plane)", "",
               "| clip | object | support | size m | frames visible | IoU phone poses | IoU exact poses | "
