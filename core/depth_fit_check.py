@@ -1,12 +1,14 @@
-"""A gallery fit checked against a LiDAR capture's depth maps: does the fitted model stand taller than what
-the phone measured there?
+"""Gallery fits checked against a LiDAR capture's depth maps.
 
-A sparse cloud is a thin sample of an object's surface; a look-alike at its true size (a soup can lying where
-a foam brick stands, 1.7 cm taller) explains the points about as well, and the few hundred sight lines past it
-seldom cross the narrow band between the two tops. The depth maps measured the object's top from above in
-many frames: where the fitted model's upper surface stands clearly above the measured one, the cameras saw
-through it. Upper percentiles of the two heights over the same measured points are compared, so a fit a few
-millimetres or degrees off (whose edges overhang the table) is not refuted by its edges.
+Each depth pixel is a sight line from the camera to a surface the phone measured, so the space in between is
+empty: a fit that puts solid there is refuted (`depth_free_space`, the free-space check of
+`core.fitting_verify` on measured sight lines instead of those to triangulated points). And the top: a sparse
+cloud is a thin sample of an object's surface, and a look-alike at its true size (a soup can lying where a
+foam brick stands, 1.7 cm taller) explains the points about as well, while the sight lines past it seldom
+cross the narrow band between the two tops. The depth maps measured the object's top from above in many
+frames: where the fitted model's upper surface stands clearly above the measured one, the cameras saw
+through it (`top_gap`). Upper percentiles of the two heights over the same measured points are compared, so
+a fit a few millimetres or degrees off (whose edges overhang the table) is not refuted by its edges.
 """
 from __future__ import annotations
 
@@ -15,9 +17,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from .camera import Intrinsics
-from .gallery import GalleryModel
 from .depth_fusion import pixel_points, spread_frames
 from .depth_planes import MIN_CONFIDENCE
+from .fitting_verify import seen_through
+from .gallery import GalleryModel
 
 
 @dataclass
@@ -70,6 +73,17 @@ class DepthViews:
         if not targets:
             return np.zeros((0, 3)), np.zeros((0, 3))
         return np.concatenate(origins), np.concatenate(targets)
+
+
+def depth_free_space(model: GalleryModel, world_from_object: np.ndarray, views: DepthViews, margin_m: float,
+                     max_rays: int = 4000, rng: np.random.Generator | None = None) -> tuple[int, int]:
+    """(depth sight lines that pass the posed model, of which go through it before reaching what they
+    measured, beyond margin_m)."""
+    world_from_object = np.asarray(world_from_object, float)
+    scale = float(np.cbrt(np.linalg.det(world_from_object[:3, :3])))
+    centre = world_from_object[:3, :3] @ model.center + world_from_object[:3, 3]
+    origins, targets = views.sight_lines(centre, 0.5 * float(np.linalg.norm(model.extents)) * scale)
+    return seen_through(model, world_from_object, origins, targets, margin_m, max_rays, rng)
 
 
 @dataclass

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .camera import invert_rigid
-from .depth_fit_check import DepthViews, top_gap
+from .depth_fit_check import DepthViews, depth_free_space, top_gap
 from .errors import GalleryError, PointCloudError
 from .fitting_cluster import Cluster, box_corners, find_clusters
 from .fitting_regroup import Regrouping
@@ -256,11 +256,10 @@ class _ClusterFitter:
         turn, f = max(poses, key=lambda p: p[1].score)
         tied = [(deg, alt) for deg, alt in poses if alt.score >= f.score - o.turn_margin]
         checks = {}  # turn → (sight lines passing the object, of which seen through it)
-        if self.cameras is not None and self.observations is not None:
+        free_space, seen = self._free_space(model, cluster)
+        if free_space is not None:
             for deg, alt in tied:
-                checks[deg] = free_space_violations(model, view.world_from_plane @ alt.plane_from_object, self.points,
-                                                    cluster.indices, self.cameras, self.observations,
-                                                    2.0 * o.inlier_m, rng=np.random.default_rng(o.seed))
+                checks[deg] = free_space(view.world_from_plane @ alt.plane_from_object)
             # Turns the surface cannot tell apart, the camera views can: a pose the cameras saw through
             # significantly more often than a tied one is refuted by it.
             z, settled = max((_fewer_blocked_z(checks[deg], checks[turn]), (deg, alt)) for deg, alt in tied)
@@ -282,7 +281,7 @@ class _ClusterFitter:
             passing, blocked = checks[turn]
             if blocked >= max(o.min_blocked, o.max_blocked_ratio * passing):
                 return _unknown(self.points, cluster.indices, cluster, [
-                    f"best match {best.entry_id} would hide {blocked} of {passing} points the cameras saw behind it "
+                    f"best match {best.entry_id} would hide {blocked} of {passing} {seen} behind it "
                     "(free-space violation)"])
         if self.depth_views is not None:
             top = top_gap(model, world_from_object, cluster.support.normal, cluster.support.offset,
@@ -294,6 +293,23 @@ class _ClusterFitter:
         return FittedObject(best.entry_id, world_from_object, f.score, f.inlier_ratio, f.residual_m,
                             view.idx[f.dist_m < 2.0 * f.noise_tau_m], warnings=warnings,
                             support_plane=cluster.support.label, stable_pose=f.stable_index)
+
+
+    def _free_space(self, model: GalleryModel, cluster: Cluster):
+        """(pose → (sight lines passing the object, of which seen through it), what they saw), or (None, None)
+        without camera views. A capture's depth pixels are the sight lines when there are any: thousands, each
+        to a surface the phone measured; those to tracked points number hundreds and end at triangulated
+        points a centimetre or more off (demo_640d's mustard bottle, 6 mm from the truth: 15 % of the tracked
+        sight lines through it, 0.3 % of the depth ones)."""
+        o = self.opts
+        if self.depth_views is not None:
+            return (lambda pose: depth_free_space(model, pose, self.depth_views, 2.0 * o.inlier_m,
+                                                  rng=np.random.default_rng(o.seed))), "depth pixels the phone measured"
+        if self.cameras is not None and self.observations is not None:
+            return (lambda pose: free_space_violations(model, pose, self.points, cluster.indices, self.cameras,
+                                                       self.observations, 2.0 * o.inlier_m,
+                                                       rng=np.random.default_rng(o.seed))), "points the cameras saw"
+        return None, None
 
 
 def _piles_up_sharper(best: _Candidate, other: _Candidate, o: FitOptions) -> bool:

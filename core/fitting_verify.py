@@ -32,11 +32,19 @@ def free_space_violations(model: GalleryModel, world_from_object: np.ndarray, po
     origin = centres[frame - 1]
     target = points_world[point_idx]
     keep = np.all(np.isfinite(origin), axis=1)
-    origin, target = origin[keep], target[keep]
+    return seen_through(model, world_from_object, origin[keep], target[keep], margin_m, max_rays, rng)
 
+
+def seen_through(model: GalleryModel, world_from_object: np.ndarray, origins_world: np.ndarray,
+                 targets_world: np.ndarray, margin_m: float, max_rays: int = 4000,
+                 rng: np.random.Generator | None = None) -> tuple[int, int]:
+    """(sight lines from the origins to the targets they saw that pass the object, of which go through it):
+    tracked points and their cameras, or depth pixels and theirs (`core.depth_fit_check`)."""
+    if len(targets_world) == 0:
+        return 0, 0
     object_from_world = np.linalg.inv(world_from_object)  # a similarity when the scene's scale is not known
-    o = origin @ object_from_world[:3, :3].T + object_from_world[:3, 3]
-    x = target @ object_from_world[:3, :3].T + object_from_world[:3, 3]
+    o = np.asarray(origins_world, float) @ object_from_world[:3, :3].T + object_from_world[:3, 3]
+    x = np.asarray(targets_world, float) @ object_from_world[:3, :3].T + object_from_world[:3, 3]
     # Points in the object or on its surface are its own (noisy, or left out of the cluster), not points seen
     # through it: only points clearly outside it testify to free space. One such point tracked over many
     # frames would otherwise weigh like many.

@@ -9,7 +9,7 @@ import trimesh
 
 from core.camera import Intrinsics
 from core.depth_fit_check import DepthViews, top_gap
-from core.fitting import fit_gallery
+from core.fitting import FitOptions, fit_gallery
 from core.gallery import Gallery
 from tests.core.test_depth_fusion import _look_at
 from tests.core.test_fitting import _Plane
@@ -107,18 +107,23 @@ def _lying_can_points(gallery, rng, n=300, sigma=0.002) -> np.ndarray:
     return np.concatenate([floor, can])
 
 
-def test_fit_gallery_refutes_a_fit_the_depth_maps_saw_through(gallery):
-    """The points say 'can lying down'; depth maps of a brick 1.7 cm lower refute it, depth maps of a box as
-    tall as the can do not, and without depth maps the can is fitted."""
+def test_fit_gallery_refutes_fits_the_depth_maps_saw_through(gallery):
+    """The points say 'can lying down'. Without depth maps, or with depth maps of a box as tall as the can,
+    it is fitted; depth maps of the bare floor refute it by the sight lines through it, and depth maps of a
+    box with its footprint but 1.7 cm lower by its top, too, with the free-space test switched off."""
     points = _lying_can_points(gallery, np.random.default_rng(3))
     planes = [_Plane(np.array([0.0, 0.0, 1.0]), 0.0, np.arange(800), np.zeros((0, 3)))]
 
-    def fitted(views):
-        objects = fit_gallery(points, planes, gallery, scale_known=True, depth_views=views)
+    def fitted(views, **options):
+        objects = fit_gallery(points, planes, gallery, scale_known=True, depth_views=views,
+                              options=FitOptions(**options))
         return min(objects, key=lambda f: np.linalg.norm(f.world_from_object[:2, 3]))
 
     assert fitted(None).gallery_id == "can"
     assert fitted(_views([CAN_LENGTH, 2 * CAN_RADIUS, 2 * CAN_RADIUS])).gallery_id == "can"
-    refuted = fitted(_views(BRICK))
-    assert refuted.gallery_id is None
-    assert "taller than the top the depth maps measured" in refuted.warnings[0], refuted.warnings
+    bare = fitted(_views([0.0, 0.0, 0.0]))
+    assert bare.gallery_id is None
+    assert "depth pixels the phone measured behind it (free-space violation)" in bare.warnings[0], bare.warnings
+    lower = fitted(_views([CAN_LENGTH, 2 * CAN_RADIUS, BRICK[2]]), max_blocked_ratio=1.0)
+    assert lower.gallery_id is None
+    assert "taller than the top the depth maps measured" in lower.warnings[0], lower.warnings
