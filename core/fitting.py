@@ -26,7 +26,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .camera import invert_rigid
-from .depth_fit_check import DepthViews, depth_free_space, top_gap
+from .depth_fit_check import depth_free_space, top_gap
+from .depth_views import DepthViews
 from .errors import GalleryError, PointCloudError
 from .fitting_cluster import Cluster, box_corners, find_clusters
 from .fitting_regroup import Regrouping
@@ -55,6 +56,9 @@ class FitOptions:
     concentration_tie_ratio: float = 1.3
     turn_margin: float = 0.02  # a turned pose scoring within this of the best makes the yaw ambiguous
     max_blocked_ratio: float = 0.1  # of the sight lines passing the object, at most this many may go through it
+    # ... of a capture's depth sight lines, which end at measured surfaces (3 mm noise) rather than at
+    # triangulated points: the right entries had 0–0.6 % through them, look-alikes 4–8 % (the sidecar bench)
+    max_blocked_ratio_depth: float = 0.02
     min_blocked: int = 3
     free_space_z: float = 3.0  # a tied turn seen through this many standard errors less often settles the yaw
     # With depth maps (`core.depth_fit_check`): a fit whose top stands this far above the measured top is
@@ -279,7 +283,8 @@ class _ClusterFitter:
                             "the vertical fits the points almost as well")
         if turn in checks:
             passing, blocked = checks[turn]
-            if blocked >= max(o.min_blocked, o.max_blocked_ratio * passing):
+            ratio = o.max_blocked_ratio_depth if self.depth_views is not None else o.max_blocked_ratio
+            if blocked >= max(o.min_blocked, ratio * passing):
                 return _unknown(self.points, cluster.indices, cluster, [
                     f"best match {best.entry_id} would hide {blocked} of {passing} {seen} behind it "
                     "(free-space violation)"])

@@ -25,7 +25,7 @@ from .densify import boxes_above_supports, dense_view_frames, densify_regions, w
 from .fitting import FitOptions, fit_gallery, scale_setting_fits, scene_scale_m_per_unit
 from .fitting_cluster import cluster_boxes
 from .gallery import Gallery
-from .depth_fit_check import DepthViews
+from .depth_views import DepthViews
 from .depth_fusion import lazy_maps
 from .depth_objects import boxes_mostly_inside, boxes_overlap, fusion_crops, object_boxes
 from .depth_occluders import depth_cameras, fused_object_occluders

@@ -8,7 +8,8 @@ import pytest
 import trimesh
 
 from core.camera import Intrinsics
-from core.depth_fit_check import DepthViews, top_gap
+from core.depth_fit_check import top_gap
+from core.depth_views import DepthViews
 from core.fitting import FitOptions, fit_gallery
 from core.gallery import Gallery
 from tests.core.test_depth_fusion import _look_at
@@ -124,6 +125,6 @@ def test_fit_gallery_refutes_fits_the_depth_maps_saw_through(gallery):
     bare = fitted(_views([0.0, 0.0, 0.0]))
     assert bare.gallery_id is None
     assert "depth pixels the phone measured behind it (free-space violation)" in bare.warnings[0], bare.warnings
-    lower = fitted(_views([CAN_LENGTH, 2 * CAN_RADIUS, BRICK[2]]), max_blocked_ratio=1.0)
+    lower = fitted(_views([CAN_LENGTH, 2 * CAN_RADIUS, BRICK[2]]), max_blocked_ratio_depth=1.0)
     assert lower.gallery_id is None
     assert "taller than the top the depth maps measured" in lower.warnings[0], lower.warnings
