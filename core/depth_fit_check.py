@@ -25,11 +25,17 @@ def depth_free_space(model: GalleryModel, world_from_object: np.ndarray, views: 
                      max_rays: int = 4000, rng: np.random.Generator | None = None) -> tuple[int, int]:
     """(depth sight lines that pass the posed model, of which go through it before reaching what they
     measured, beyond margin_m)."""
+    centre, radius, _ = _bounding_sphere(model, world_from_object)
+    origins, targets = views.sight_lines(centre, radius)
+    return seen_through(model, world_from_object, origins, targets, margin_m, max_rays, rng)
+
+
+def _bounding_sphere(model: GalleryModel, world_from_object: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """(centre, radius) of the posed model's bounding sphere in the world, and the pose's scale."""
     world_from_object = np.asarray(world_from_object, float)
     scale = float(np.cbrt(np.linalg.det(world_from_object[:3, :3])))
     centre = world_from_object[:3, :3] @ model.center + world_from_object[:3, 3]
-    origins, targets = views.sight_lines(centre, 0.5 * float(np.linalg.norm(model.extents)) * scale)
-    return seen_through(model, world_from_object, origins, targets, margin_m, max_rays, rng)
+    return centre, 0.5 * float(np.linalg.norm(model.extents)) * scale, scale
 
 
 @dataclass
@@ -51,11 +57,9 @@ def top_gap(model: GalleryModel, world_from_object: np.ndarray, up, support_offs
     height is found by a vertical ray from above (`SolidGrid.first_hit`)."""
     up = np.asarray(up, float)
     world_from_object = np.asarray(world_from_object, float)
-    scale = float(np.cbrt(np.linalg.det(world_from_object[:3, :3])))
+    centre, radius, scale = _bounding_sphere(model, world_from_object)
     surface = model.points @ world_from_object[:3, :3].T + world_from_object[:3, 3]
     top = float(np.max(surface @ up)) + support_offset
-    centre = world_from_object[:3, :3] @ model.center + world_from_object[:3, 3]
-    radius = 0.5 * float(np.linalg.norm(model.extents)) * scale
     top_centre = centre + (top - (centre @ up + support_offset)) * up
     above = []
     for k, cam in enumerate(views.cameras):
@@ -63,10 +67,7 @@ def top_gap(model: GalleryModel, world_from_object: np.ndarray, up, support_offs
         rise = float(sight @ up)
         if rise > np.tan(np.radians(min_elevation_deg)) * float(np.linalg.norm(sight - rise * up)):
             above.append(k)
-    looking_down = DepthViews([views.depths[k] for k in above],
-                              None if views.confidences is None else [views.confidences[k] for k in above],
-                              views.intrinsics, [views.cameras[k] for k in above], views.m_per_unit)
-    _, measured = looking_down.sight_lines(centre, radius)
+    _, measured = views.subset(above).sight_lines(centre, radius)
     if len(measured) == 0:
         return TopCheck(0.0, 0)
     # each vertical ray starts above the model's top, over the measured point

@@ -26,9 +26,13 @@ class DepthViews:
     def load(cls, depths, confidences, intrinsics: Intrinsics, cameras: list, m_per_unit: float,
              max_frames: int = 24) -> "DepthViews":
         """At most max_frames of the maps, evenly spread over those with a camera, read once."""
-        use = spread_frames(cameras, max_frames)
-        return cls([depths[k] for k in use], None if confidences is None else [confidences[k] for k in use],
-                   intrinsics, [cameras[k] for k in use], m_per_unit)
+        return cls(depths, confidences, intrinsics, cameras, m_per_unit).subset(spread_frames(cameras, max_frames))
+
+    def subset(self, frames: list[int]) -> "DepthViews":
+        """These maps only (indices into this one's)."""
+        return DepthViews([self.depths[k] for k in frames],
+                          None if self.confidences is None else [self.confidences[k] for k in frames],
+                          self.intrinsics, [self.cameras[k] for k in frames], self.m_per_unit)
 
     def sight_lines(self, centre_world, radius_world: float) -> tuple[np.ndarray, np.ndarray]:
         """(origins, targets), world (N, 3) each: every confident depth pixel whose ray passes within
