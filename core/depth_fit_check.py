@@ -24,10 +24,15 @@ from .gallery import GalleryModel
 def depth_free_space(model: GalleryModel, world_from_object: np.ndarray, views: DepthViews, margin_m: float,
                      max_rays: int = 4000, rng: np.random.Generator | None = None) -> tuple[int, int]:
     """(depth sight lines that pass the posed model, of which go through it before reaching what they
-    measured, beyond margin_m)."""
+    measured, beyond margin_m).
+
+    They are tested against the solid less its outer layer of voxels, which overhangs the true surface by
+    up to one: thousands of depth pixels graze an object's silhouette, and a can seen along its axis from
+    above had 9 % of its exact depth maps' sight lines through its voxels, 0.4 % through their interior."""
     centre, radius, _ = _bounding_sphere(model, world_from_object)
     origins, targets = views.sight_lines(centre, radius)
-    return seen_through(model, world_from_object, origins, targets, margin_m, max_rays, rng)
+    return seen_through(model, world_from_object, origins, targets, margin_m, max_rays, rng,
+                        solid=model.solid.interior(model.solid.pitch))
 
 
 def _bounding_sphere(model: GalleryModel, world_from_object: np.ndarray) -> tuple[np.ndarray, float, float]:

@@ -57,8 +57,10 @@ class FitOptions:
     turn_margin: float = 0.02  # a turned pose scoring within this of the best makes the yaw ambiguous
     max_blocked_ratio: float = 0.1  # of the sight lines passing the object, at most this many may go through it
     # ... of a capture's depth sight lines, which end at measured surfaces (3 mm noise) rather than at
-    # triangulated points: the right entries had 0–0.6 % through them, look-alikes 4–8 % (the sidecar bench)
-    max_blocked_ratio_depth: float = 0.02
+    # triangulated points (`depth_fit_check.depth_free_space`): the right entries had 0–0.4 % through them
+    # (the sidecar captures, exact synthetic maps), look-alikes 1.5–4.6 % (a soup can where a foam brick
+    # stands, 1.7 %; over a box 0.8 or 1.7 cm lower than it, 1.5 and 4.6 %)
+    max_blocked_ratio_depth: float = 0.01
     min_blocked: int = 3
     free_space_z: float = 3.0  # a tied turn seen through this many standard errors less often settles the yaw
     # With depth maps (`core.depth_fit_check`): a fit whose top stands this far above the measured top is

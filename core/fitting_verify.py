@@ -11,6 +11,7 @@ import numpy as np
 
 from .camera import invert_rigid, project
 from .gallery import GalleryModel
+from .gallery_mesh import SolidGrid
 
 
 def free_space_violations(model: GalleryModel, world_from_object: np.ndarray, points_world: np.ndarray,
@@ -37,9 +38,11 @@ def free_space_violations(model: GalleryModel, world_from_object: np.ndarray, po
 
 def seen_through(model: GalleryModel, world_from_object: np.ndarray, origins_world: np.ndarray,
                  targets_world: np.ndarray, margin_m: float, max_rays: int = 4000,
-                 rng: np.random.Generator | None = None) -> tuple[int, int]:
+                 rng: np.random.Generator | None = None, solid: SolidGrid | None = None) -> tuple[int, int]:
     """(sight lines from the origins to the targets they saw that pass the object, of which go through it):
-    tracked points and their cameras, or depth pixels and theirs (`core.depth_fit_check`)."""
+    tracked points and their cameras, or depth pixels and theirs (`core.depth_fit_check`). solid: the volume
+    the lines must not cross (default: the model's)."""
+    solid = model.solid if solid is None else solid
     if len(targets_world) == 0:
         return 0, 0
     object_from_world = np.linalg.inv(world_from_object)  # a similarity when the scene's scale is not known
@@ -49,7 +52,7 @@ def seen_through(model: GalleryModel, world_from_object: np.ndarray, origins_wor
     # through it: only points clearly outside it testify to free space. One such point tracked over many
     # frames would otherwise weigh like many.
     near_surface, _ = model.tree.query(x, distance_upper_bound=margin_m)
-    outside = ~model.solid.contains(x) & ~np.isfinite(near_surface)
+    outside = ~solid.contains(x) & ~np.isfinite(near_surface)
     o, x = o[outside], x[outside]
     centre = model.center
     radius = 0.5 * float(np.linalg.norm(model.extents))
@@ -69,7 +72,7 @@ def seen_through(model: GalleryModel, world_from_object: np.ndarray, origins_wor
     along = np.einsum("ij,ij->i", centre - o, direction)
     t_min = np.maximum(along - radius, 0.0)
     t_max = np.maximum(np.minimum(along + radius, length - margin_m), t_min)
-    first = model.solid.first_hit(o, direction, t_min, t_max)
+    first = solid.first_hit(o, direction, t_min, t_max)
     return int(len(o)), int(np.sum(first < length - margin_m))
 
 
