@@ -262,7 +262,7 @@ class _ClusterFitter:
         turn, f = max(poses, key=lambda p: p[1].score)
         tied = [(deg, alt) for deg, alt in poses if alt.score >= f.score - o.turn_margin]
         checks = {}  # turn → (sight lines passing the object, of which seen through it)
-        free_space, seen = self._free_space(model, cluster)
+        free_space, seen, max_ratio = self._free_space(model, cluster)
         if free_space is not None:
             for deg, alt in tied:
                 checks[deg] = free_space(view.world_from_plane @ alt.plane_from_object)
@@ -285,8 +285,7 @@ class _ClusterFitter:
                             "the vertical fits the points almost as well")
         if turn in checks:
             passing, blocked = checks[turn]
-            ratio = o.max_blocked_ratio_depth if self.depth_views is not None else o.max_blocked_ratio
-            if blocked >= max(o.min_blocked, ratio * passing):
+            if blocked >= max(o.min_blocked, max_ratio * passing):
                 return _unknown(self.points, cluster.indices, cluster, [
                     f"best match {best.entry_id} would hide {blocked} of {passing} {seen} behind it "
                     "(free-space violation)"])
@@ -301,22 +300,23 @@ class _ClusterFitter:
                             view.idx[f.dist_m < 2.0 * f.noise_tau_m], warnings=warnings,
                             support_plane=cluster.support.label, stable_pose=f.stable_index)
 
-
     def _free_space(self, model: GalleryModel, cluster: Cluster):
-        """(pose → (sight lines passing the object, of which seen through it), what they saw), or (None, None)
-        without camera views. A capture's depth pixels are the sight lines when there are any: thousands, each
-        to a surface the phone measured; those to tracked points number hundreds and end at triangulated
-        points a centimetre or more off (demo_640d's mustard bottle, 6 mm from the truth: 15 % of the tracked
-        sight lines through it, 0.3 % of the depth ones)."""
+        """(pose → (sight lines passing the object, of which seen through it), what they saw, the share of them
+        a fit may block), or (None, None, None) without camera views. A capture's depth pixels are the sight
+        lines when there are any: thousands, each to a surface the phone measured; those to tracked points
+        number hundreds and end at triangulated points a centimetre or more off (demo_640d's mustard bottle,
+        6 mm from the truth: 15 % of the tracked sight lines through it, none of the depth ones)."""
         o = self.opts
         if self.depth_views is not None:
             return (lambda pose: depth_free_space(model, pose, self.depth_views, 2.0 * o.inlier_m,
-                                                  rng=np.random.default_rng(o.seed))), "depth pixels the phone measured"
+                                                  rng=np.random.default_rng(o.seed))), \
+                "depth pixels the phone measured", o.max_blocked_ratio_depth
         if self.cameras is not None and self.observations is not None:
             return (lambda pose: free_space_violations(model, pose, self.points, cluster.indices, self.cameras,
                                                        self.observations, 2.0 * o.inlier_m,
-                                                       rng=np.random.default_rng(o.seed))), "points the cameras saw"
-        return None, None
+                                                       rng=np.random.default_rng(o.seed))), \
+                "points the cameras saw", o.max_blocked_ratio
+        return None, None, None
 
 
 def _piles_up_sharper(best: _Candidate, other: _Candidate, o: FitOptions) -> bool:
@@ -347,7 +347,8 @@ def fit_gallery(points_xyz, planes: list, gallery: Gallery, cameras: list | None
     observations: (M, 4) rows [point index, frame, x, y]. Both enable the free-space check.
     moving_observations: (K, 4) rows [track, frame, x, y] of tracks that moved by themselves
     (`Reconstruction.moving_observations`): objects they cover in some frames are marked `moving`.
-    depth_views: a LiDAR capture's depth maps in this world; fits standing taller than they measured are refuted.
+    depth_views: a LiDAR capture's depth maps in this world: the free-space check runs on their sight lines
+    (instead of the observations'), and fits standing taller than the top they measured are refuted.
     """
     opts = options or FitOptions()
     points = np.asarray(points_xyz, dtype=np.float64).reshape(-1, 3)

@@ -1,6 +1,6 @@
 """Gallery fits checked against depth maps (core.depth_fit_check): a look-alike standing taller than the object
-the phone measured is refuted, a fit of the right shape is not, and no verdict is given without a view from
-above."""
+the phone measured, or one its sight lines pass through, is refuted, a fit of the right shape is not, and the
+top gives no verdict without a view from above."""
 from __future__ import annotations
 
 import numpy as np
@@ -13,6 +13,7 @@ from core.depth_views import DepthViews
 from core.fitting import FitOptions, fit_gallery
 from core.gallery import Gallery
 from tests.core.test_depth_fusion import _look_at
+from tests.core.test_depth_occluders import _ray_cast_boxes
 from tests.core.test_fitting import _Plane
 
 BRICK = np.array([0.091, 0.087, 0.051])  # a foam brick's size (m)
@@ -30,29 +31,11 @@ def gallery(tmp_path_factory) -> Gallery:
     return g
 
 
-def _rays(world_from_cam: np.ndarray):
-    """(origin, per-pixel directions scaled to unit camera-axis depth) of INTR's pixels."""
-    u, v = np.meshgrid(np.arange(INTR.width), np.arange(INTR.height))
-    d = np.stack([(u - INTR.cx) / INTR.fx, (v - INTR.cy) / INTR.fy, np.ones(u.shape)], -1) @ world_from_cam[:3, :3].T
-    return world_from_cam[:3, 3], d
-
-
-def _ray_cast_box(world_from_cam: np.ndarray, size) -> np.ndarray:
-    """Depth along the camera axis of the floor (z = 0) and an axis-aligned box of `size` standing on it at the
-    origin (none for size 0), per pixel of INTR."""
-    o, d = _rays(world_from_cam)
-    lo, hi = np.array([-size[0] / 2, -size[1] / 2, 0.0]), np.array([size[0] / 2, size[1] / 2, size[2]])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        depth = np.where(d[..., 2] < 0, -o[2] / d[..., 2], np.inf)
-        t1, t2 = (lo - o) / d, (hi - o) / d
-        near, far = np.nanmax(np.minimum(t1, t2), axis=-1), np.nanmin(np.maximum(t1, t2), axis=-1)
-        depth = np.minimum(depth, np.where((near <= far) & (near > 0), near, np.inf))
-    return np.where(np.isfinite(depth), depth, np.nan).astype(np.float32)
-
-
 def _ray_cast_lying_can(world_from_cam: np.ndarray) -> np.ndarray:
     """Depth along the camera axis of the floor and the can lying along x at the origin (`_lying_can_pose`)."""
-    o, d = _rays(world_from_cam)
+    u, v = np.meshgrid(np.arange(INTR.width), np.arange(INTR.height))
+    d = np.stack([(u - INTR.cx) / INTR.fx, (v - INTR.cy) / INTR.fy, np.ones(u.shape)], -1) @ world_from_cam[:3, :3].T
+    o = world_from_cam[:3, 3]
     r, half = CAN_RADIUS, CAN_LENGTH / 2
     with np.errstate(divide="ignore", invalid="ignore"):
         depth = np.where(d[..., 2] < 0, -o[2] / d[..., 2], np.inf)
@@ -85,7 +68,9 @@ def _views(ray_cast, height_m: float = 0.45, units_per_m: float = 1.0, seed: int
 
 
 def _box(size):
-    return lambda world_from_cam: _ray_cast_box(world_from_cam, size)
+    """Ray-casts the floor and an axis-aligned box of `size` standing on it at the origin."""
+    lo, hi = np.array([-size[0] / 2, -size[1] / 2, 0.0]), np.array([size[0] / 2, size[1] / 2, size[2]])
+    return lambda world_from_cam: _ray_cast_boxes(world_from_cam, [(lo, hi)], INTR)
 
 
 def _brick_pose(units_per_m: float = 1.0) -> np.ndarray:

@@ -144,10 +144,10 @@ def _shifted(world_from_cam: np.ndarray, offset: np.ndarray) -> np.ndarray:
     return m
 
 
-def _ray_cast_boxes(world_from_cam: np.ndarray, boxes) -> np.ndarray:
-    """Depth along the camera axis of the floor (z = 0) and axis-aligned boxes (lo, hi), per pixel of INTR."""
-    u, v = np.meshgrid(np.arange(INTR.width), np.arange(INTR.height))
-    d = np.stack([(u - INTR.cx) / INTR.fx, (v - INTR.cy) / INTR.fy, np.ones(u.shape)], -1) @ world_from_cam[:3, :3].T
+def _ray_cast_boxes(world_from_cam: np.ndarray, boxes, intr=INTR) -> np.ndarray:
+    """Depth along the camera axis of the floor (z = 0) and axis-aligned boxes (lo, hi), per pixel of intr."""
+    u, v = np.meshgrid(np.arange(intr.width), np.arange(intr.height))
+    d = np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones(u.shape)], -1) @ world_from_cam[:3, :3].T
     o = world_from_cam[:3, 3]
     with np.errstate(divide="ignore", invalid="ignore"):
         depth = np.where(d[..., 2] < 0, -o[2] / d[..., 2], np.inf)
