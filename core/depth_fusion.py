@@ -7,13 +7,14 @@ are outside. A capture that orbits part way round never sees an object's back, a
 then fill the box behind it; so, with a support plane, the object's depth is bounded: seen from any
 view it reaches no farther back (horizontally, from its nearest point) than the widest it looked
 across any view, as cans, bottles and most boxes do. Voxels a view sees hidden beyond that are
-outside. The surface is extracted with marching tetrahedra (each voxel cube split into six tetrahedra
-along its main diagonal), which needs no lookup table and gives a watertight mesh whenever the field
-is outside on the box boundary.
+outside; where the object is centrally symmetric, its back is its measured skin reflected through the
+centre the views place (core.depth_symmetry), a far tighter bound on a part-way orbit. The surface is
+extracted with marching tetrahedra (each voxel cube split into six tetrahedra along its main diagonal),
+which needs no lookup table and gives a watertight mesh whenever the field is outside on the box boundary.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from itertools import permutations
 from typing import Callable
 
@@ -21,6 +22,7 @@ import numpy as np
 from scipy import ndimage
 
 from .camera import Intrinsics
+from .depth_symmetry import MAX_IN_FREE, completed_sections, reflected_indices, share_in_free, symmetry_centre
 from .errors import SidecarError
 from .progress import check_cancel, no_progress
 
@@ -61,6 +63,7 @@ class TsdfVolume:
     is_object: Callable[[np.ndarray], np.ndarray] | None = None
     thin_planes: tuple = ()
     width_m: float = 0.0
+    midlines: list = field(default_factory=list)
 
     @classmethod
     def empty(cls, lo, hi, voxel_m: float, trunc_m: float, support_plane=None, is_object=None,
@@ -168,19 +171,26 @@ class TsdfVolume:
         view_dir /= np.linalg.norm(view_dir)
         along, across = pts @ view_dir, pts @ np.cross(up, view_dir)
         pixel_m = float(np.median((pts - camera[:3, 3]) @ camera[:3, 2])) / intr.fx  # a pixel's footprint on it
-        width = np.percentile(across, 99.5) - np.percentile(across, 0.5) + pixel_m
-        self.width_m = max(self.width_m, float(width))
+        left, right = np.percentile(across, [0.5, 99.5])
+        self.width_m = max(self.width_m, float(right - left + pixel_m))
+        n = np.cross(up, view_dir)
+        self.midlines.append((n[:2], 0.5 * float(left + right) - n[2] * float(np.median(pts[:, 2]))))
         return view_dir, float(np.percentile(along, 2))
 
-    def closed_field(self) -> np.ndarray:
+    def closed_field(self, skin: np.ndarray | None = None) -> np.ndarray:
         """Signed field (negative inside, trunc units) that is outside on the box faces.
 
-        Voxels never observed in front of the surface but seen hidden behind it, and by no view beyond the
-        object's depth bound, are inside; with a support plane the solid is cut a fifth of a voxel above it
-        (above the plane's own noisy surface), closing the unseen underside, and a table top above that plane
-        is cut out with the slab under it (TABLE_TOP_M): its sides are the table's. Without one, the box
-        holds structure (a table's legs and edges), and the thin planes' own measured slabs are cut out of it."""
+        Voxels never observed in front of the surface but seen hidden behind it, by no view beyond the
+        object's depth bound, and within the back that the object's `skin` (a voxel mask; default: the
+        largest measured skin) completes by symmetry where it is symmetric (`symmetric_back`), are inside;
+        with a support plane the solid is cut a fifth of a voxel above it (above the plane's own noisy
+        surface), closing the unseen underside, and a table top above that plane is cut out with the slab
+        under it (TABLE_TOP_M): its sides are the table's. Without one, the box holds structure (a table's
+        legs and edges), and the thin planes' own measured slabs are cut out of it."""
         hidden = (self.behind > 0) & (self.depth_m <= self.width_m + self.voxel_m)
+        back = self.symmetric_back(skin)
+        if back is not None:
+            hidden &= back
         f = self._measured(np.where(hidden, -1.0, 1.0))
         f = self._cut_at_support(f)
         cuts = self._plane_cuts()
@@ -194,6 +204,25 @@ class TsdfVolume:
         f = np.pad(f, 1, constant_values=1.0)
         f[f == 0.0] = 1e-6  # no surface exactly on a grid point: keeps every triangle non-degenerate
         return f
+
+    def symmetric_back(self, skin: np.ndarray | None = None) -> np.ndarray | None:
+        """Voxel mask of the skin's layers completed by central symmetry about the centre the views' width
+        midpoints place (core.depth_symmetry), or None: no level support plane, views too alike to place
+        the centre, or a shape the symmetry does not fit."""
+        if self.support is None or abs(self.support[0][2]) < 0.95 or len(self.midlines) < 3:
+            return None
+        across = np.array([n for n, _ in self.midlines])
+        # across = up × view, so the views' mean direction is their mean across turned back a quarter
+        away = np.sign(self.support[0][2]) * across.mean(axis=0) @ np.array([[0.0, -1.0], [1.0, 0.0]])
+        centre = symmetry_centre(across, np.array([m for _, m in self.midlines]), away)
+        skin = self.largest_skin() if skin is None else np.asarray(skin, bool)
+        if centre is None or not skin.any():
+            return None
+        centre_ij = (centre - self.origin[:2]) / self.voxel_m
+        seen_free = (self.free > 0) & (self.weight <= self.free)  # as _measured reads them
+        if share_in_free(reflected_indices(skin, centre_ij), seen_free) > MAX_IN_FREE:
+            return None
+        return completed_sections(skin, centre_ij)
 
     def _plane_cuts(self) -> list[tuple[np.ndarray, float, float]]:
         """(normal, offset, depth cut behind it) of the thin planes whose slabs are no object's: every
@@ -223,6 +252,13 @@ class TsdfVolume:
         the objects' visible skins, without the space hidden behind them."""
         return self._cut_at_support(self._measured(1.0)) < 0
 
+    def largest_skin(self) -> np.ndarray:
+        """The largest connected piece of `measured_inside` (specks of the support's noise are not the object)."""
+        labels, n = ndimage.label(self.measured_inside(), structure=np.ones((3, 3, 3)))
+        if not n:
+            return labels > 0
+        return labels == 1 + int(np.argmax(np.bincount(labels.reshape(-1))[1:]))
+
     def _measured(self, unmeasured) -> np.ndarray:
         """The near-surface field where more views placed the voxel near the surface than saw empty space
         through it, empty space (1) where fewer did, `unmeasured` where no view did either.
@@ -236,15 +272,15 @@ class TsdfVolume:
     def mesh(self, keep: np.ndarray | None = None, min_voxels: int = 1) -> tuple[np.ndarray, np.ndarray]:
         """Closed mesh of the field: its inside components of at least min_voxels voxels, and with `keep` (a voxel
         mask) only those that touch it."""
-        field = self.closed_field()
+        sdf = self.closed_field(keep)
         if keep is not None or min_voxels > 1:
-            inner = field[1:-1, 1:-1, 1:-1]
+            inner = sdf[1:-1, 1:-1, 1:-1]
             labels, _ = ndimage.label(inner < 0)
             wanted = np.flatnonzero(np.bincount(labels.reshape(-1)) >= min_voxels)
             if keep is not None:
                 wanted = np.intersect1d(wanted, labels[keep])
             inner[(labels > 0) & ~np.isin(labels, wanted[wanted > 0])] = 1.0
-        return marching_tetrahedra(field, self.origin - self.voxel_m, self.voxel_m)
+        return marching_tetrahedra(sdf, self.origin - self.voxel_m, self.voxel_m)
 
 
 def _unit_plane(plane) -> tuple[np.ndarray, float]:
