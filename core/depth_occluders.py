@@ -15,7 +15,7 @@ import numpy as np
 
 from scipy import ndimage
 
-from .depth_fusion import fuse_volume, lazy_maps, spread_frames
+from .depth_fusion import OBJECT_MIN_HEIGHT_M, fuse_volume, lazy_maps, spread_frames
 from .errors import SidecarError
 from .occluders import OccluderMesh
 from .reconstruction import Reconstruction
@@ -121,10 +121,16 @@ def _say(reasons: list[str] | None, message: str) -> None:
 
 
 def _object_skins(volume) -> list[np.ndarray]:
-    """Voxel masks of the objects' measured skins standing on the support plane, largest first."""
+    """Voxel masks of the objects' measured skins standing on the support plane, largest first. A skin that
+    rises less than OBJECT_MIN_HEIGHT_M above the plane is the plane's own surface (a mat, or a patch the depth
+    reads a little high): fused as an object it would fill what the objects beside it hide with a slab."""
     labels, n = ndimage.label(volume.measured_inside(), structure=np.ones((3, 3, 3)))
     sizes = np.bincount(labels.reshape(-1), minlength=n + 1)[1:]
-    return [labels == k + 1 for k in np.argsort(-sizes) if sizes[k] >= _min_voxels(volume)]
+    up, offset = volume.support
+    height = (volume.centres(np.arange(labels.size)) @ up + offset).reshape(labels.shape)
+    top = ndimage.maximum(height, labels, np.arange(1, n + 1)) if n else np.zeros(0)
+    return [labels == k + 1 for k in np.argsort(-sizes)
+            if sizes[k] >= _min_voxels(volume) and top[k] >= OBJECT_MIN_HEIGHT_M]
 
 
 def _min_voxels(volume) -> int:

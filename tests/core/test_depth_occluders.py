@@ -180,3 +180,19 @@ def test_a_table_top_over_a_floor_object_is_not_fused_into_it(tmp_path):
     # the object itself is still there (its unseen back, hidden under the table too, is the width rule's)
     assert np.abs(lo[:2] - BOX_LO[:2]).max() < 0.02 and abs(hi[0] - BOX_HI[0]) < 0.02
     assert hi[2] == pytest.approx(BOX_HI[2], abs=0.01)
+
+
+def test_a_flat_patch_on_the_support_gets_no_occluder(tmp_path):
+    """A 7 mm tile on the table behind a box (a mat, or a patch of the table that depth reads a little high):
+    its measured skin is the support's surface, not an object; fused as one it filled the space the box hides
+    above it with a slab of its own (orbit_320: a 14 x 20 x 4 cm block behind a soup can)."""
+    tile = (np.array([-0.10, 0.09, 0.0]), np.array([0.10, 0.20, 0.007]))
+    angles = np.radians(np.linspace(-25, 25, 11))
+    poses = np.array([_look_at(np.array([0.6 * np.sin(a), -0.6 * np.cos(a), 0.35]), np.array([0.0, 0.0, 0.05]))
+                      for a in angles])
+    depth, cameras = _capture(tmp_path, poses, lambda pose: _ray_cast_boxes(pose, [(BOX_LO, BOX_HI), tile]))
+    cluster_box = (np.array([-0.10, -0.08, 0.01]), np.array([0.10, 0.18, 0.12]))
+    occs = fused_object_occluders(depth, cameras, cluster_box, (np.array([0.0, 0.0, 1.0]), 0.0), 1.0, "Unknown 4")
+    assert [o.name for o in occs] == ["Unknown 4"]
+    covered, outside_y = _occupancy_vs_box(occs[0].to_trimesh())
+    assert covered > 0.9 and (len(outside_y) == 0 or outside_y.max() < BOX_HI[1] + 0.02)
