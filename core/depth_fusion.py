@@ -33,6 +33,9 @@ OBJECT_MIN_HEIGHT_M = 0.01
 MIN_OBJECT_PIXELS = 20
 #: How thick a table top may be: its slab below its plane is the table's, not an object's under it.
 TABLE_TOP_M = 0.05
+#: The symmetric completion reflects through an axis along the support's normal, layer by horizontal layer:
+#: beyond this tilt from level (degrees) the layers no longer cut the object across that axis.
+MAX_TILT_DEG = 10.0
 #: Largest volume held at once (≈ 10 bytes per voxel); without bounds the voxel grows to fit.
 MAX_VOXELS = 8_000_000
 _CHUNK = 1_000_000
@@ -49,7 +52,9 @@ class TsdfVolume:
     plane the cropped object stands on, or None (no object: no depth bound). is_object: which measured
     world points (N, 3) belong to the object, when the box holds more than it (None: all above the plane).
     thin_planes: (unit normal, offset) of detected planes (tables, floors, walls): slabs with nothing inside,
-    so what a view sees hidden behind them is not counted as hidden."""
+    so what a view sees hidden behind them is not counted as hidden. midlines: per view that measured the
+    object, (its across-direction (3,), unit and perpendicular to the support's normal, the world coordinate
+    along it of the midpoint of the object's width there), for the symmetric completion of its back."""
 
     origin: np.ndarray
     voxel_m: float
@@ -173,8 +178,7 @@ class TsdfVolume:
         pixel_m = float(np.median((pts - camera[:3, 3]) @ camera[:3, 2])) / intr.fx  # a pixel's footprint on it
         left, right = np.percentile(across, [0.5, 99.5])
         self.width_m = max(self.width_m, float(right - left + pixel_m))
-        n = np.cross(up, view_dir)
-        self.midlines.append((n[:2], 0.5 * float(left + right) - n[2] * float(np.median(pts[:, 2]))))
+        self.midlines.append((np.cross(up, view_dir), 0.5 * float(left + right)))
         return view_dir, float(np.percentile(along, 2))
 
     def closed_field(self, skin: np.ndarray | None = None) -> np.ndarray:
@@ -206,23 +210,38 @@ class TsdfVolume:
         return f
 
     def symmetric_back(self, skin: np.ndarray | None = None) -> np.ndarray | None:
-        """Voxel mask of the skin's layers completed by central symmetry about the centre the views' width
-        midpoints place (core.depth_symmetry), or None: no level support plane, views too alike to place
-        the centre, or a shape the symmetry does not fit."""
-        if self.support is None or abs(self.support[0][2]) < 0.95 or len(self.midlines) < 3:
+        """Voxel mask of the skin's layers completed by central symmetry about the axis the views' width
+        midpoints place (`symmetry_axis`, core.depth_symmetry), or None: views too alike to place the axis,
+        or a shape the symmetry does not fit."""
+        skin = self.largest_skin() if skin is None else np.asarray(skin, bool)
+        axis_ij = self.symmetry_axis(skin)
+        if axis_ij is None:
+            return None
+        seen_free = (self.free > 0) & (self.weight <= self.free)  # as _measured reads them
+        if share_in_free(reflected_indices(skin, axis_ij), seen_free) > MAX_IN_FREE:
+            return None
+        return completed_sections(skin, axis_ij)
+
+    def symmetry_axis(self, skin: np.ndarray) -> np.ndarray | None:
+        """(nz, 2) voxel (i, j) where the skin's symmetry axis (along the support's normal) crosses each layer,
+        or None: no support within MAX_TILT_DEG of level, an empty skin, or `symmetry_centre` refuses. Each
+        midline n·x = mid holds for every point x of the axis (n is perpendicular to it): it is solved for the
+        axis point at the skin's median height."""
+        if self.support is None or not skin.any() or len(self.midlines) < 3:
+            return None
+        up = self.support[0]
+        if abs(up[2]) < np.cos(np.radians(MAX_TILT_DEG)):
             return None
         across = np.array([n for n, _ in self.midlines])
-        # across = up × view, so the views' mean direction is their mean across turned back a quarter
-        away = np.sign(self.support[0][2]) * across.mean(axis=0) @ np.array([[0.0, -1.0], [1.0, 0.0]])
-        centre = symmetry_centre(across, np.array([m for _, m in self.midlines]), away)
-        skin = self.largest_skin() if skin is None else np.asarray(skin, bool)
-        if centre is None or not skin.any():
+        z_ref = float(np.median(self.centres(np.flatnonzero(skin.reshape(-1)))[:, 2]))
+        # across = up × view: the views' mean direction (camera to object) is their mean across turned back
+        away = np.sign(up[2]) * across[:, :2].mean(axis=0) @ np.array([[0.0, -1.0], [1.0, 0.0]])
+        mids = np.array([m for _, m in self.midlines]) - across[:, 2] * z_ref
+        centre = symmetry_centre(across[:, :2], mids, away)
+        if centre is None:
             return None
-        centre_ij = (centre - self.origin[:2]) / self.voxel_m
-        seen_free = (self.free > 0) & (self.weight <= self.free)  # as _measured reads them
-        if share_in_free(reflected_indices(skin, centre_ij), seen_free) > MAX_IN_FREE:
-            return None
-        return completed_sections(skin, centre_ij)
+        z = self.origin[2] + self.voxel_m * np.arange(self.shape[2])
+        return (centre + np.outer(z - z_ref, up[:2] / up[2]) - self.origin[:2]) / self.voxel_m
 
     def _plane_cuts(self) -> list[tuple[np.ndarray, float, float]]:
         """(normal, offset, depth cut behind it) of the thin planes whose slabs are no object's: every

@@ -91,7 +91,11 @@ def fused_object_occluders(depth: DepthFrames, cameras: list, bbox_world, suppor
     try:
         whole = fuse(lo, hi)
         skins = _object_skins(whole) if plane is not None else []
-        if not skins:  # no object standing on a plane: the box's closed surface as a whole
+        if plane is not None and not skins:
+            _say(reasons, f"{name}: nothing the depth maps measured in its box stands "
+                          f"{OBJECT_MIN_HEIGHT_M * 100:.0f} cm above its support")
+            return []
+        if not skins:  # no plane to stand on: the box's closed surface as a whole
             parts = [(whole, None)]
         else:
             parts = []

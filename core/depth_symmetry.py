@@ -4,7 +4,8 @@ A phone that orbits part way round an object never sees its back, and free space
 outside its silhouettes; what remains behind the measured skin is a guess. Most things on a table are
 centrally symmetric in their horizontal cross-sections (cans, bottles, boxes, capsules, lying or standing),
 and for such a shape the midpoint of its width across any view lies on the line of sight through its
-centre: two views some degrees apart place the centre, and the skin reflected through it is the back.
+centre: views spread some 20° (three at least) place the centre, and the skin reflected through it is the
+back.
 Shapes that are not symmetric give lines that miss a common point, or a reflection that lands where the
 views saw empty space, and are left to the caller's own bound.
 """
@@ -45,10 +46,11 @@ def symmetry_centre(across_xy: np.ndarray, mid_m: np.ndarray, away_xy: np.ndarra
     return centre + 2.0 * rms / np.sqrt(scatter[0]) * loose
 
 
-def reflected_indices(skin: np.ndarray, centre_ij: np.ndarray) -> np.ndarray:
-    """(N, 3) voxel indices of the skin's voxels reflected through the vertical axis at `centre_ij` (voxel units)."""
+def reflected_indices(skin: np.ndarray, axis_ij: np.ndarray) -> np.ndarray:
+    """(N, 3) voxel indices of the skin's voxels reflected, layer by layer, through the symmetry axis, which
+    crosses layer k at axis_ij[k] ((nz, 2), voxel units)."""
     ijk = np.argwhere(skin).astype(float)
-    ijk[:, :2] = 2.0 * np.asarray(centre_ij, float) - ijk[:, :2]
+    ijk[:, :2] = 2.0 * np.asarray(axis_ij, float)[ijk[:, 2].astype(np.int64)] - ijk[:, :2]
     return np.rint(ijk).astype(np.int64)
 
 
@@ -63,12 +65,12 @@ def share_in_free(reflected: np.ndarray, seen_free: np.ndarray) -> float:
     return float(clear[r[:, 0], r[:, 1], r[:, 2]].mean())
 
 
-def completed_sections(skin: np.ndarray, centre_ij: np.ndarray, grow_voxels: int = 1) -> np.ndarray:
-    """Voxel mask of each horizontal layer's convex hull of the skin and its reflection through the centre
-    (the skin of the layers next to it included), grown by `grow_voxels`. Layers with too little skin get
-    the hull of the whole skin."""
+def completed_sections(skin: np.ndarray, axis_ij: np.ndarray, grow_voxels: int = 1) -> np.ndarray:
+    """Voxel mask of each horizontal layer's convex hull of the skin and its reflection through the axis
+    (`reflected_indices`; the layers next to it included), grown by `grow_voxels`. Layers with too little
+    skin get the hull of the whole skin and its reflection."""
     out = np.zeros(skin.shape, bool)
-    reflected = reflected_indices(skin, centre_ij)
+    reflected = reflected_indices(skin, axis_ij)
     ijk = np.argwhere(skin)
     both = np.concatenate([ijk, reflected])
     whole = _hull_mask(both[:, :2], skin.shape[:2])

@@ -90,7 +90,7 @@ def test_empty_box_gives_a_reason_not_a_mesh(capture):
     far_box = (np.array([0.5, 0.5, 0.02]), np.array([0.6, 0.6, 0.1]))  # nothing stands there
     assert fused_object_occluders(depth, cameras, far_box, (np.array([0.0, 0.0, 1.0]), 0.0), 1.0, "Unknown 3",
                                   reasons) == []
-    assert reasons and "Unknown 3" in reasons[0]
+    assert reasons and "Unknown 3" in reasons[0] and "stands 1 cm above its support" in reasons[0]
     reasons = []
     room_box = (np.array([-2.0, -1.0, 0.0]), np.array([1.0, 1.0, 0.5]))  # stray points spread over the room
     assert fused_object_occluders(depth, cameras, room_box, (np.array([0.0, 0.0, 1.0]), 0.0), 1.0, "Unknown 4",

@@ -7,7 +7,7 @@ import pytest
 import trimesh
 
 from bench.sidecars import occupancy, voxel_iou
-from core.depth_fusion import TsdfVolume, fuse_depth_maps, fuse_volume
+from core.depth_fusion import TsdfVolume, fuse_volume
 from core.depth_symmetry import completed_sections, symmetry_centre
 from tests.core.test_depth_fusion import BOX_HI, BOX_LO, INTR, _look_at
 from tests.core.test_depth_occluders import _ray_cast_boxes
@@ -48,12 +48,12 @@ def test_centre_is_refused_when_the_views_cannot_place_it(angles, mids_offset, w
 
 
 def test_front_arc_of_a_ring_completes_to_the_disc():
-    n, r = 41, 12.0
-    i, j = np.mgrid[:n, :n]
-    dist = np.hypot(i - 20, j - 20)
-    skin = np.zeros((n, n, 3), bool)
-    skin[..., 1] = (np.abs(dist - r) < 0.8) & (i < 24)  # the front arc, past half way round
-    mask = completed_sections(skin, np.array([20.0, 20.0]), grow_voxels=0)[..., 1]
+    ci, cj, r = 20.0, 27.0, 12.0  # off the diagonal, on a grid longer in j: an (i, j) mix-up shows
+    i, j = np.mgrid[:41, :55]
+    dist = np.hypot(i - ci, j - cj)
+    skin = np.zeros((41, 55, 3), bool)
+    skin[..., 1] = (np.abs(dist - r) < 0.8) & (i < ci + 4)  # the front arc, past half way round
+    mask = completed_sections(skin, np.tile([ci, cj], (3, 1)), grow_voxels=0)[..., 1]
     disc = dist <= r + 0.8  # the ring's outer edge
     assert (mask & disc).sum() / (mask | disc).sum() > 0.93
 
@@ -69,11 +69,9 @@ def _depths(boxes, poses):
             for p in poses]
 
 
-def _fused(boxes, poses, lo, hi, symmetric=True, monkeypatch=None):
-    if not symmetric:
-        monkeypatch.setattr(TsdfVolume, "symmetric_back", lambda self, skin=None: None)
-    return fuse_depth_maps(_depths(boxes, poses), INTR, poses, bounds=(lo, hi), voxel_m=0.005, trunc_m=0.015,
-                           support_plane=([0.0, 0.0, 1.0], 0.0))
+def _fuse(boxes, poses, lo, hi):
+    return fuse_volume(_depths(boxes, poses), INTR, poses, bounds=(lo, hi), voxel_m=0.005, trunc_m=0.015,
+                       support_plane=([0.0, 0.0, 1.0], 0.0))
 
 
 def test_box_seen_from_one_corner_gets_its_back_corner(monkeypatch):
@@ -83,16 +81,31 @@ def test_box_seen_from_one_corner_gets_its_back_corner(monkeypatch):
     poses = _orbit(np.linspace(25, 65, 9), [0.0, 0.0, 0.05])
     lo, hi = BOX_LO - [0.12, 0.12, 0.02], BOX_HI + 0.03
     box = trimesh.creation.box(bounds=[BOX_LO, BOX_HI])
-    volume = fuse_volume(_depths([(BOX_LO, BOX_HI)], poses), INTR, poses, bounds=(lo, hi), voxel_m=0.005,
-                         trunc_m=0.015, support_plane=([0.0, 0.0, 1.0], 0.0))
+    volume = _fuse([(BOX_LO, BOX_HI)], poses, lo, hi)
     assert volume.symmetric_back() is not None
     v, f = volume.mesh()
     iou = voxel_iou((v, f), (box.vertices, box.faces), lo, hi, 0.004)
     solid = max(trimesh.Trimesh(v, f, process=False).split(only_watertight=False), key=lambda m: len(m.faces))
     assert solid.is_watertight  # the rest are specks of floor noise
     assert solid.bounds[0, :2] == pytest.approx(BOX_LO[:2], abs=0.025)  # the back corner
-    v0, f0 = _fused([(BOX_LO, BOX_HI)], poses, lo, hi, symmetric=False, monkeypatch=monkeypatch)
+    monkeypatch.setattr(TsdfVolume, "symmetric_back", lambda self, skin=None: None)
+    v0, f0 = volume.mesh()
     assert iou >= 0.85 and iou > voxel_iou((v0, f0), (box.vertices, box.faces), lo, hi, 0.004) + 0.1
+
+
+def test_axis_moves_away_from_the_cameras():
+    """The axis the volume reflects through lies on the far side of the midlines' own least-squares centre,
+    seen from the cameras (toward the box's hidden corner), and stands along the support's normal."""
+    poses = _orbit(np.linspace(25, 65, 9), [0.0, 0.0, 0.05])
+    volume = _fuse([(BOX_LO, BOX_HI)], poses, BOX_LO - [0.12, 0.12, 0.02], BOX_HI + 0.03)
+    skin = volume.largest_skin()
+    axis_xy = volume.symmetry_axis(skin) * volume.voxel_m + volume.origin[:2]
+    assert np.allclose(axis_xy, axis_xy[0])  # a level support: a vertical axis
+    across = np.array([n[:2] for n, _ in volume.midlines])
+    plain = np.linalg.lstsq(across, np.array([m for _, m in volume.midlines]), rcond=None)[0]
+    view = -np.array([np.cos(np.radians(45.0)), np.sin(np.radians(45.0))])  # cameras at 45°, looking in
+    assert (axis_xy[0] - plain) @ view > 0
+    assert np.linalg.norm(axis_xy[0]) < 0.01  # the box's centre
 
 
 def test_asymmetric_l_shape_is_not_completed_by_symmetry():
@@ -103,8 +116,7 @@ def test_asymmetric_l_shape_is_not_completed_by_symmetry():
     arm_b = (np.array([-0.10, -0.14, 0.0]), np.array([-0.02, -0.04, 0.10]))
     poses = _orbit(np.linspace(70, 110, 9), [0.0, -0.02, 0.05])  # from +y: arm b is behind arm a
     lo, hi = np.array([-0.15, -0.22, -0.02]), np.array([0.15, 0.09, 0.13])
-    volume = fuse_volume(_depths([arm_a, arm_b], poses), INTR, poses, bounds=(lo, hi), voxel_m=0.005,
-                         trunc_m=0.015, support_plane=([0.0, 0.0, 1.0], 0.0))
+    volume = _fuse([arm_a, arm_b], poses, lo, hi)
     assert volume.symmetric_back() is None
     v, f = volume.mesh()
     truth = np.zeros_like(occupancy(v, f, lo, hi, 0.004))
