@@ -26,9 +26,10 @@ MAX_IN_FREE = 0.1
 
 def symmetry_centre(across_xy: np.ndarray, mid_m: np.ndarray, away_xy: np.ndarray) -> np.ndarray | None:
     """The horizontal point (2,) whose coordinate along each view's across-direction `across_xy` (K, 2) best
-    matches that view's width midpoint `mid_m` (K,), moved two standard errors of its least-squares fit
+    matches that view's width midpoint `mid_m` (K,), moved one standard error of its least-squares fit
     toward `away_xy` (the views' mean direction, away from the cameras) along its least certain axis: the
-    reflected back moves twice as far as the centre, and too short a back is the worse error. None when the
+    reflected back moves twice as far as the centre, and too short a back is the worse error (the layers
+    are grown by a voxel on top; two standard errors left rounded box backs 1-2 cm deep). None when the
     views cannot place it (fewer than three, too little spread) or their lines miss it by more than
     MAX_MISS_M (not a symmetric shape)."""
     a = np.asarray(across_xy, float).reshape(-1, 2)
@@ -43,7 +44,7 @@ def symmetry_centre(across_xy: np.ndarray, mid_m: np.ndarray, away_xy: np.ndarra
     if rms > MAX_MISS_M:
         return None
     loose = axes[:, 0] * np.sign(axes[:, 0] @ np.asarray(away_xy, float) or 1.0)
-    return centre + 2.0 * rms / np.sqrt(scatter[0]) * loose
+    return centre + 1.0 * rms / np.sqrt(scatter[0]) * loose
 
 
 def reflected_indices(skin: np.ndarray, axis_ij: np.ndarray) -> np.ndarray:

@@ -32,7 +32,10 @@ def test_centre_moves_away_from_the_cameras_by_its_uncertainty():
     away = np.array([1.0, 0.0])  # the views look along +x: the back is at +x, and x is the uncertain axis
     centre = symmetry_centre(across, mids, away)
     exact = np.linalg.lstsq(across, mids, rcond=None)[0]
-    assert centre[0] > exact[0] + 0.002 and centre[1] == pytest.approx(exact[1], abs=1e-3)
+    rms = np.sqrt(np.mean((across @ exact - mids) ** 2))
+    standard_error_x = rms / np.sqrt(np.sum(across[:, 0] ** 2))  # x is the scatter's smaller axis here
+    assert centre - exact == pytest.approx([standard_error_x, 0.0], abs=1e-9)
+    assert symmetry_centre(across, mids, -away)[0] == pytest.approx(exact[0] - standard_error_x, abs=1e-9)
 
 
 @pytest.mark.parametrize("angles, mids_offset, why", [
