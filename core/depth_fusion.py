@@ -257,13 +257,17 @@ class TsdfVolume:
                 cuts.append((normal * sign, offset * sign, TABLE_TOP_M))
         return cuts
 
+    def height_above_support(self) -> np.ndarray:
+        """Each voxel centre's height above the support plane (the volume's shape; needs a support)."""
+        normal, offset = self.support
+        axes = [self.origin[a] + self.voxel_m * np.arange(self.shape[a]) for a in range(3)]
+        return (normal[0] * axes[0][:, None, None] + normal[1] * axes[1][None, :, None]
+                + normal[2] * axes[2][None, None, :] + float(offset))
+
     def _cut_at_support(self, f: np.ndarray) -> np.ndarray:
         if self.support is None:
             return f
-        normal, offset = self.support
-        axes = [self.origin[a] + self.voxel_m * np.arange(self.shape[a]) for a in range(3)]
-        height = (normal[0] * axes[0][:, None, None] + normal[1] * axes[1][None, :, None]
-                  + normal[2] * axes[2][None, None, :] + float(offset))
+        height = self.height_above_support()
         return np.maximum(f, np.clip((0.2 * self.voxel_m - height) / self.trunc_m, -1.0, 1.0)).astype(np.float32)
 
     def measured_inside(self) -> np.ndarray:

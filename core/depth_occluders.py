@@ -130,9 +130,7 @@ def _object_skins(volume) -> list[np.ndarray]:
     reads a little high): fused as an object it would fill what the objects beside it hide with a slab."""
     labels, n = ndimage.label(volume.measured_inside(), structure=np.ones((3, 3, 3)))
     sizes = np.bincount(labels.reshape(-1), minlength=n + 1)[1:]
-    up, offset = volume.support
-    height = (volume.centres(np.arange(labels.size)) @ up + offset).reshape(labels.shape)
-    top = ndimage.maximum(height, labels, np.arange(1, n + 1)) if n else np.zeros(0)
+    top = ndimage.maximum(volume.height_above_support(), labels, np.arange(1, n + 1)) if n else np.zeros(0)
     return [labels == k + 1 for k in np.argsort(-sizes)
             if sizes[k] >= _min_voxels(volume) and top[k] >= OBJECT_MIN_HEIGHT_M]
 

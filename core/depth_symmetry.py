@@ -44,7 +44,7 @@ def symmetry_centre(across_xy: np.ndarray, mid_m: np.ndarray, away_xy: np.ndarra
     if rms > MAX_MISS_M:
         return None
     loose = axes[:, 0] * np.sign(axes[:, 0] @ np.asarray(away_xy, float) or 1.0)
-    return centre + 1.0 * rms / np.sqrt(scatter[0]) * loose
+    return centre + rms / np.sqrt(scatter[0]) * loose
 
 
 def reflected_indices(skin: np.ndarray, axis_ij: np.ndarray) -> np.ndarray:

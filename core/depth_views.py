@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .camera import Intrinsics
-from .depth_fusion import pixel_points, spread_frames
+from .depth_fusion import FRAMES_USED, pixel_points, spread_frames
 from .depth_planes import MIN_CONFIDENCE
 
 
@@ -24,7 +24,7 @@ class DepthViews:
 
     @classmethod
     def load(cls, depths, confidences, intrinsics: Intrinsics, cameras: list, m_per_unit: float,
-             max_frames: int = 24) -> "DepthViews":
+             max_frames: int = FRAMES_USED) -> "DepthViews":
         """At most max_frames of the maps, evenly spread over those with a camera, read once."""
         return cls(depths, confidences, intrinsics, cameras, m_per_unit).subset(spread_frames(cameras, max_frames))
 
