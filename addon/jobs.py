@@ -91,9 +91,10 @@ def apply_to_scene(scene: bpy.types.Scene, result: pipeline.CoreResult) -> Appli
     settings.objects_fitted = sum(o.gallery_id is not None for o in result.objects)
     settings.occluders_built = len(result.occluders)
     settings.last_error = ""
+    # every generated set is rewritten, empty when its step has not run: a re-run of an earlier step (a new
+    # track, a new orientation) leaves nothing of the old world behind
     scene_writer.write_planes(scene, result.planes)
-    if result.gallery is not None:
-        scene_writer.write_fitted_objects(scene, result.objects, result.gallery)
+    scene_writer.write_fitted_objects(scene, result.objects, result.gallery)
     scene_writer.write_occluders(scene, result.occluders)
     if result.stages.get("orient") and result.stages["orient"].status != "skipped":
         scene_writer.ensure_lighting(scene)
@@ -101,6 +102,8 @@ def apply_to_scene(scene: bpy.types.Scene, result: pipeline.CoreResult) -> Appli
                                                                     result.gallery, result.occluders)
         compositing.setup_render(scene)
         compositing.setup_compositor(scene, clip, distorted=_is_distorted(result))
+    else:
+        scene_writer.clear_generated(scene_writer.generated_collection(scene, "physics"))
     return applied
 
 

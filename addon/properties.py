@@ -43,6 +43,14 @@ class ARSceneSettings(bpy.types.PropertyGroup):
                                           description="Gallery objects fitted to the footage")
     occluders_built: bpy.props.IntProperty(name="Occluders", default=0, description="Holdout meshes built")
     last_error: bpy.props.StringProperty(name="Last Error", default="", description="The last step's error, if any")
+    # The artist's Set Floor / Set Scale in the tracker's frame (addon.user_edits), replayed on later results.
+    user_floor_set: bpy.props.BoolProperty(default=False, options={"HIDDEN"})
+    user_floor: bpy.props.FloatVectorProperty(size=4, options={"HIDDEN"},
+                                              description="Floor plane (normal, offset) in the tracker's frame")
+    user_scale_points: bpy.props.FloatVectorProperty(size=6, options={"HIDDEN"},
+                                                     description="Set Scale's two points in the tracker's frame")
+    user_scale_distance_m: bpy.props.FloatProperty(default=0.0, options={"HIDDEN"},
+                                                   description="Set Scale's distance; 0: no scale set by hand")
 
 
 CLASSES = (ARSceneSettings,)

@@ -131,7 +131,11 @@ def simulate(scene: bpy.types.Scene, passive: list[physics.Body], progress: Prog
         with bpy.context.temp_override(scene=scene, point_cache=world.point_cache):
             bpy.ops.ptcache.bake(bake=True)
         return "blender"
+    current = scene.frame_current
+    if current != scene.frame_start:  # an earlier simulation's keys have moved the objects since the start
+        scene.frame_set(scene.frame_start)
     bodies = passive + [_active_body(o) for o in actives]
+    scene.frame_set(current)
     tracks = physics.simulate(bodies, (0.0, 0.0, -GRAVITY_M_S2), fps, scene.frame_start, scene.frame_end,
                               progress=progress)
     for obj in actives:

@@ -1,8 +1,8 @@
 """The one layer that turns core results into Blender data.
 
 Everything it creates lives in the add-on's generated collections under "AR Scene" and is
-tagged with the custom property GENERATED_TAG; a re-run replaces tagged objects only, so
-user objects are never deleted or moved.
+tagged with the custom property GENERATED_TAG (and the name it was made under, NAME_TAG); a re-run
+replaces tagged objects only, so user objects are never deleted or moved.
 """
 from __future__ import annotations
 
@@ -18,6 +18,9 @@ from ..core.reconstruction import Reconstruction
 from .clip_context import delete_tracks
 
 GENERATED_TAG = "ar_scene_generated"
+#: The name a generated object was made under. An artist's copy of one (Shift+D) carries both tags but not
+#: that name, so it is theirs: a re-run leaves it alone, as it does a generated object they renamed.
+NAME_TAG = "ar_scene_name"
 ROOT_COLLECTION = "AR Scene"
 CAMERA_NAME = "AR Camera"
 
@@ -41,10 +44,21 @@ def generated_collection(scene: bpy.types.Scene, name: str | None = None) -> bpy
     return child
 
 
+def mark_generated(obj: bpy.types.Object, kind=True) -> None:
+    obj[GENERATED_TAG] = kind
+    obj[NAME_TAG] = obj.name
+
+
+def generated_kind(obj: bpy.types.Object):
+    """The GENERATED_TAG of an object this add-on made (True or what it is, e.g. "points"), else None."""
+    kind = obj.get(GENERATED_TAG)
+    return kind if kind and obj.get(NAME_TAG, obj.name) == obj.name else None  # files before NAME_TAG: by tag
+
+
 def clear_generated(collection: bpy.types.Collection) -> None:
     """Remove the objects this add-on generated in `collection`; leave anything else alone."""
     for obj in list(collection.objects):
-        if obj.get(GENERATED_TAG):
+        if generated_kind(obj):
             data = obj.data
             bpy.data.objects.remove(obj, do_unlink=True)
             if data is not None and data.users == 0:
@@ -58,7 +72,7 @@ def _data_collection(data) -> str:
 
 def new_object(name: str, data, collection: bpy.types.Collection) -> bpy.types.Object:
     obj = bpy.data.objects.new(name, data)
-    obj[GENERATED_TAG] = True
+    mark_generated(obj)
     collection.objects.link(obj)
     return obj
 
@@ -94,7 +108,7 @@ def load_footage(scene: bpy.types.Scene, info: FootageInfo) -> bpy.types.MovieCl
 def ensure_camera(scene: bpy.types.Scene, clip: bpy.types.MovieClip | None) -> bpy.types.Object:
     """The add-on's camera (created once, reused on re-runs), with the clip as background."""
     coll = generated_collection(scene, "tracking")
-    cam_obj = next((o for o in coll.objects if o.get(GENERATED_TAG) and o.type == "CAMERA"), None)
+    cam_obj = next((o for o in coll.objects if generated_kind(o) and o.type == "CAMERA"), None)
     if cam_obj is None:
         cam_obj = new_object(CAMERA_NAME, bpy.data.cameras.new(CAMERA_NAME), coll)
     cam = cam_obj.data
@@ -169,12 +183,13 @@ def write_points(scene: bpy.types.Scene, rec: Reconstruction) -> bpy.types.Objec
     """The sparse cloud as a point-cloud object with a colour attribute (not rendered)."""
     coll = generated_collection(scene, "tracking")
     for obj in list(coll.objects):
-        if obj.get(GENERATED_TAG) == "points":
+        if generated_kind(obj) == "points":
             bpy.data.objects.remove(obj, do_unlink=True)
     mesh = bpy.data.meshes.new("AR Points")
     n = len(rec.points_xyz)
     mesh.vertices.add(n)
     mesh.vertices.foreach_set("co", rec.points_xyz.astype(np.float32).ravel())
+    mesh.vertices.foreach_set("select", np.zeros(n, dtype=bool))  # new vertices come selected: Set Floor reads these
     colour = mesh.color_attributes.new("Col", "FLOAT_COLOR", "POINT")
     rgba = np.ones((n, 4), dtype=np.float32)
     rgba[:, :3] = (rec.points_rgb.astype(np.float32) / 255.0) ** 2.2  # sRGB → linear (approx.)
@@ -183,7 +198,7 @@ def write_points(scene: bpy.types.Scene, rec: Reconstruction) -> bpy.types.Objec
     err.data.foreach_set("value", rec.points_error_px.astype(np.float32))
     mesh.update()
     obj = new_object("AR Points", mesh, coll)
-    obj[GENERATED_TAG] = "points"
+    mark_generated(obj, "points")
     obj.hide_render = True
     _add_points_display(obj)
     return obj
@@ -365,12 +380,12 @@ def write_occluders(scene: bpy.types.Scene, occluders: list) -> list[bpy.types.O
 def ensure_lighting(scene: bpy.types.Scene) -> None:
     """A soft key light and a grey world, so virtual objects are lit and cast shadows on the catchers."""
     coll = generated_collection(scene, "tracking")
-    if not any(o.get(GENERATED_TAG) == "light" for o in coll.objects):
+    if not any(generated_kind(o) == "light" for o in coll.objects):
         sun = bpy.data.lights.new("AR Sun", "SUN")
         sun.energy = 3.0
         sun.angle = np.radians(8.0)
         obj = new_object("AR Sun", sun, coll)
-        obj[GENERATED_TAG] = "light"
+        mark_generated(obj, "light")
         obj.rotation_euler = (np.radians(35.0), 0.0, np.radians(30.0))
     world = scene.world or bpy.data.worlds.new("AR World")
     scene.world = world

@@ -10,7 +10,7 @@ import bpy
 import numpy as np
 from mathutils import Matrix
 
-from .scene_writer import GENERATED_TAG
+from .scene_writer import generated_kind, mark_generated
 
 VIRTUAL_COLLECTION = "Virtual"
 
@@ -50,7 +50,7 @@ def _mesh_object(name: str, build, material: bpy.types.Material, coll) -> bpy.ty
         poly.use_smooth = True
     mesh.materials.append(material)
     obj = bpy.data.objects.new(name, mesh)
-    obj[GENERATED_TAG] = "virtual_sample"
+    mark_generated(obj, "virtual_sample")
     coll.objects.link(obj)
     return obj
 
@@ -61,7 +61,7 @@ def add_demo_samples(scene: bpy.types.Scene, behind_point: np.ndarray, drop_poin
     above `drop_point` to fall onto the table. Re-running replaces only these samples."""
     coll = virtual_collection(scene)
     for obj in list(coll.objects):
-        if obj.get(GENERATED_TAG) == "virtual_sample":
+        if generated_kind(obj) == "virtual_sample":
             bpy.data.objects.remove(obj, do_unlink=True)
     monkey = _mesh_object("Sample Monkey",
                           lambda bm: bmesh.ops.create_monkey(bm, matrix=Matrix.Scale(size_m / 2, 4)),

@@ -277,3 +277,21 @@ def transform_plane(plane: Plane, new_from_old: np.ndarray) -> Plane:
 def relabel_planes(planes, up=(0.0, 0.0, 1.0), threshold: float = 0.0) -> list[Plane]:
     """Labels in the oriented frame (floor = lowest large horizontal, table above it, wall, other)."""
     return label_planes(planes, up, threshold)
+
+
+def floor_alignment(normal: np.ndarray, offset: float, camera_centres: np.ndarray) -> np.ndarray:
+    """Similarity (rigid) that puts the plane at z = 0 with the cameras above it."""
+    n = np.asarray(normal, dtype=np.float64) / np.linalg.norm(normal)
+    if len(camera_centres) and np.mean(camera_centres @ n + offset) < 0:
+        n, offset = -n, -offset
+    z = np.array([0.0, 0.0, 1.0])
+    v, c = np.cross(n, z), float(n @ z)
+    if np.linalg.norm(v) < 1e-12:
+        rot = np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    else:
+        k = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+        rot = np.eye(3) + k + k @ k / (1.0 + c)
+    m = np.eye(4)
+    m[:3, :3] = rot
+    m[2, 3] = offset  # a point x on the plane has n·x = −offset, so its new height is n·x + offset = 0
+    return m

@@ -4,15 +4,14 @@ from __future__ import annotations
 import bpy
 import numpy as np
 
-from ..addon import jobs, scene_writer, session
-from ..core import pipeline
+from ..addon import jobs, scene_writer, session, user_edits
 from ..core.errors import ARSceneError
 from ..core.planes import fit_plane
 
 
 def _points_object(scene):
     coll = scene_writer.generated_collection(scene, "tracking")
-    return next((o for o in coll.objects if o.get(scene_writer.GENERATED_TAG) == "points"), None)
+    return next((o for o in coll.objects if scene_writer.generated_kind(o) == "points"), None)
 
 
 def selected_points(context) -> np.ndarray:
@@ -31,13 +30,15 @@ def selected_points(context) -> np.ndarray:
     return co.reshape(-1, 3)[sel] @ m[:3, :3].T + m[:3, 3]
 
 
-def oriented_result(context) -> pipeline.CoreResult:
-    """The scene's current result, recomputed (tracking from the cache) if this session has none."""
+def oriented_result(context):
+    """The scene's current result, recomputed (tracking from the cache, with the file's own Set Floor and Set
+    Scale replayed) if this session has none."""
     result = session.get(context.scene)
     if result is None or result.tracked is None:
         scene = context.scene
         result = jobs.compute_steps(bpy.path.abspath(scene.ar_scene.footage_path), session.options_from_scene(scene),
                                     "occluders" if scene.ar_scene.gallery_dir else "orient")
+        user_edits.replay(scene, result)
         session.put(scene, result)
     return result
 
@@ -47,24 +48,6 @@ def _poll_tracked(cls, context) -> bool:
         cls.poll_message_set("Track the camera first")
         return False
     return True
-
-
-def floor_alignment(normal: np.ndarray, offset: float, camera_centres: np.ndarray) -> np.ndarray:
-    """Similarity (rigid) that puts the plane at z = 0 with the cameras above it."""
-    n = np.asarray(normal, dtype=np.float64) / np.linalg.norm(normal)
-    if len(camera_centres) and np.mean(camera_centres @ n + offset) < 0:
-        n, offset = -n, -offset
-    z = np.array([0.0, 0.0, 1.0])
-    v, c = np.cross(n, z), float(n @ z)
-    if np.linalg.norm(v) < 1e-12:
-        rot = np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
-    else:
-        k = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
-        rot = np.eye(3) + k + k @ k / (1.0 + c)
-    m = np.eye(4)
-    m[:3, :3] = rot
-    m[2, 3] = offset  # a point x on the plane has n·x = −offset, so its new height is n·x + offset = 0
-    return m
 
 
 class AR_SCENE_OT_set_floor(bpy.types.Operator):
@@ -93,10 +76,8 @@ class AR_SCENE_OT_set_floor(bpy.types.Operator):
         except ARSceneError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
-        centres = result.reconstruction.world_from_cv_cam[:, :3, 3]
-        pipeline.apply_similarity(result, floor_alignment(normal, offset, centres))
-        if result.orientation:
-            result.orientation["up"] = {"vector": [0.0, 0.0, 1.0], "source": "user_floor"}
+        user_edits.record_floor(context.scene, result, normal, offset)
+        user_edits.replay(context.scene, result)
         if active is not None and active.mode == "EDIT":
             bpy.ops.object.mode_set(mode="OBJECT")
         jobs.apply_to_scene(context.scene, result)
@@ -134,9 +115,8 @@ class AR_SCENE_OT_set_scale(bpy.types.Operator):
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
         factor = distance / current
-        pipeline.apply_similarity(result, np.diag([factor, factor, factor, 1.0]))
-        if result.orientation:
-            result.orientation["scale"]["source"] = "user_distance"
+        user_edits.record_scale(context.scene, result, pts[0], pts[1], distance)
+        user_edits.replay(context.scene, result)
         if context.active_object is not None and context.active_object.mode == "EDIT":
             bpy.ops.object.mode_set(mode="OBJECT")
         jobs.apply_to_scene(context.scene, result)
@@ -153,7 +133,7 @@ class AR_SCENE_OT_place_on_plane(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        movable = [o for o in context.selected_objects if o.type == "MESH" and not o.get(scene_writer.GENERATED_TAG)]
+        movable = [o for o in context.selected_objects if o.type == "MESH" and not scene_writer.generated_kind(o)]
         if not movable:
             cls.poll_message_set("Select virtual (non-generated) mesh objects")
             return False
@@ -168,7 +148,7 @@ class AR_SCENE_OT_place_on_plane(bpy.types.Operator):
         depsgraph = context.evaluated_depsgraph_get()
         moved = 0
         for obj in context.selected_objects:
-            if obj.type != "MESH" or obj.get(scene_writer.GENERATED_TAG):
+            if obj.type != "MESH" or scene_writer.generated_kind(obj):
                 continue
             mesh = obj.evaluated_get(depsgraph).to_mesh()
             co = np.zeros(len(mesh.vertices) * 3)

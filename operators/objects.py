@@ -1,6 +1,8 @@
 """Fix fitted objects by hand: re-verify a nudged pose, or fit another gallery entry to the same points."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import bpy
 import numpy as np
 
@@ -14,12 +16,25 @@ def _fitted(context):
     return obj if obj is not None and "ar_gallery_id" in obj and "ar_object_index" in obj else None
 
 
+def _fit_of(obj, result):
+    """The fit `obj` was written from, or None once a later run has replaced the fits."""
+    i = int(obj["ar_object_index"])
+    if result is None or not 0 <= i < len(result.objects) or result.objects[i].gallery_id != obj["ar_gallery_id"]:
+        return None
+    return result.objects[i]
+
+
 def _poll_fitted(cls, context) -> bool:
-    if _fitted(context) is None:
+    obj = _fitted(context)
+    if obj is None:
         cls.poll_message_set("Select a fitted gallery object (in 'AR Objects')")
         return False
-    if session.get(context.scene) is None:
+    result = session.get(context.scene)
+    if result is None:
         cls.poll_message_set("Run Fit Gallery in this session first")
+        return False
+    if _fit_of(obj, result) is None:
+        cls.poll_message_set("This object is left from an earlier fit: run Fit Gallery again")
         return False
     return True
 
@@ -38,7 +53,7 @@ class AR_SCENE_OT_verify_object(bpy.types.Operator):
     def execute(self, context):
         obj = _fitted(context)
         result = session.get(context.scene)
-        fit = result.objects[obj["ar_object_index"]]
+        fit = _fit_of(obj, result)
         model = result.gallery.load_model(obj["ar_gallery_id"])
         points = result.reconstruction.points_xyz[fit.point_indices]
         check = check_pose(model, np.array(obj.matrix_world), points)
@@ -57,6 +72,19 @@ def _entries(self, context):
     return [(e.id, e.name, f"Fit {e.name} to this object's points") for e in result.gallery.entries]
 
 
+def _object_with_planes(points_xyz: np.ndarray, object_indices: np.ndarray, planes: list):
+    """The object's points followed by every plane's inliers, and the planes with their inliers indexed into
+    that array: the fit finds the object's support (and what lies on no plane) from the planes' own points,
+    which index the whole cloud, not the object's share of it."""
+    chunks, moved, start = [points_xyz[object_indices]], [], len(object_indices)
+    for plane in planes:
+        inliers = np.asarray(plane.inlier_indices, dtype=np.int64)
+        chunks.append(points_xyz[inliers])
+        moved.append(replace(plane, inlier_indices=np.arange(start, start + len(inliers))))
+        start += len(inliers)
+    return np.concatenate(chunks), moved
+
+
 class AR_SCENE_OT_refit_object(bpy.types.Operator):
     """Fit another gallery entry to the active fitted object's points"""
 
@@ -73,17 +101,17 @@ class AR_SCENE_OT_refit_object(bpy.types.Operator):
     def execute(self, context):
         obj = _fitted(context)
         result = session.get(context.scene)
-        index = obj["ar_object_index"]
-        old = result.objects[index]
-        rec = result.reconstruction
-        fits = fit_gallery(rec.points_xyz[old.point_indices], result.planes, result.gallery, scale_known=True,
-                           options=FitOptions(entries=[self.entry]))
+        index = int(obj["ar_object_index"])
+        old = _fit_of(obj, result)
+        points, planes = _object_with_planes(result.reconstruction.points_xyz, old.point_indices, result.planes)
+        fits = fit_gallery(points, planes, result.gallery, scale_known=True, options=FitOptions(entries=[self.entry]))
         fits = [f for f in fits if f.gallery_id == self.entry]
         if not fits:
             self.report({"WARNING"}, f"{self.entry} does not fit these points; the object is unchanged")
             return {"CANCELLED"}
         new = max(fits, key=lambda f: f.score)
-        new.point_indices = old.point_indices[new.point_indices]
+        own = new.point_indices[new.point_indices < len(old.point_indices)]
+        new.point_indices = old.point_indices[own]
         result.objects[index] = new
         scene_writer.write_fitted_objects(context.scene, result.objects, result.gallery)
         jobs.apply_to_scene(context.scene, result)

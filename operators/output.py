@@ -37,7 +37,8 @@ class AR_SCENE_OT_simulate(bpy.types.Operator):
         except ARSceneError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
-        passive = rigid_bodies.build_passive_proxies(context.scene, result.planes, result.objects, result.gallery)
+        passive = rigid_bodies.build_passive_proxies(context.scene, result.planes, result.objects, result.gallery,
+                                                     result.occluders)
         engine = rigid_bodies.simulate(context.scene, passive)
         self.report({"INFO"}, f"Simulated {len(virtual.virtual_objects(context.scene))} object(s) with {engine}")
         return {"FINISHED"}

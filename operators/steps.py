@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import bpy
 
-from ..addon import jobs, session
+from ..addon import jobs, session, user_edits
 from ..addon.background import BackgroundJob, ModalDriver
 from ..core.errors import ARSceneError, Cancelled
 from ..core.progress import never_cancel, no_progress
@@ -27,6 +27,7 @@ class _StepOperator:
 
     bl_options = {"REGISTER", "UNDO"}
     step = "track"
+    clears_edits = False  # a step that orients afresh drops Set Floor / Set Scale (addon.user_edits)
 
     @classmethod
     def poll(cls, context):
@@ -40,6 +41,10 @@ class _StepOperator:
         return lambda progress, cancel: jobs.compute_steps(path, options, step, progress, cancel)
 
     def _finish(self, context, result) -> None:
+        if self.clears_edits:
+            user_edits.clear(context.scene)  # a fresh orientation, asked for: the hand edits were on the old one
+        else:
+            user_edits.replay(context.scene, result)
         session.put(context.scene, result)
         jobs.apply_to_scene(context.scene, result)
         s = context.scene.ar_scene
@@ -95,6 +100,7 @@ class AR_SCENE_OT_track(_StepOperator, bpy.types.Operator):
     bl_idname = "ar_scene.track"
     bl_label = "Track Camera"
     step = "track"
+    clears_edits = True
 
 
 class AR_SCENE_OT_orient(_StepOperator, bpy.types.Operator):
@@ -103,6 +109,7 @@ class AR_SCENE_OT_orient(_StepOperator, bpy.types.Operator):
     bl_idname = "ar_scene.orient"
     bl_label = "Orient & Scale"
     step = "orient"
+    clears_edits = True
 
 
 class AR_SCENE_OT_fit_gallery(_StepOperator, bpy.types.Operator):
@@ -136,6 +143,7 @@ class AR_SCENE_OT_run_all(_StepOperator, bpy.types.Operator):
     bl_idname = "ar_scene.run_all"
     bl_label = "Run All Steps"
     step = "occluders"
+    clears_edits = True
 
 
 CLASSES = (AR_SCENE_OT_track, AR_SCENE_OT_orient, AR_SCENE_OT_fit_gallery, AR_SCENE_OT_build_occluders,

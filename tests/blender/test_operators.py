@@ -272,10 +272,12 @@ def test_fit_another_entry_to_a_wrongly_fitted_object(bpy):
     world_from_rest[:3, 3] = (centre[0], centre[1], height)
     truth = world_from_rest @ rest_from_mesh
     rng = np.random.default_rng(0)
-    surface = model.points[::4] @ truth[:3, :3].T + truth[:3, 3] + rng.normal(0, 0.001, (len(model.points[::4]), 3))
+    sparse = model.points[::40]  # fewer points than the cloud's: the planes' inliers index past them
+    surface = sparse @ truth[:3, :3].T + truth[:3, 3] + rng.normal(0, 0.001, (len(sparse), 3))
     surface = surface[surface[:, 2] > height + 0.005]  # the part above the table, as a camera would see it
     rec = result.reconstruction
     start = len(rec.points_xyz)
+    assert max(int(p.inlier_indices.max()) for p in result.planes) >= len(surface)
     rec.points_xyz = np.vstack([rec.points_xyz, surface])
     rec.points_rgb = np.vstack([rec.points_rgb, np.zeros((len(surface), 3), np.uint8)])
     rec.points_error_px = np.concatenate([rec.points_error_px, np.zeros(len(surface))])
@@ -437,3 +439,108 @@ def test_preferences_gallery_list_buttons(bpy):
     assert [g.path for g in prefs.galleries][before:] == ["/tmp/second"]
     bpy.ops.ar_scene.prefs_gallery_remove(index=before)
     assert len(prefs.galleries) == before
+
+
+def _points(bpy) -> np.ndarray:
+    points = next(o for o in bpy.data.objects if o.get("ar_scene_generated") == "points")
+    return np.array([v.co[:] for v in points.data.vertices])
+
+
+def _select_points(bpy, indices) -> None:
+    points = next(o for o in bpy.data.objects if o.get("ar_scene_generated") == "points")
+    for v in points.data.vertices:
+        v.select = v.index in indices
+
+
+def test_set_floor_with_nothing_selected_says_so(bpy):
+    """A new points object comes with every vertex selected: Set Floor then re-floored the scene on the whole
+    cloud. Nothing is selected until the artist selects."""
+    _import(bpy)
+    assert bpy.ops.ar_scene.orient() == {"FINISHED"}
+    camera_before = np.array(bpy.context.scene.camera.matrix_world)
+    with pytest.raises(RuntimeError, match="Select at least 3 points"):
+        bpy.ops.ar_scene.set_floor()
+    np.testing.assert_allclose(np.array(bpy.context.scene.camera.matrix_world), camera_before)
+
+
+def test_hand_edits_survive_a_reopen_and_later_steps(bpy):
+    """Set Floor and Set Scale are kept in the file: a later step (Build Occluders) and a result recomputed
+    after a reopen (the session is empty) keep them, and a second Set Scale measured in the edited scene sets
+    exactly its distance (it was applied to the unedited recomputed scene before). Orient drops them."""
+    session = import_module(f"{PKG}.addon.session")
+    _import(bpy)
+    assert bpy.ops.ar_scene.orient() == {"FINISHED"}
+    co = _points(bpy)
+    floor = [0, len(co) // 3, 2 * len(co) // 3]
+    _select_points(bpy, floor)
+    assert bpy.ops.ar_scene.set_floor() == {"FINISHED"}
+    _select_points(bpy, [1, 2])
+    assert bpy.ops.ar_scene.set_scale(distance_m=1.0) == {"FINISHED"}
+
+    def check(distance):
+        co = _points(bpy)
+        assert np.linalg.norm(co[2] - co[1]) == pytest.approx(distance, rel=1e-4)
+        assert np.abs(co[floor, 2]).max() < 1e-4
+        assert bpy.context.scene.ar_scene.scale_source == "user_distance"
+
+    check(1.0)
+    assert bpy.ops.ar_scene.build_occluders() == {"FINISHED"}
+    check(1.0)
+    session.clear()  # what reopening the file leaves
+    _select_points(bpy, [1, 2])
+    assert bpy.ops.ar_scene.set_scale(distance_m=2.0) == {"FINISHED"}
+    check(2.0)
+    session.clear()
+    assert bpy.ops.ar_scene.build_occluders() == {"FINISHED"}
+    check(2.0)
+    assert bpy.ops.ar_scene.orient() == {"FINISHED"}  # a fresh orientation, asked for
+    assert bpy.context.scene.ar_scene.scale_source != "user_distance"
+
+
+def test_a_retrack_leaves_nothing_of_the_old_world(bpy):
+    """Fitted objects and physics proxies of an earlier run go when Track runs again (it has neither), and a
+    fitted object left from an earlier fit is not verified against the new fits' list."""
+    jobs = import_module(f"{PKG}.addon.jobs")
+    session = import_module(f"{PKG}.addon.session")
+    fitting = import_module(f"{PKG}.core.fitting")
+    _import(bpy)
+    scene = bpy.context.scene
+    result = jobs.compute_steps(str(ORBIT), session.options_from_scene(scene), "orient")
+    result.gallery = import_module(f"{PKG}.core.gallery").Gallery.open(jobs.SAMPLE_GALLERY)
+    result.objects = [fitting.FittedObject("ycbcrackerbox", np.eye(4), 1.0, 1.0, 0.0, np.arange(10))]
+    session.put(scene, result)
+    jobs.apply_to_scene(scene, result)
+    fitted = next(o for o in scene.objects if o.get("ar_gallery_id") == "ycbcrackerbox")
+    kept = fitted.copy()  # the artist's own copy of it (Shift+D), beside it in AR Objects
+    fitted.users_collection[0].objects.link(kept)
+    assert any(o.name.startswith("AR Physics") for o in scene.objects)
+    assert bpy.ops.ar_scene.track() == {"FINISHED"}
+    generated = [o.name for o in scene.objects if o.get("ar_scene_generated")]
+    assert not any(n.startswith(("AR Physics", "AR YcbCrackerBox")) for n in generated if n != kept.name)
+    assert kept.name in scene.objects  # a copy is the artist's
+    bpy.context.view_layer.objects.active = kept
+    assert not bpy.ops.ar_scene.verify_object.poll()
+
+
+def test_resimulating_starts_from_the_objects_start_pose(bpy):
+    """The simulation bakes keys; a second run with the timeline elsewhere starts from the frame_start pose
+    (it took the keyed pose of the current frame, so each run started where the last had got to), and the
+    unknown objects keep their proxies (the operator built them from the planes and fits alone)."""
+    _import(bpy)
+    scene = bpy.context.scene
+    scene.ar_scene.gallery_dir = str(import_module(f"{PKG}.addon.jobs").SAMPLE_GALLERY)  # objects: unknown ones
+    assert bpy.ops.ar_scene.build_occluders() == {"FINISHED"}
+    unknown = {o.name for o in scene.objects if o.name.startswith("AR Physics Unknown")}
+    assert unknown
+    bpy.ops.mesh.primitive_uv_sphere_add(radius=0.05, location=(0.0, 0.0, 1.5))
+    ball = bpy.context.active_object
+    virtual = import_module(f"{PKG}.addon.virtual")
+    for c in list(ball.users_collection):
+        c.objects.unlink(ball)
+    virtual.virtual_collection(scene).objects.link(ball)
+    assert bpy.ops.ar_scene.simulate() == {"FINISHED"}
+    assert {o.name for o in scene.objects if o.name.startswith("AR Physics Unknown")} == unknown
+    scene.frame_set(scene.frame_start + 20)
+    assert bpy.ops.ar_scene.simulate() == {"FINISHED"}
+    scene.frame_set(scene.frame_start)
+    assert ball.matrix_world.translation.z == pytest.approx(1.5, abs=1e-4)
