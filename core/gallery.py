@@ -213,10 +213,19 @@ class Gallery:
         if version > SCHEMA_VERSION:
             raise GalleryError(f"gallery {root} was written by a newer AR Scene Author (schema {version} > "
                                f"{SCHEMA_VERSION}): update the add-on")
-        try:
-            entries = [GalleryEntry.from_dict(e) for e in data.get("entries", [])]
-        except TypeError as exc:
-            raise GalleryError(f"{index} has a malformed entry ({exc}): restore it from a backup") from exc
+        records = data.get("entries", [])
+        if not isinstance(records, list):
+            raise GalleryError(f"{index} is malformed: 'entries' is a {type(records).__name__}, not a list: "
+                               "restore it from a backup")
+        entries = []
+        for i, record in enumerate(records):
+            try:
+                if not isinstance(record, dict):
+                    raise TypeError(f"a {type(record).__name__}, not an object")
+                entries.append(GalleryEntry.from_dict(record))
+            except TypeError as exc:
+                raise GalleryError(f"{index} has a malformed entry at entries[{i}] ({exc}): "
+                                   "restore it from a backup") from exc
         return cls(root, entries)
 
     @classmethod

@@ -159,6 +159,19 @@ def test_open_rejects_missing_corrupt_and_newer_galleries(tmp_path):
         Gallery.open(g.root)
 
 
+@pytest.mark.parametrize("entries, message", [
+    ({"a": 1}, r"malformed: 'entries' is a dict, not a list"),
+    (["a"], r"malformed entry at entries\[0\] \(a str, not an object\)"),
+    ("abc", r"malformed: 'entries' is a str, not a list"),
+    ([{"id": "a"}], r"malformed entry at entries\[0\] \(.*missing"),
+])
+def test_open_names_the_malformed_part_of_the_index(tmp_path, entries, message):
+    g = Gallery.create(tmp_path / "g")
+    (g.root / "gallery.json").write_text(json.dumps({"schema_version": 1, "entries": entries}))
+    with pytest.raises(GalleryError, match=r"gallery\.json .*" + message + ".*restore it from a backup"):
+        Gallery.open(g.root)
+
+
 def test_crash_mid_add_leaves_the_index_intact(tmp_path, monkeypatch):
     g = Gallery.create(tmp_path / "g")
     src = _box_mm(tmp_path / "box.obj")
