@@ -189,15 +189,20 @@ class Gallery:
     # ------------------------------------------------------------ opening
     @classmethod
     def create(cls, directory) -> "Gallery":
+        gallery = cls._unwritten(directory)
+        (gallery.root / ENTRIES_DIR).mkdir(parents=True, exist_ok=True)
+        gallery._write_index()
+        return gallery
+
+    @classmethod
+    def _unwritten(cls, directory) -> "Gallery":
+        """An empty gallery in memory only: nothing is on disk until its index is first written."""
         root = Path(directory)
         if (root / INDEX_NAME).exists():
             raise GalleryError(f"{root} is already a gallery: open it instead")
         if root.exists() and not root.is_dir():
             raise GalleryError(f"{root} exists and is not a folder")
-        (root / ENTRIES_DIR).mkdir(parents=True, exist_ok=True)
-        gallery = cls(root, [])
-        gallery._write_index()
-        return gallery
+        return cls(root, [])
 
     @classmethod
     def open(cls, directory) -> "Gallery":
@@ -230,7 +235,8 @@ class Gallery:
 
     @classmethod
     def open_or_create(cls, directory) -> "Gallery":
-        return cls.open(directory) if (Path(directory) / INDEX_NAME).is_file() else cls.create(directory)
+        """A new gallery is written by its first add, so a first add that fails leaves no empty gallery behind."""
+        return cls.open(directory) if (Path(directory) / INDEX_NAME).is_file() else cls._unwritten(directory)
 
     @property
     def entries(self) -> list[GalleryEntry]:

@@ -118,6 +118,18 @@ def test_bad_sources_raise_specific_errors(tmp_path, make, message):
     assert Gallery.open(g.root).entries == [] and g.check() == []
 
 
+def test_a_failed_first_add_creates_no_gallery(tmp_path):
+    folder = tmp_path / "new" / "g"
+    with pytest.raises(GalleryError, match="no triangles"):
+        Gallery.open_or_create(folder).add(_write(tmp_path / "empty.obj", ""), proxy="hull")
+    assert not (tmp_path / "new").exists()
+    with pytest.raises(GalleryError, match="not a folder"):
+        Gallery.open_or_create(_write(tmp_path / "file", "x"))
+    g = Gallery.open_or_create(folder)
+    g.add(_box_mm(tmp_path / "box.obj"), unit="mm", proxy="hull")
+    assert [e.id for e in Gallery.open(folder).entries] == ["box"] and g.check() == []
+
+
 def test_bad_arguments_and_duplicates(tmp_path):
     g = Gallery.create(tmp_path / "g")
     src = _box_mm(tmp_path / "box.obj")
