@@ -11,6 +11,7 @@ from pathlib import Path
 
 from ..core import pipeline
 from ..core.errors import ARSceneError, Cancelled
+from ..core.gallery_mesh import UNITS_M
 
 
 class _UsageError(Exception):
@@ -80,11 +81,12 @@ def build_parser() -> argparse.ArgumentParser:
     ga.add_argument("files", nargs="+", metavar="FILE", help="OBJ, PLY, STL, GLB or glTF")
     ga.add_argument("--gallery", metavar="DIR", required=True)
     ga.add_argument("--name", help="display name (one file only)")
+    ga.add_argument("--id", help="entry id (one file only; default: from the name)")
     size = ga.add_mutually_exclusive_group()
     size.add_argument("--size-m", type=_positive, metavar="X", help="real size in metres (largest extent)")
-    size.add_argument("--unit", choices=("m", "cm", "mm", "in"), help="unit of the file's coordinates")
+    size.add_argument("--unit", choices=tuple(UNITS_M), help="unit of the file's coordinates")
     ga.add_argument("--up", choices=("X", "Y", "Z", "-X", "-Y", "-Z"),
-                    help="up axis of the file (default: Y for glTF/GLB, else Z)")
+                    help="up axis of the file (default: Y for glTF/GLB, else Z; a negative one as --up=-Y)")
     ga.add_argument("--replace", action="store_true", help="rebuild an entry that already exists")
     ga.add_argument("--symmetry", default="none",
                     help="none | n-fold:AXIS:N | rotational:AXIS, comma-separated (AXIS: X, Y, Z or a direction x/y/z)")
@@ -174,12 +176,13 @@ def cmd_gallery(args) -> int:
     from ..core.gallery import Gallery
 
     if args.gallery_command == "add":
-        if args.name and len(args.files) > 1:
-            raise _UsageError("ar-scene gallery add: error: --name needs exactly one FILE")
+        if (args.name or args.id) and len(args.files) > 1:
+            raise _UsageError("ar-scene gallery add: error: --name and --id need exactly one FILE")
         gallery = Gallery.open_or_create(args.gallery)
         for path in args.files:
             entry = gallery.add(path, name=args.name, size_m=args.size_m, unit=args.unit, up=args.up,
-                                symmetry=args.symmetry, replace=args.replace, progress=_print_progress)
+                                symmetry=args.symmetry, entry_id=args.id, replace=args.replace,
+                                progress=_print_progress)
             print(f"added {entry.summary()}")
     elif args.gallery_command == "list":
         for entry in Gallery.open(args.gallery).entries:

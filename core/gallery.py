@@ -23,6 +23,7 @@ import hashlib
 import json
 import os
 import re
+import shlex
 import shutil
 import uuid
 from dataclasses import asdict, dataclass, field
@@ -105,7 +106,7 @@ class GalleryEntry:
     def path(self, role: str) -> str:
         found = self.paths(role)
         if not found:
-            raise GalleryError(f"entry {self.id!r} has no {role} file: re-run gallery add --replace")
+            raise GalleryError(f"entry {self.id!r} has no {role} file: gallery check says how to rebuild it")
         return found[0]
 
     def summary(self) -> str:
@@ -382,7 +383,7 @@ class Gallery:
         """Verify every entry's files and hashes, and find folders the index does not know."""
         problems = []
         for e in self._entries.values():
-            repair = f"re-run gallery add {e.source_file} --replace --id {e.id} (or gallery remove {e.id})"
+            repair = self.repair_hint(e)
             for role in ("mesh", "occluder", "proxy", "points", "thumbnail"):
                 if not e.paths(role):
                     problems.append(Problem(e.id, f"{ENTRIES_DIR}/{e.id}", f"the index lists no {role} file", repair))
@@ -401,6 +402,20 @@ class Gallery:
                     problems.append(Problem(None, f"{ENTRIES_DIR}/{child.name}", f"orphan folder {what}",
                                             "delete the folder, or add its object again"))
         return problems
+
+    def repair_hint(self, e: GalleryEntry) -> str:
+        """The `gallery add` that rebuilds `e` as it is (same id, name, size, up axis and symmetry), or its removal."""
+        found = Path(e.source_file).is_file()
+        args = ["gallery", "add", e.source_file if found else "FILE", "--gallery", str(self.root), "--name", e.name,
+                "--id", e.id]
+        args += ["--size-m", f"{e.size_m:.9g}"] if e.unit == "scaled" else ["--unit", e.unit]
+        args.append(f"--up={e.up_axis}")  # argparse takes `--up -Y` for two flags
+        if e.symmetry != "none":
+            args += ["--symmetry", e.symmetry]
+        args.append("--replace")
+        source = "" if found else f", FILE being its source mesh ({e.source_file!r} is not a file here)"
+        return (f"re-run {shlex.join(args)}{source}; "
+                f"or remove it: {shlex.join(['gallery', 'remove', e.id, '--gallery', str(self.root)])}")
 
     # ------------------------------------------------------------ fitting data
     def load_model(self, entry_id: str) -> GalleryModel:
@@ -421,6 +436,6 @@ class Gallery:
                                     float(data["solid_pitch"])))
         except (OSError, KeyError, ValueError) as exc:
             raise GalleryError(f"entry {entry_id!r}: cannot read {e.path('points')} ({exc}): "
-                               f"re-run gallery add {e.source_file} --replace --id {entry_id}") from exc
+                               f"{self.repair_hint(e)}") from exc
         self._models[entry_id] = model
         return model

@@ -193,3 +193,28 @@ def test_gallery_and_planes_subcommands(cli, tmp_path, capsys, ycb_dir):
     normals = sorted(tuple(round(abs(v)) for v in p["normal"]) for p in planes)
     assert normals == [(0, 0, 1), (0, 1, 0)]
     assert cli("planes", tmp_path / "missing.ply", "--json") == 1
+
+
+def test_gallery_check_hint_rebuilds_the_same_entry(cli, tmp_path, capsys, ycb_dir):
+    """The command `gallery check` prints for a damaged entry runs and rebuilds it as it was, not a second entry."""
+    import shlex
+
+    gallery = tmp_path / "gallery"
+    banana = ycb_dir / "YcbBanana" / "model.obj"
+    assert cli("gallery", "add", banana, "--gallery", gallery, "--name", "Ripe banana", "--id", "banana-1",
+               "--size-m", "0.25", "--up=-Y", "--symmetry", "n-fold:Z:2") == 0
+    before = json.loads((gallery / "gallery.json").read_text())["entries"]
+    (gallery / "entries" / "banana-1" / "thumbnail.png").unlink()
+    capsys.readouterr()
+    assert cli("gallery", "check", "--gallery", gallery) == 1
+    (problem,) = capsys.readouterr().out.splitlines()
+    command = problem.split(" — re-run ", 1)[1].split("; or remove it: ", 1)[0]
+    assert cli(*shlex.split(command)) == 0
+    after = json.loads((gallery / "gallery.json").read_text())["entries"]
+    assert len(after) == 1
+    for key in ("id", "name", "source_file", "unit", "up_axis", "symmetry"):
+        assert after[0][key] == before[0][key], key
+    np.testing.assert_allclose(after[0]["mesh_from_source"], before[0]["mesh_from_source"], rtol=1e-8)
+    assert after[0]["size_m"] == pytest.approx(0.25)
+    assert cli("gallery", "check", "--gallery", gallery) == 0
+    assert cli("gallery", "add", banana, ORBIT, "--gallery", gallery, "--id", "x") == 2  # one FILE per --id

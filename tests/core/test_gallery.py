@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import shlex
 import shutil
 import time
 
@@ -235,6 +236,25 @@ def test_check_reports_changed_and_missing_files(small_gallery, tmp_path):
     (g.root / e.path("points")).write_bytes(b"not an npz")
     with pytest.raises(GalleryError, match="cannot read .*points.npz.*--replace"):
         g.load_model("power-drill")
+
+
+def test_repair_hint_is_the_add_that_rebuilds_the_entry_as_it_is(tmp_path):
+    """Every option that shapes the entry is in the hint, the id included (it need not come from the name)."""
+    g = Gallery.create(tmp_path / "g")
+    src = _box_mm(tmp_path / "box.obj")
+    sized = g.add(src, name="Tea box", entry_id="box-7", size_m=0.3, up="Y", symmetry="n-fold:Z:2", proxy="hull")
+    inch = g.add(src, unit="in", proxy="hull")
+
+    def command(e):
+        return shlex.split(g.repair_hint(e).removeprefix("re-run ").split("; or remove it: ")[0])
+
+    assert command(sized) == ["gallery", "add", str(src), "--gallery", str(g.root), "--name", "Tea box", "--id",
+                              "box-7", "--size-m", "0.3", "--up=Y", "--symmetry", "n-fold:Z:2", "--replace"]
+    assert command(inch)[3:] == ["--gallery", str(g.root), "--name", "box", "--id", "box", "--unit", "in", "--up=Z",
+                                 "--replace"]
+    assert g.repair_hint(inch).endswith(f"or remove it: gallery remove box --gallery {g.root}")
+    src.unlink()
+    assert command(inch)[2] == "FILE" and f"({str(src)!r} is not a file here)" in g.repair_hint(inch)
 
 
 def test_open_of_twenty_entries_is_lazy_and_fast(small_gallery, tmp_path):
