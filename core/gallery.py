@@ -184,7 +184,11 @@ class Gallery:
 
     def __init__(self, root: Path, entries: list[GalleryEntry]):
         self.root = Path(root)
-        self._entries = {e.id: e for e in entries}
+        self._entries = {e.id: e for e in entries}  # an id listed twice: the last record is used, check reports it
+        positions: dict[str, list[int]] = {}
+        for i, e in enumerate(entries):
+            positions.setdefault(e.id, []).append(i)
+        self._repeated = {entry_id: at for entry_id, at in positions.items() if len(at) > 1}
         self._models: dict[str, GalleryModel] = {}
 
     # ------------------------------------------------------------ opening
@@ -377,6 +381,7 @@ class Gallery:
             "generator": "AR Scene Author",
             "entries": [e.to_dict() for e in self._entries.values()],
         })
+        self._repeated = {}  # the index now lists each id once
 
     # ------------------------------------------------------------ checking
     def check(self) -> list[Problem]:
@@ -384,6 +389,10 @@ class Gallery:
         problems = []
         for e in self._entries.values():
             repair = self.repair_hint(e)
+            if e.id in self._repeated:
+                at = ", ".join(f"entries[{i}]" for i in self._repeated[e.id])
+                problems.append(Problem(e.id, INDEX_NAME, f"the id is listed {len(self._repeated[e.id])} times ({at}); "
+                                        "the last record is the one used", repair))
             for role in ("mesh", "occluder", "proxy", "points", "thumbnail"):
                 if not e.paths(role):
                     problems.append(Problem(e.id, f"{ENTRIES_DIR}/{e.id}", f"the index lists no {role} file", repair))

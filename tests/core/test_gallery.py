@@ -257,6 +257,27 @@ def test_repair_hint_is_the_add_that_rebuilds_the_entry_as_it_is(tmp_path):
     assert command(inch)[2] == "FILE" and f"({str(src)!r} is not a file here)" in g.repair_hint(inch)
 
 
+def test_check_reports_an_id_listed_twice(tmp_path):
+    """A hand-merged index listing one id twice still opens (the last record is used); check says so, and the
+    repair (re-adding it) writes the index with one record."""
+    g = Gallery.create(tmp_path / "g")
+    g.add(_box_mm(tmp_path / "box.obj"), unit="mm", proxy="hull")
+    g.add(_box_mm(tmp_path / "cup.obj", (80.0, 80.0, 100.0)), unit="mm", proxy="hull")
+    index = g.root / "gallery.json"
+    data = json.loads(index.read_text())
+    stale = {**data["entries"][0], "name": "stale box", "size_m": 9.0}
+    index.write_text(json.dumps({**data, "entries": [stale] + data["entries"]}))
+    opened = Gallery.open(g.root)
+    assert [e.id for e in opened.entries] == ["box", "cup"] and opened.get("box").name == "box"
+    (problem,) = opened.check()
+    assert problem.entry_id == "box" and problem.path == "gallery.json"
+    assert "listed 2 times (entries[0], entries[1]); the last record is the one used" in problem.message
+    assert "--id box" in problem.repair
+    opened.add(tmp_path / "box.obj", unit="mm", replace=True, proxy="hull")
+    assert [e["id"] for e in json.loads(index.read_text())["entries"]] == ["box", "cup"]
+    assert opened.check() == [] and Gallery.open(g.root).check() == []
+
+
 def test_open_of_twenty_entries_is_lazy_and_fast(small_gallery, tmp_path):
     g = _copy(small_gallery, tmp_path)
     data = json.loads((g.root / "gallery.json").read_text())
