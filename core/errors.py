@@ -21,6 +21,14 @@ class GalleryError(ARSceneError):
     """A gallery folder or entry is missing, broken or of a newer schema."""
 
 
+class GallerySizeError(GalleryError):
+    """A mesh comes out at no real object's size in its unit; `size_m` lets each front end name its own remedy."""
+
+    def __init__(self, message: str, size_m: float):
+        super().__init__(message)
+        self.size_m = size_m
+
+
 class SidecarError(ARSceneError):
     """A phone capture sidecar is malformed or does not match the footage."""
 

@@ -15,12 +15,15 @@ import numpy as np
 import trimesh
 from scipy import ndimage
 
-from .errors import GalleryError
+from .errors import GalleryError, GallerySizeError
 
 UNITS_M = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254, "ft": 0.3048}
 MESH_SUFFIXES = {".obj", ".ply", ".stl", ".glb", ".gltf", ".off"}
 #: Real objects the gallery is for: a size outside this range means wrong units.
 MIN_SIZE_M, MAX_SIZE_M = 0.005, 10.0
+#: Without a unit or size, coordinates are read as metres only up to this: a scan in cm or mm read as metres is
+#: larger (a 9 cm brick in cm is 9 units), while a sofa or a car is rare enough to need its unit said.
+UNSTATED_MAX_M = 1.0
 
 #: Rotation (3×3) that turns each source up axis into +Z.
 _UP_ROTATIONS = {
@@ -84,25 +87,37 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, label: str) -> trimesh.T
 
 
 def metres_per_unit(mesh_extent_units: float, unit: str | None, size_m: float | None, label: str) -> tuple[float, str]:
-    """Scale from source units to metres, from `unit` or from `size_m` (the largest bounding-box side)."""
+    """Scale from source units to metres, from `unit` or from `size_m` (the largest bounding-box side).
+
+    With neither, the source is read as metres only if that gives a scanned object's size; the error names the
+    units that would, with the size each gives, since the same mesh can be a plausible object in cm and in mm.
+    """
     if unit and size_m:
         raise GalleryError("give either a unit or a real size (size_m), not both")
     if mesh_extent_units <= 0.0:
         raise GalleryError(f"mesh {label} has zero size")
     if size_m is not None:
         if not (MIN_SIZE_M <= size_m <= MAX_SIZE_M):
-            raise GalleryError(f"size_m {size_m} m for {label} is outside {MIN_SIZE_M}–{MAX_SIZE_M} m")
+            raise GalleryError(f"real size {size_m} m for {label} is outside {MIN_SIZE_M * 1000:.0f} mm–{MAX_SIZE_M:.0f} m")
         return float(size_m) / mesh_extent_units, "scaled"
+    stated = unit is not None
     unit = (unit or "m").lower()
     if unit not in UNITS_M:
         raise GalleryError(f"unknown unit {unit!r}: use one of {', '.join(UNITS_M)}")
     scale = UNITS_M[unit]
     size = mesh_extent_units * scale
-    if not (MIN_SIZE_M <= size <= MAX_SIZE_M):
-        hint = "--unit mm" if size > MAX_SIZE_M else "--unit m"
-        raise GalleryError(
-            f"mesh {label} would be {size:.4g} m across in {unit}, not a plausible object size "
-            f"({MIN_SIZE_M * 1000:.0f} mm–{MAX_SIZE_M:.0f} m): pass the source's unit (e.g. {hint}) or the real size with --size-m")
+    top = MAX_SIZE_M if stated else UNSTATED_MAX_M
+    if not (MIN_SIZE_M <= size <= top):
+        readings = [f"--unit {u} ({mesh_extent_units * UNITS_M[u] * 100:.3g} cm across)" for u in ("m", "cm", "mm")
+                    if u != unit and MIN_SIZE_M <= mesh_extent_units * UNITS_M[u] <= UNSTATED_MAX_M]
+        fix = f"pass its unit, {' or '.join(readings)}, or" if readings else "pass"
+        fix += " its real size with --size-m"
+        if not stated and MIN_SIZE_M <= size <= MAX_SIZE_M:
+            fix += f"; --unit m if it really is {size:.3g} m across"
+        read = f"in {unit}" if stated else "read as metres (no unit given)"
+        bounds = f"{MIN_SIZE_M * 1000:.0f} mm–{top:.0f} m" + ("" if stated else " without a unit")
+        raise GallerySizeError(f"mesh {label} would be {size:.4g} m across {read}, not a plausible object size "
+                               f"({bounds}): {fix}", size)
     return scale, unit
 
 

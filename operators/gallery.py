@@ -5,7 +5,7 @@ import bpy
 import numpy as np
 
 from ..addon import gallery_browser
-from ..core.errors import ARSceneError
+from ..core.errors import ARSceneError, GallerySizeError
 from ..core.gallery import Gallery
 
 
@@ -36,7 +36,8 @@ class AR_SCENE_OT_gallery_add(bpy.types.Operator):
                                           description="Gallery folder; empty uses the scene's gallery")
     name: bpy.props.StringProperty(name="Name", description="Display name; empty uses the object's name")
     size_m: bpy.props.FloatProperty(name="Real Size", default=0.0, min=0.0, unit="LENGTH",
-                                    description="Real largest extent; 0 keeps the size as modelled (metres)")
+                                    description="Real largest extent; 0 keeps the size as modelled "
+                                                "(in the scene's units)")
     up: bpy.props.EnumProperty(name="Up Axis", default="Z", description="Which axis of the object points up",
                                items=[(a, a, f"{a} is up") for a in ("Z", "Y", "X", "-Z", "-Y", "-X")])
     symmetry: bpy.props.StringProperty(name="Symmetry", default="none",
@@ -61,15 +62,22 @@ class AR_SCENE_OT_gallery_add(bpy.types.Operator):
             self.report({"ERROR"}, "A name can only be given when one object is selected")
             return {"CANCELLED"}
         depsgraph = context.evaluated_depsgraph_get()
+        metres = context.scene.unit_settings.scale_length  # per Blender unit: a scene in mm has 0.001
         added = []
         try:
             gallery = Gallery.open_or_create(folder)
             for obj in meshes:
                 vertices, faces = evaluated_mesh_arrays(obj, depsgraph)
-                entry = gallery.add_mesh(vertices, faces, self.name or obj.name, size_m=self.size_m or None,
-                                         up=self.up, symmetry=self.symmetry, replace=self.replace,
+                entry = gallery.add_mesh(vertices * metres, faces, self.name or obj.name,
+                                         size_m=self.size_m * metres or None, up=self.up, symmetry=self.symmetry,
+                                         replace=self.replace,
                                          source_label=f"{bpy.path.basename(bpy.data.filepath) or 'blend'}:{obj.name}")
                 added.append(entry.id)
+        except GallerySizeError as exc:  # core's message names the command line's options
+            self.report({"ERROR"}, f"{obj.name} is {exc.size_m:.3g} m across at the scene's Unit Scale ({metres:g}), "
+                                   "not a plausible object size: set Real Size to its real largest extent, "
+                                   "or correct the Unit Scale")
+            return {"CANCELLED"}
         except ARSceneError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}

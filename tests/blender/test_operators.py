@@ -140,6 +140,29 @@ def test_gallery_add_from_blender_objects(bpy, tmp_path):
         bpy.ops.ar_scene.gallery_add(gallery_dir=str(gallery_dir))
 
 
+def test_gallery_add_honours_the_scene_unit_scale(bpy, tmp_path):
+    """In a scene modelled in millimetres (Unit Scale 0.001) a 21 cm box is 210 units: it is added at 21 cm, Real Size
+    is read in the scene's units too, and a size no object has is explained with the operator's own options."""
+    bpy.context.scene.unit_settings.scale_length = 0.001
+    bpy.ops.object.select_all(action="DESELECT")
+    bpy.ops.mesh.primitive_cube_add(size=1.0)
+    box = bpy.context.active_object
+    box.name = "MmBox"
+    box.scale = (20000.0, 100.0, 50.0)  # 20 m
+    gallery_dir = tmp_path / "gallery"
+    with pytest.raises(RuntimeError, match=r"MmBox is 20 m across at the scene's Unit Scale \(0\.001\), not a "
+                                           r"plausible object size: set Real Size .*, or correct the Unit Scale") as err:
+        bpy.ops.ar_scene.gallery_add(gallery_dir=str(gallery_dir))
+    assert "--" not in str(err.value) and not gallery_dir.exists()
+    box.scale = (210.0, 100.0, 50.0)
+    assert bpy.ops.ar_scene.gallery_add(gallery_dir=str(gallery_dir)) == {"FINISHED"}
+    gallery = import_module(f"{PKG}.core.gallery").Gallery
+    (entry,) = gallery.open(gallery_dir).entries
+    assert sorted(entry.extents_m) == pytest.approx([0.05, 0.1, 0.21])
+    assert bpy.ops.ar_scene.gallery_add(gallery_dir=str(gallery_dir), name="Sized", size_m=300.0) == {"FINISHED"}
+    assert gallery.open(gallery_dir).get("sized").size_m == pytest.approx(0.3)
+
+
 class _Layout:
     """Stands in for UILayout: checks every prop and operator a panel asks for exists."""
 

@@ -131,6 +131,35 @@ def test_a_failed_first_add_creates_no_gallery(tmp_path):
     assert [e.id for e in Gallery.open(folder).entries] == ["box"] and g.check() == []
 
 
+def test_a_scan_in_cm_or_mm_is_refused_with_the_units_that_fit_unless_its_unit_is_given(ycb_dir, tmp_path):
+    """Read as metres, a scan in cm or mm is 100 or 1000 times too big; the error lists the units that make it a
+    scanned object's size, with that size. A large object (a sofa) needs its unit or size said, and is then added."""
+    def scaled(name, factor):
+        mesh = trimesh.load(ycb_dir / name / "model.obj", force="mesh")
+        mesh.apply_scale(factor)
+        mesh.export(tmp_path / f"{name}-{factor}.ply")
+        return tmp_path / f"{name}-{factor}.ply"
+
+    g = Gallery.create(tmp_path / "g")
+    brick = scaled("YcbFoamBrick", 100)  # 7.5 × 9.05 × 5.4 units
+    with pytest.raises(GalleryError, match=r"9\.045 m across read as metres \(no unit given\).*: pass its unit, "
+                                           r"--unit cm \(9\.05 cm across\) or --unit mm \(0\.905 cm across\), or its "
+                                           r"real size with --size-m; --unit m if it really is 9\.05 m across"):
+        g.add(brick, proxy="hull")
+    with pytest.raises(GalleryError, match=r"--unit cm \(21\.3 cm across\) or --unit mm \(2\.13 cm across\), or "
+                                           r"its real size with --size-m$"):  # 21 m: no --unit m
+        g.add(scaled("YcbCrackerBox", 100), proxy="hull")
+    with pytest.raises(GalleryError, match=r"pass its unit, --unit mm \(21\.3 cm across\), or its real size"):
+        g.add(scaled("YcbCrackerBox", 1000), proxy="hull")
+    assert g.add(brick, unit="cm", proxy="hull").size_m == pytest.approx(0.09045, abs=1e-5)
+    sofa = _box_mm(tmp_path / "sofa.obj", (2.2, 0.9, 0.8))
+    with pytest.raises(GalleryError, match=r"--unit m if it really is 2\.2 m across"):
+        g.add(sofa, proxy="hull")
+    assert g.add(sofa, unit="m", proxy="hull").size_m == pytest.approx(2.2)
+    assert g.add(sofa, name="sized sofa", size_m=2.2, proxy="hull").size_m == pytest.approx(2.2)
+    assert [e.id for e in g.entries] == ["ycbfoambrick-100", "sofa", "sized-sofa"]
+
+
 def test_bad_arguments_and_duplicates(tmp_path):
     g = Gallery.create(tmp_path / "g")
     src = _box_mm(tmp_path / "box.obj")
