@@ -118,17 +118,21 @@ def _summary(report: dict, out: str) -> str:
     return line
 
 
-def _empty_file() -> None:
-    """Batch runs build their scene from an empty file (no startup cube, light or camera)."""
+def _empty_file(frames: tuple[int, int] | None = None) -> None:
+    """Batch runs build their scene from an empty file (no startup cube, light or camera); its track
+    settings hold the processed `frames`, so re-tracking the saved scene in the UI tracks the same range."""
     import bpy
 
     bpy.ops.wm.read_homefile(use_empty=True)
+    if frames is not None:
+        settings = bpy.context.scene.ar_scene
+        settings.frame_start, settings.frame_end = frames
 
 
 def cmd_process(args) -> int:
     from . import jobs
 
-    _empty_file()
+    _empty_file(args.frames)
     options = pipeline.ProcessOptions(frames=args.frames, focal_mm=args.focal_mm, gallery_dir=args.gallery,
                                       preview=args.preview, simulate=args.simulate, sidecar=args.sidecar)
     report = jobs.process(args.footage, args.out, options, progress=_print_progress)
@@ -139,7 +143,7 @@ def cmd_process(args) -> int:
 def cmd_track(args) -> int:
     from . import jobs
 
-    _empty_file()
+    _empty_file(args.frames)
     options = pipeline.ProcessOptions(frames=args.frames, focal_mm=args.focal_mm, track_only=True)
     report = jobs.process(args.footage, args.out, options, progress=_print_progress)
     print(_summary(report, args.out))

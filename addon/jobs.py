@@ -73,7 +73,7 @@ def compute_steps(footage_path: str, options: pipeline.ProcessOptions, upto: str
 
 def apply_to_scene(scene: bpy.types.Scene, result: pipeline.CoreResult) -> AppliedScene:
     """Write the footage, camera, solve and points into `scene` (main thread only)."""
-    clip = scene_writer.load_footage(scene, result.footage)
+    clip = scene_writer.load_footage(scene, result.footage, result.frame_range)
     cam = scene_writer.ensure_camera(scene, clip)
     rec = result.reconstruction
     scene_writer.apply_intrinsics(cam, clip, rec.intrinsics if rec is not None else result.intrinsics)

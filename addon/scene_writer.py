@@ -84,16 +84,19 @@ def clip_filepath(info: FootageInfo) -> str:
     return info.files[0] if info.kind == "sequence" else str(Path(info.path).resolve())
 
 
-def load_footage(scene: bpy.types.Scene, info: FootageInfo) -> bpy.types.MovieClip:
-    """Load the clip, match the scene's frame range, fps and resolution to it."""
+def load_footage(scene: bpy.types.Scene, info: FootageInfo,
+                 frame_range: tuple[int, int] | None = None) -> bpy.types.MovieClip:
+    """Load the clip, match the scene's fps and resolution to it and its frame range to the footage
+    frames `frame_range` (1-based, inclusive; default the whole clip): the preview renders and the
+    physics bakes the scene's range, which outside a processed range has no solved camera."""
     path = clip_filepath(info)
     clip = next((c for c in bpy.data.movieclips if bpy.path.abspath(c.filepath) == path), None)
     if clip is None:
         clip = bpy.data.movieclips.load(path)
     clip.frame_start = 1
     scene.active_clip = clip
-    scene.frame_start = 1
-    scene.frame_end = int(info.blender_frames()[-1])
+    first, last = frame_range or (1, info.frame_count)
+    scene.frame_start, scene.frame_end = (int(f) for f in info.blender_frames()[[first - 1, last - 1]])
     fps = info.playback_fps
     scene.render.fps = max(1, round(fps))
     scene.render.fps_base = scene.render.fps / fps
