@@ -104,7 +104,7 @@ def load_footage(scene: bpy.types.Scene, info: FootageInfo,
     scene.render.resolution_y = info.height
     scene.render.resolution_percentage = 100
     scene.render.pixel_aspect_x = scene.render.pixel_aspect_y = 1.0
-    scene.ar_scene.footage_path = str(info.path)
+    scene.ar_scene.footage_path = str(Path(info.path).resolve())  # the .blend may be opened from anywhere
     return clip
 
 

@@ -65,14 +65,18 @@ def test_process_writes_report_and_blend(bpy, cli, tmp_path):
     assert cam.animation_data is not None and len(clip.tracking.tracks) > 20
 
 
-def test_processed_frame_range_is_the_scenes(bpy, cli, tmp_path):
-    """The preview renders and the physics bakes the scene's range: only the frames the camera was solved for."""
+def test_processed_frame_range_is_the_scenes(bpy, cli, tmp_path, monkeypatch):
+    """The preview renders and the physics bakes the scene's range: only the frames the camera was solved for.
+    The footage is given relative to the working folder; the scene finds it when opened from another."""
     out = tmp_path / "out"
-    assert cli("track", ORBIT, "--frames", "5:24", "--out", out) == 0
+    monkeypatch.chdir(ORBIT.parent)
+    assert cli("track", ORBIT.name, "--frames", "5:24", "--out", out) == 0
+    monkeypatch.chdir(tmp_path)
     bpy.ops.wm.open_mainfile(filepath=str(out / "scene.blend"))
     scene = bpy.context.scene
     assert (scene.frame_start, scene.frame_end) == (5, 24)
     assert (scene.ar_scene.frame_start, scene.ar_scene.frame_end) == (5, 24)  # re-tracking in the UI: the same
+    assert Path(bpy.path.abspath(scene.ar_scene.footage_path)) == ORBIT
 
 
 @pytest.mark.parametrize("name,message", [("static_textured.mp4", "camera does not move"),
