@@ -12,6 +12,8 @@ from pathlib import Path
 from ..core import pipeline
 from ..core.errors import ARSceneError, Cancelled
 from ..core.gallery_mesh import UNITS_M
+from ..core.sidecar_table import TIME_UNITS
+from ..core.sidecars import POSE_CONVENTIONS
 
 
 class _UsageError(Exception):
@@ -63,6 +65,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--focal-mm", metavar="F", type=_positive, help="35 mm-equivalent focal length prior")
     p.add_argument("--sidecar", metavar="FILE",
                    help="phone IMU or pose log (CSV/JSON) recorded with the video (capture folders need none)")
+    p.add_argument("--sidecar-convention", choices=tuple(POSE_CONVENTIONS),
+                   help="camera convention of a pose log: arkit/arcore/opengl/blender look along -Z with y up, "
+                        "opencv/colmap along +Z with y down (a JSON log may name its own)")
+    p.add_argument("--sidecar-time-unit", choices=tuple(TIME_UNITS),
+                   help="unit of the log's timestamps (default: from the header, else the sample rate)")
+    p.add_argument("--sidecar-accel-unit", choices=("g", "m/s2"),
+                   help="unit of an IMU log's accelerations (default: from the header, else the magnitudes)")
+    p.add_argument("--sidecar-gyro-unit", choices=("rad/s", "deg/s"),
+                   help="unit of an IMU log's rotation rates (default: from the header, else the magnitudes)")
 
     t = sub.add_parser("track", help="solve the camera only", description="Track the camera; write report.json, points.ply, scene.blend.")
     t.add_argument("footage")
@@ -129,12 +140,20 @@ def _empty_file(frames: tuple[int, int] | None = None) -> None:
         settings.frame_start, settings.frame_end = frames
 
 
+#: process's --sidecar-X options, named as the sidecar loaders' keywords.
+_SIDECAR_OPTIONS = ("convention", "time_unit", "accel_unit", "gyro_unit")
+
+
 def cmd_process(args) -> int:
     from . import jobs
 
     _empty_file(args.frames)
+    sidecar_options = {k: v for k in _SIDECAR_OPTIONS if (v := getattr(args, f"sidecar_{k}"))}
+    if sidecar_options and not args.sidecar:
+        raise _UsageError("ar-scene process: error: the --sidecar-* options need --sidecar FILE")
     options = pipeline.ProcessOptions(frames=args.frames, focal_mm=args.focal_mm, gallery_dir=args.gallery,
-                                      preview=args.preview, simulate=args.simulate, sidecar=args.sidecar)
+                                      preview=args.preview, simulate=args.simulate, sidecar=args.sidecar,
+                                      sidecar_options=sidecar_options)
     report = jobs.process(args.footage, args.out, options, progress=_print_progress)
     print(_summary(report, args.out))
     return 0

@@ -63,6 +63,7 @@ class ProcessOptions:
     cache_dir: str | None = None  # reuse reconstructions keyed by footage and settings
     proxy_max_side: int = 960  # track on frames downscaled to this longer side
     sidecar: str | None = None  # a generic IMU or pose file (CSV/JSON) recorded with a plain video
+    sidecar_options: dict = field(default_factory=dict)  # its loader's keywords: convention, time_unit, ...
     threads: int = 0  # OpenCV worker threads; 0 = every core
     preview: bool = False
     simulate: bool = False
@@ -512,7 +513,7 @@ def prepare(footage_path: str | Path, options: ProcessOptions) -> CoreResult:
         result.phone_track, result.imu, result.depth = capture.track, capture.imu, capture.depth
         result.sidecar = {"source": f"capture folder {capture.folder}", "warnings": list(capture.warnings)}
     if options.sidecar:
-        loaded = load_sidecar(options.sidecar)
+        loaded = load_sidecar(options.sidecar, **options.sidecar_options)
         if isinstance(loaded, PhoneTrack):
             result.phone_track = loaded
         elif isinstance(loaded, ImuLog):

@@ -10,6 +10,7 @@ Bad input raises `SidecarError` naming the file (and the line, when one row is a
 """
 from __future__ import annotations
 
+import inspect
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -462,7 +463,8 @@ SIDECAR_KINDS = ("capture", "imu", "poses")
 def load_sidecar(path, kind: str | None = None, **options):
     """Load whatever `path` is: a capture folder → Capture, an IMU CSV → ImuLog, a pose CSV/JSON → PhoneTrack.
 
-    kind ("capture", "imu", "poses") skips detection; `options` go to the loader (units, conventions).
+    kind ("capture", "imu", "poses") skips detection; `options` go to the loader (units, conventions); one
+    that the detected kind's loader does not take is an error, not silently dropped.
     """
     p = Path(path)
     if kind is None:
@@ -474,13 +476,17 @@ def load_sidecar(path, kind: str | None = None, **options):
             table = read_table(p)
             has_quat = _quaternion_like(table)
             kind = "poses" if has_quat or _matrix_columns(table) is not None else "imu"
-    if kind == "capture":
-        return load_capture(p)
-    if kind == "imu":
-        return load_imu_csv(p, **options)
-    if kind == "poses":
-        return load_pose_file(p, **options)
-    raise SidecarError(f"{p}: unknown sidecar kind {kind!r} (use one of {', '.join(SIDECAR_KINDS)})")
+    loader = {"capture": load_capture, "imu": load_imu_csv, "poses": load_pose_file}.get(kind)
+    if loader is None:
+        raise SidecarError(f"{p}: unknown sidecar kind {kind!r} (use one of {', '.join(SIDECAR_KINDS)})")
+    unused = sorted(set(options) - set(inspect.signature(loader).parameters))
+    if unused:
+        raise SidecarError(f"{p} is {_KIND_NAMES[kind]}: its {' or '.join(u.replace('_', ' ') for u in unused)} "
+                           "cannot be given")
+    return loader(p, **options)
+
+
+_KIND_NAMES = {"capture": "a capture folder", "imu": "an IMU log", "poses": "a pose file"}
 
 
 def _quaternion_like(table: Table) -> bool:

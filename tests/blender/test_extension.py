@@ -171,6 +171,16 @@ def test_bad_sidecar_is_a_clear_error(cli, tmp_path, capsys):
     assert "imu.csv" in err and not (tmp_path / "o" / "report.json").exists()
 
 
+def test_pose_sidecar_with_its_convention_named(cli, tmp_path, capsys):
+    poses = DATA / "sidecars" / "orbit_320" / "poses.csv"
+    assert cli("process", ORBIT, "--sidecar", poses, "--out", tmp_path / "o") == 1
+    assert "name the camera convention" in capsys.readouterr().err
+    assert cli("process", ORBIT, "--sidecar-convention", "arkit", "--out", tmp_path / "o") == 2
+    assert cli("process", ORBIT, "--sidecar", poses, "--sidecar-convention", "arkit", "--out", tmp_path / "o") == 0
+    report = json.loads((tmp_path / "o" / "report.json").read_text())
+    assert report["scale"]["source"] == "sidecar_poses" and report["sidecar"]["phone_priors"]["prior_frames"] > 30
+
+
 def test_variable_frame_rate_clip_plays_at_its_base_rate(bpy):
     assert bpy.ops.ar_scene.import_footage(filepath=str(DATA / "vfr.mp4")) == {"FINISHED"}
     scene = bpy.context.scene

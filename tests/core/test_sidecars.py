@@ -132,6 +132,17 @@ def test_load_sidecar_detects_kinds():
     assert type(load_sidecar(FIXTURE / "poses.csv", convention="arkit")).__name__ == "PhoneTrack"
 
 
+def test_load_sidecar_refuses_options_the_kind_does_not_take():
+    imu = load_sidecar(FIXTURE / "imu.csv", time_unit="ns", gyro_unit="rad/s")
+    assert np.allclose(imu.timestamps_s, load_imu_csv(FIXTURE / "imu.csv").timestamps_s)
+    with pytest.raises(SidecarError, match="imu.csv is an IMU log: its convention cannot be given"):
+        load_sidecar(FIXTURE / "imu.csv", convention="arkit")
+    with pytest.raises(SidecarError, match="is a pose file: its accel unit cannot be given"):
+        load_sidecar(FIXTURE / "poses.csv", convention="arkit", accel_unit="g")
+    with pytest.raises(SidecarError, match="is a capture folder: its time unit cannot be given"):
+        load_sidecar(FIXTURE / "stray", time_unit="s")
+
+
 IMU_HEADER = "timestamp,ax,ay,az,gx,gy,gz"
 
 
