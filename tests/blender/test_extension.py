@@ -33,6 +33,9 @@ def test_cli_help_and_usage_errors(cli, capsys):
         assert cli(sub, "--help") == 0
     assert cli("process") == 2
     assert cli("process", DATA / "h264.mp4", "--frames", "x") == 2
+    for focal in ("nan", "inf", "0"):
+        assert cli("process", DATA / "h264.mp4", "--focal-mm", focal) == 2
+        assert "must be a finite number > 0" in capsys.readouterr().err
     assert cli("no-such-command") == 2
     assert "error" in capsys.readouterr().err
 
