@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -145,9 +146,20 @@ def _empty_file(frames: tuple[int, int] | None = None) -> None:
 _SIDECAR_OPTIONS = ("convention", "time_unit", "accel_unit", "gyro_unit")
 
 
+def _check_out_dir(out: str) -> None:
+    """Refuse an --out that cannot become a folder before the minutes of tracking, not after them."""
+    path = Path(out).absolute()
+    existing = next(p for p in (path, *path.parents) if p.exists())
+    if not existing.is_dir():
+        raise ARSceneError(f"{existing}: exists and is not a folder (--out {out})")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise ARSceneError(f"{existing}: folder is not writable (--out {out})")
+
+
 def cmd_process(args) -> int:
     from . import jobs
 
+    _check_out_dir(args.out)
     _empty_file(args.frames)
     sidecar_options = {k: v for k in _SIDECAR_OPTIONS if (v := getattr(args, f"sidecar_{k}"))}
     if sidecar_options and not args.sidecar:
@@ -163,6 +175,7 @@ def cmd_process(args) -> int:
 def cmd_track(args) -> int:
     from . import jobs
 
+    _check_out_dir(args.out)
     _empty_file(args.frames)
     options = pipeline.ProcessOptions(frames=args.frames, focal_mm=args.focal_mm, track_only=True)
     report = jobs.process(args.footage, args.out, options, progress=_print_progress)
@@ -173,6 +186,7 @@ def cmd_track(args) -> int:
 def cmd_demo(args) -> int:
     from . import jobs
 
+    _check_out_dir(args.out)
     _empty_file()
     if not jobs.SAMPLE_FOOTAGE.is_file():
         raise ARSceneError(f"the bundled sample clip is missing: {jobs.SAMPLE_FOOTAGE}")
@@ -243,4 +257,8 @@ def main(argv: list[str]) -> int:
         return 1
     except ARSceneError as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:  # a file or folder the command reads or writes (a rename's: its target, not the temp)
+        where = exc.filename2 or exc.filename
+        print(f"error: {where}: {exc.strerror}" if where and exc.strerror else f"error: {exc}", file=sys.stderr)
         return 1

@@ -82,6 +82,18 @@ def test_processed_frame_range_is_the_scenes(bpy, cli, tmp_path, monkeypatch):
     assert Path(bpy.path.abspath(scene.ar_scene.footage_path)) == ORBIT
 
 
+def test_unwritable_outputs_are_clear_errors(cli, tmp_path, capsys):
+    not_a_folder = tmp_path / "taken"
+    not_a_folder.write_text("mine")
+    assert cli("track", ORBIT, "--out", not_a_folder / "sub") == 1
+    err = capsys.readouterr().err
+    assert f"error: {not_a_folder}: exists and is not a folder" in err and "tracking" not in err  # before tracking
+    out = tmp_path / "out"
+    (out / "report.json").mkdir(parents=True)  # any other OSError: an error line, not a traceback
+    assert cli("track", ORBIT, "--frames", "5:24", "--out", out) == 1
+    assert capsys.readouterr().err.strip().splitlines()[-1].startswith(f"error: {out / 'report.json'}")
+
+
 @pytest.mark.parametrize("name,message", [("static_textured.mp4", "camera does not move"),
                                           ("h264.mp4", "trackable texture")])
 def test_untrackable_footage_is_a_clear_error(cli, tmp_path, capsys, name, message):
