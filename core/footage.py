@@ -232,6 +232,9 @@ def iter_frames(info: FootageInfo, frames: Iterator[int] | None = None, scale: f
             img = cv2.imread(info.files[number - 1], cv2.IMREAD_GRAYSCALE if gray else cv2.IMREAD_COLOR)
             if img is None:
                 raise FootageError(f"{info.files[number - 1]}: not a readable image")
+            if img.shape[:2] != (info.height, info.width):  # the tracker needs one frame size throughout
+                raise FootageError(f"{info.files[number - 1]}: frame {number} is {img.shape[1]}x{img.shape[0]}, the "
+                                   f"sequence's first frame {info.width}x{info.height}: all frames must be one size")
             yield number, finish(img)
         return
 

@@ -124,6 +124,15 @@ def test_empty_and_unreadable_folders(tmp_path):
         list(iter_frames(info))
 
 
+def test_a_sequence_frame_of_another_size_is_named(tmp_path):
+    _write_sequence(tmp_path / "seq", 5)
+    cv2.imwrite(str(tmp_path / "seq" / "shot_0004.png"), np.zeros((24, 30, 3), np.uint8))
+    info = open_footage(tmp_path / "seq")
+    assert [n for n, _ in iter_frames(info, frames=[1, 2, 3])] == [1, 2, 3]
+    with pytest.raises(FootageError, match=r"shot_0004.png: frame 4 is 30x24, the sequence's first frame 30x20"):
+        list(iter_frames(info, gray=True))
+
+
 def test_frames_outside_the_clip_are_refused():
     info = open_footage(DATA / "h264.mp4")
     with pytest.raises(FootageError, match="outside the footage"):
