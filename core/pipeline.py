@@ -16,7 +16,7 @@ import numpy as np
 from . import cache
 from .blas import one_blas_thread
 from .camera import Intrinsics
-from .errors import FootageError
+from .errors import FootageError, GalleryError
 from .footage import FootageInfo, open_footage
 from .progress import CancelFn, ProgressFn, check_cancel, never_cancel, no_progress, sub_progress
 from .reconstruction import Reconstruction
@@ -531,6 +531,9 @@ def run_core(footage_path: str | Path, options: ProcessOptions | None = None,
     options = options or ProcessOptions()
     progress(0.0, "Reading footage")
     result = prepare(footage_path, options)
+    if options.gallery_dir and not options.track_only:  # a bad gallery is refused before the minutes of tracking
+        if not Gallery.open(options.gallery_dir).entries:
+            raise GalleryError(f"gallery {options.gallery_dir} has no entries to fit")
     check_cancel(should_cancel)
     run_tracking(result, options, sub_progress(progress, 0.02, 0.7), should_cancel)
     if options.track_only:

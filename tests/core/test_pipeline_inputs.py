@@ -1,0 +1,25 @@
+"""Bad inputs to the pipeline are refused before the heavy work starts, not after it."""
+from pathlib import Path
+
+import pytest
+
+from core import pipeline
+from core.errors import GalleryError
+from core.gallery import Gallery
+
+CLIP = Path(__file__).resolve().parents[1] / "data" / "clips" / "orbit_320" / "clip.mp4"
+
+
+@pytest.mark.parametrize("setup, message", [
+    (lambda d: None, "no gallery at"),
+    (lambda d: d.mkdir(), "no gallery at"),
+    (lambda d: Gallery.create(d), "has no entries to fit"),
+])
+def test_a_bad_gallery_is_refused_before_tracking(tmp_path, monkeypatch, setup, message):
+    def must_not_track(*args, **kwargs):
+        raise AssertionError("tracked before the gallery was checked")
+
+    monkeypatch.setattr(pipeline, "track", must_not_track)
+    setup(tmp_path / "gallery")
+    with pytest.raises(GalleryError, match=message):
+        pipeline.run_core(CLIP, pipeline.ProcessOptions(gallery_dir=str(tmp_path / "gallery")))
