@@ -18,6 +18,8 @@ import numpy as np
 
 from .errors import FootageError
 
+#: The fewest frames the tracker solves a camera from (core.tracking refuses fewer).
+MIN_TRACK_FRAMES = 3
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff", ".exr", ".bmp", ".webp")
 VIDEO_EXTENSIONS = (".mp4", ".mov", ".m4v", ".mkv", ".avi", ".webm", ".mts", ".3gp")
 
@@ -117,8 +119,9 @@ def open_footage(path: str | os.PathLike) -> FootageInfo:
     if path.is_dir() and not os.access(path, os.R_OK | os.X_OK):
         raise FootageError(f"{path}: folder is not readable")
     info = _probe_sequence(path) if _is_sequence(path) else _probe_video(path)
-    if info.frame_count < 2:
-        raise FootageError(f"{path}: footage has {info.frame_count} frame(s); at least 2 are needed to track")
+    if info.frame_count < MIN_TRACK_FRAMES:
+        raise FootageError(f"{path}: footage has {info.frame_count} frame(s); at least {MIN_TRACK_FRAMES} are needed "
+                           "to track")
     return info
 
 

@@ -17,7 +17,7 @@ from . import cache
 from .blas import one_blas_thread
 from .camera import Intrinsics
 from .errors import FootageError, GalleryError
-from .footage import FootageInfo, open_footage
+from .footage import MIN_TRACK_FRAMES, FootageInfo, open_footage
 from .progress import CancelFn, ProgressFn, check_cancel, never_cancel, no_progress, sub_progress
 from .reconstruction import Reconstruction
 from .report import STAGE_NAMES, StageStatus
@@ -131,11 +131,14 @@ def resolve_frame_range(info: FootageInfo, frames: tuple[int, int] | None) -> tu
     if frames is None:
         return 1, info.frame_count
     a, b = frames
+    if a > info.frame_count:
+        raise FootageError(f"frame range {a}:{b or ''} starts past the footage's last frame ({info.frame_count})")
     b = b or info.frame_count
     if b > info.frame_count:
         raise FootageError(f"frame range {a}:{b} is past the footage's last frame ({info.frame_count})")
-    if b - a + 1 < 2:
-        raise FootageError(f"frame range {a}:{b} holds fewer than 2 frames")
+    if b - a + 1 < MIN_TRACK_FRAMES:
+        raise FootageError(f"frame range {a}:{b} holds {b - a + 1} frame(s); at least {MIN_TRACK_FRAMES} are needed "
+                           "to track")
     return a, b
 
 

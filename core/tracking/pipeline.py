@@ -9,7 +9,7 @@ import numpy as np
 from ..blas import one_blas_thread
 from ..camera import Intrinsics
 from ..errors import TrackingError
-from ..footage import FootageInfo, iter_frames
+from ..footage import MIN_TRACK_FRAMES, FootageInfo, iter_frames
 from ..prefetch import prefetched
 from ..progress import check_cancel, never_cancel, no_progress, sub_progress
 from ..reconstruction import Reconstruction
@@ -34,8 +34,9 @@ def track(info: FootageInfo, options: TrackOptions | None = None, progress=no_pr
     end = opt.frame_end or info.frame_count
     if start < 1 or end > info.frame_count or start > end:
         raise TrackingError(f"frame range {start}..{end} is outside the footage (1..{info.frame_count})")
-    if end - start + 1 < 3:
-        raise TrackingError(f"only {end - start + 1} frame(s) in {start}..{end}: at least 3 are needed to track")
+    if end - start + 1 < MIN_TRACK_FRAMES:
+        raise TrackingError(f"only {end - start + 1} frame(s) in {start}..{end}: at least {MIN_TRACK_FRAMES} are "
+                            "needed to track")
     scale = min(1.0, opt.proxy_max_side / max(info.width, info.height))
     prior = _prior_intrinsics(opt, info).scaled(scale)
     k1 = _held_k1(prior)

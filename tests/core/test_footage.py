@@ -107,10 +107,13 @@ def test_empty_file(tmp_path):
         open_footage(tmp_path / "empty.mp4")
 
 
-def test_single_frame_is_refused(tmp_path):
-    _write_sequence(tmp_path / "one", 1)
-    with pytest.raises(FootageError, match="1 frame"):
-        open_footage(tmp_path / "one")
+def test_footage_too_short_to_track_is_refused(tmp_path):
+    for n in (1, 2):
+        _write_sequence(tmp_path / str(n), n)
+        with pytest.raises(FootageError, match=rf"{n} frame\(s\); at least 3 are needed"):
+            open_footage(tmp_path / str(n))
+    _write_sequence(tmp_path / "3", 3)
+    assert open_footage(tmp_path / "3").frame_count == 3  # the tracker's minimum (core.tracking)
 
 
 def test_empty_and_unreadable_folders(tmp_path):

@@ -4,7 +4,8 @@ from pathlib import Path
 import pytest
 
 from core import pipeline
-from core.errors import GalleryError
+from core.errors import FootageError, GalleryError
+from core.footage import open_footage
 from core.gallery import Gallery
 
 CLIP = Path(__file__).resolve().parents[1] / "data" / "clips" / "orbit_320" / "clip.mp4"
@@ -23,3 +24,12 @@ def test_a_bad_gallery_is_refused_before_tracking(tmp_path, monkeypatch, setup, 
     setup(tmp_path / "gallery")
     with pytest.raises(GalleryError, match=message):
         pipeline.run_core(CLIP, pipeline.ProcessOptions(gallery_dir=str(tmp_path / "gallery")))
+
+
+def test_frame_ranges_the_tracker_cannot_use_are_refused_with_why():
+    info = open_footage(CLIP)  # 40 frames
+    with pytest.raises(FootageError, match=r"frame range 100: starts past the footage's last frame \(40\)"):
+        pipeline.resolve_frame_range(info, (100, 0))
+    with pytest.raises(FootageError, match=r"frame range 39:40 holds 2 frame\(s\); at least 3 are needed"):
+        pipeline.resolve_frame_range(info, (39, 0))
+    assert pipeline.resolve_frame_range(info, (38, 0)) == (38, 40)  # the tracker's minimum (core.tracking)
