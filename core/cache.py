@@ -1,6 +1,6 @@
 """On-disk cache of heavy intermediate results (reconstructions), keyed by footage and settings.
 
-The key hashes the footage file's identity (path, size, modification time), the settings that
+The key hashes the footage's identity (path, its files' sizes and modification times), the settings that
 change the result, and the tracker's own source code, so a tracker upgrade never serves a
 stale solve. Entries are written atomically; a corrupt entry is ignored and rebuilt.
 """
@@ -12,6 +12,7 @@ import os
 from pathlib import Path
 
 from .atomic import atomic_path
+from .footage import FootageInfo
 from .reconstruction import Reconstruction
 
 _TRACKING_DIR = Path(__file__).resolve().parent / "tracking"
@@ -24,15 +25,17 @@ def _code_digest() -> str:
     return h.hexdigest()[:16]
 
 
-def footage_identity(path: str | os.PathLike) -> dict:
-    p = Path(path).resolve()
-    target = p if p.is_file() else p.parent if not p.is_dir() else p
-    st = target.stat()
-    return {"path": str(p), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
+def footage_identity(info: FootageInfo) -> dict:
+    """The footage's path and each file it is read from (the video, or every frame of a sequence) with its size
+    and modification time: frames overwritten in place leave their folder's own times unchanged."""
+    files = info.files if info.kind == "sequence" else [info.path]
+    stats = [os.stat(f) for f in files]
+    return {"path": str(Path(info.path).resolve()),
+            "files": [[Path(f).name, st.st_size, st.st_mtime_ns] for f, st in zip(files, stats)]}
 
 
-def tracking_key(footage_path, settings: dict) -> str:
-    payload = json.dumps({"footage": footage_identity(footage_path), "settings": settings, "code": _code_digest()},
+def tracking_key(footage: FootageInfo, settings: dict) -> str:
+    payload = json.dumps({"footage": footage_identity(footage), "settings": settings, "code": _code_digest()},
                          sort_keys=True)
     return hashlib.sha256(payload.encode()).hexdigest()[:24]
 

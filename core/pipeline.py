@@ -152,7 +152,7 @@ def run_tracking(result: CoreResult, options: ProcessOptions, progress: Progress
     track_options = TrackOptions(frame_start=a, frame_end=b, focal_mm=options.focal_mm,
                                  intrinsics=result.intrinsics if result.intrinsics_source == "capture" else None,
                                  proxy_max_side=options.proxy_max_side)
-    key = cache.tracking_key(result.footage.path, asdict(track_options)) if options.cache_dir else None
+    key = cache.tracking_key(result.footage, asdict(track_options)) if options.cache_dir else None
     rec = cache.load_reconstruction(options.cache_dir, key) if key else None
     if rec is None:
         rec = track(result.footage, track_options, progress, should_cancel)

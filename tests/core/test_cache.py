@@ -37,3 +37,22 @@ def test_a_damaged_cache_entry_is_rebuilt(tmp_path):
     again = pipeline.prepare(CLIP, options)
     pipeline.run_tracking(again, options)
     assert len(again.tracked.frames) == len(result.tracked.frames)
+
+
+def test_frames_overwritten_in_place_are_another_sequence(tmp_path):
+    import cv2
+
+    from core.cache import tracking_key
+    from core.footage import open_footage
+
+    seq = tmp_path / "seq"
+    seq.mkdir()
+    for i in range(4):
+        cv2.imwrite(str(seq / f"f_{i + 1:04d}.png"), np.full((20, 30, 3), 10 * i, np.uint8))
+    folder_mtime = seq.stat().st_mtime_ns
+    keys = {given: tracking_key(open_footage(given), {}) for given in (seq, seq / "f_0002.png")}
+    assert tracking_key(open_footage(seq), {}) == keys[seq]  # unchanged: the same key
+    cv2.imwrite(str(seq / "f_0003.png"), np.random.default_rng(0).integers(0, 255, (20, 30, 3), np.uint8))
+    assert seq.stat().st_mtime_ns == folder_mtime  # the folder itself looks untouched
+    for given, key in keys.items():
+        assert tracking_key(open_footage(given), {}) != key, given
