@@ -5,6 +5,7 @@ Exit codes: 0 success, 2 bad arguments, 1 bad input (one-line error on stderr).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -131,6 +132,21 @@ def _summary(report: dict, out: str) -> str:
     return line
 
 
+@contextlib.contextmanager
+def _blender_output_to_stderr():
+    """Blender's logs go to stderr while a job runs, so stdout holds only the command's own lines: its render log
+    is written to file descriptor 1 from C, operator reports ("Info: Saved copy as ...") to sys.stdout."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    os.dup2(2, 1)
+    try:
+        with contextlib.redirect_stdout(sys.stderr):
+            yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
 def _empty_file(frames: tuple[int, int] | None = None) -> None:
     """Batch runs build their scene from an empty file (no startup cube, light or camera); its track
     settings hold the processed `frames`, so re-tracking the saved scene in the UI tracks the same range."""
@@ -167,7 +183,8 @@ def cmd_process(args) -> int:
     options = pipeline.ProcessOptions(frames=args.frames, focal_mm=args.focal_mm, gallery_dir=args.gallery,
                                       preview=args.preview, simulate=args.simulate, sidecar=args.sidecar,
                                       sidecar_options=sidecar_options)
-    report = jobs.process(args.footage, args.out, options, progress=_print_progress)
+    with _blender_output_to_stderr():
+        report = jobs.process(args.footage, args.out, options, progress=_print_progress)
     print(_summary(report, args.out))
     return 0
 
@@ -178,7 +195,8 @@ def cmd_track(args) -> int:
     _check_out_dir(args.out)
     _empty_file(args.frames)
     options = pipeline.ProcessOptions(frames=args.frames, focal_mm=args.focal_mm, track_only=True)
-    report = jobs.process(args.footage, args.out, options, progress=_print_progress)
+    with _blender_output_to_stderr():
+        report = jobs.process(args.footage, args.out, options, progress=_print_progress)
     print(_summary(report, args.out))
     return 0
 
@@ -192,7 +210,8 @@ def cmd_demo(args) -> int:
         raise ARSceneError(f"the bundled sample clip is missing: {jobs.SAMPLE_FOOTAGE}")
     gallery = str(jobs.SAMPLE_GALLERY) if (jobs.SAMPLE_GALLERY / "gallery.json").is_file() else None
     options = pipeline.ProcessOptions(gallery_dir=gallery, preview=not args.no_preview, simulate=True)
-    report = jobs.process(str(jobs.SAMPLE_FOOTAGE), args.out, options, progress=_print_progress, demo_samples=True)
+    with _blender_output_to_stderr():
+        report = jobs.process(str(jobs.SAMPLE_FOOTAGE), args.out, options, progress=_print_progress, demo_samples=True)
     print(_summary(report, args.out))
     return 0
 

@@ -94,6 +94,16 @@ def test_unwritable_outputs_are_clear_errors(cli, tmp_path, capsys):
     assert capsys.readouterr().err.strip().splitlines()[-1].startswith(f"error: {out / 'report.json'}")
 
 
+def test_stdout_holds_only_the_commands_own_lines(cli, tmp_path, capfd):
+    """Blender's logs (saving the .blend, rendering) go to stderr: a script reads the summary from stdout."""
+    out = tmp_path / "out"
+    assert cli("track", ORBIT, "--frames", "5:24", "--out", out) == 0
+    captured = capfd.readouterr()
+    assert captured.out.splitlines() == [f"wrote {out / 'report.json'}: 20/40 frames registered; skipped: "
+                                         "orient, gallery_fit, occluders, physics, preview"]
+    assert "Saved copy as" in captured.err
+
+
 @pytest.mark.parametrize("name,message", [("static_textured.mp4", "camera does not move"),
                                           ("h264.mp4", "trackable texture")])
 def test_untrackable_footage_is_a_clear_error(cli, tmp_path, capsys, name, message):
