@@ -255,3 +255,88 @@ def test_phone_centres_smoothing_keeps_smooth_motion_and_cuts_jitter():
     sparse = np.arange(10) * 0.2  # fewer than 5 samples in every window: left as they are
     raw = np.random.default_rng(1).normal(size=(10, 3))
     np.testing.assert_array_equal(smoothed_centres(sparse, raw), raw)
+
+
+def test_jitter_measures_frame_to_frame_noise_not_motion():
+    from core.sidecar_use import jitter_m
+
+    t = np.arange(300) / 30.0
+    curve = np.stack([np.cos(t), np.sin(t), 0.05 * np.sin(6.0 * t)], axis=1)  # a 1 m turn, a 5 cm bob at 1 Hz
+    assert jitter_m(t, curve) < 1e-4
+    noise = np.random.default_rng(0).normal(0.0, 1.0, curve.shape)
+    one_mm = jitter_m(t, curve + 0.001 * noise)
+    # a 7-sample quadratic takes about 3/7 of white noise with it: RMS of the rest sqrt(3 (1 - 3/7)) mm
+    assert one_mm == pytest.approx(0.001 * np.sqrt(3.0 * 4.0 / 7.0), rel=0.1)
+    assert jitter_m(t, curve + 0.004 * noise) == pytest.approx(4.0 * one_mm, rel=0.05)
+
+
+def test_priors_weaken_only_for_a_track_much_steadier_than_the_phone():
+    from core.sidecar_use import JITTER_SHARE_FOR_FULL_PRIORS as FULL, MAX_PRIOR_WEAKENING, prior_weakening
+
+    assert prior_weakening(0.5) == prior_weakening(FULL) == 1.0
+    assert prior_weakening(FULL / 2.0) == pytest.approx(4.0)  # the square of the shortfall
+    assert prior_weakening(0.0) == MAX_PRIOR_WEAKENING  # exact poses: bounded
+    assert prior_weakening(np.inf) == 1.0  # a phone path without jitter: nothing to compare
+
+
+def test_a_steady_track_keeps_its_shape_against_a_drifting_phone(monkeypatch):
+    """A track of exact poses refined with the phone's drifting, jittery centres as priors: its jitter share is
+    far under the threshold, so the priors are weakened and the refined centres stay closer to the true path
+    than with full-weight priors, which pull them toward the phone's drift."""
+    from core.camera import umeyama
+    import core.sidecar_use as sidecar_use
+
+    rec, true_centres, phone = _exact_track_and_drifting_phone()
+
+    def refined_rmse_m():
+        refined, _, report = sidecar_use.refine_with_phone_priors(phone, rec)
+        centres = refined.world_from_cv_cam[:, :3, 3]
+        m = umeyama(centres, true_centres)
+        return float(np.sqrt(np.mean(np.sum((centres @ m[:3, :3].T + m[:3, 3] - true_centres) ** 2, axis=1)))), report
+
+    steady, report = refined_rmse_m()
+    assert report["track_jitter_share"] < 0.05 and report["prior_weakening"] > 10.0
+    assert report["prior_std_m"] == pytest.approx(sidecar_use.PRIOR_STD_PER_RESIDUAL * report["prior_weakening"]
+                                                  * report["phone_fit_residual_m"], rel=0.01)
+    monkeypatch.setattr(sidecar_use, "JITTER_SHARE_FOR_FULL_PRIORS", 0.0)  # every track at full weight
+    full, report_full = refined_rmse_m()
+    assert report_full["prior_weakening"] == 1.0
+    assert steady < 1.6e-4 and full > 1.25 * steady  # measured: 0.14 and 0.19 mm; the phone is 2 mm off
+
+
+def _exact_track_and_drifting_phone(n: int = 60, fps: float = 30.0):
+    """A 960×540 orbit tracked exactly (in its own world, at half the metric scale, turned), its points
+    observed with 0.2 px noise, and the phone's centres: the true path plus 1 cm/s of bending drift and 1 mm
+    of jitter. Returns (tracker Reconstruction, true centres in metres, PhoneTrack)."""
+    from core.sidecars import PhoneTrack
+
+    rng = np.random.default_rng(3)
+    angles = np.radians(np.linspace(-35.0, 35.0, n)) - np.pi / 2
+    world_from_cam = []
+    for a in angles:
+        eye = np.array([1.2 * np.cos(a), 1.2 * np.sin(a), 0.5])
+        z = -eye / np.linalg.norm(eye)
+        x = np.cross(z, [0, 0, 1.0])
+        x /= np.linalg.norm(x)
+        m = np.eye(4)
+        m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = x, np.cross(z, x), z, eye
+        world_from_cam.append(m)
+    world_from_cam = np.array(world_from_cam)
+    points = rng.uniform([-0.5, -0.3, -0.3], [0.5, 0.5, 0.4], (400, 3))
+    intr = Intrinsics(800.0, 800.0, 479.5, 269.5, 960, 540)
+    rows = []
+    for f, pose in enumerate(world_from_cam, start=1):
+        cam = (points - pose[:3, 3]) @ pose[:3, :3]
+        uv = cam[:, :2] / cam[:, 2:3] * 800.0 + [479.5, 269.5] + rng.normal(0.0, 0.2, (len(points), 2))
+        ok = (cam[:, 2] > 0.1) & np.all((uv >= 0) & (uv < [960, 540]), axis=1)
+        rows += [[i, f, *uv[i]] for i in np.flatnonzero(ok)]
+    tracker_from_world = np.eye(4)
+    tracker_from_world[:3, :3] = 0.5 * Rotation.from_euler("xyz", [20, -10, 70], degrees=True).as_matrix()
+    tracker_from_world[:3, 3] = [0.3, -0.2, 1.0]
+    rec = Reconstruction(intr, np.arange(1, n + 1), world_from_cam, np.zeros(n), np.full(n, 400.0), points,
+                         np.zeros((len(points), 3), np.uint8), np.zeros(len(points)), np.array(rows, float))
+    rec = rec.transformed(tracker_from_world)
+    t = np.arange(n) / fps
+    phone = world_from_cam.copy()
+    phone[:, :3, 3] += np.stack([0.01 * t, 0.006 * t**2, -0.004 * t], axis=1) + rng.normal(0.0, 0.001, (n, 3))
+    return rec, world_from_cam[:, :3, 3], PhoneTrack(t, phone, frame_numbers=np.arange(n))
