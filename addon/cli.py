@@ -64,6 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", default="out", help="output folder (default: out)")
     p.add_argument("--preview", action="store_true", help="render preview.mp4 (Cycles, CPU)")
     p.add_argument("--simulate", action="store_true", help="simulate and bake rigid-body physics")
+    p.add_argument("--virtual", metavar="FILE.blend",
+                   help="append the objects of that file's 'Virtual' collection: what --simulate drops and "
+                        "--preview composites (in the scene's metres, Z up, floor at z = 0)")
     p.add_argument("--frames", metavar="A:B", type=_frames, help="only footage frames A..B (1-based)")
     p.add_argument("--focal-mm", metavar="F", type=_positive, help="35 mm-equivalent focal length prior")
     p.add_argument("--sidecar", metavar="FILE",
@@ -177,6 +180,12 @@ def cmd_process(args) -> int:
 
     _check_out_dir(args.out)
     _empty_file(args.frames)
+    if args.virtual:
+        import bpy
+
+        from .virtual import append_virtual
+
+        append_virtual(bpy.context.scene, args.virtual)
     sidecar_options = {k: v for k in _SIDECAR_OPTIONS if (v := getattr(args, f"sidecar_{k}"))}
     if sidecar_options and not args.sidecar:
         raise _UsageError("ar-scene process: error: the --sidecar-* options need --sidecar FILE")

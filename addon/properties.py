@@ -25,7 +25,7 @@ class ARSceneSettings(bpy.types.PropertyGroup):
         name="Distance", default=1.0, min=1e-4, unit="LENGTH",
         description="Real distance between the two selected points, for Set Scale")
     output_dir: bpy.props.StringProperty(name="Output", subtype="DIR_PATH", default="//ar_scene",
-                                         description="Folder for report.json, points.ply and preview.mp4")
+                                         description="Folder for Render Preview's preview.mp4 (relative to the saved .blend)")
     # State written by the jobs (read-only in the UI).
     status: bpy.props.StringProperty(name="Status", default="", description="Result of the last step")
     report_path: bpy.props.StringProperty(name="Report", subtype="FILE_PATH",

@@ -155,7 +155,10 @@ def apply_intrinsics(cam_obj: bpy.types.Object, clip: bpy.types.MovieClip | None
 
 def animate_camera(cam_obj: bpy.types.Object, rec: Reconstruction, info: FootageInfo) -> None:
     """Keyframe the camera on every registered frame (at its Blender frame), with continuous Euler angles."""
+    old = cam_obj.animation_data.action if cam_obj.animation_data else None
     cam_obj.animation_data_clear()
+    if old is not None and old.users == 0:  # the last solve's action would stay in the file as an orphan
+        bpy.data.actions.remove(old)
     cam_obj.rotation_mode = "XYZ"
     poses = blender_from_opencv_cam(rec.world_from_cv_cam)
     to_scene = info.blender_frames()
@@ -187,7 +190,10 @@ def write_points(scene: bpy.types.Scene, rec: Reconstruction) -> bpy.types.Objec
     coll = generated_collection(scene, "tracking")
     for obj in list(coll.objects):
         if generated_kind(obj) == "points":
+            mesh = obj.data
             bpy.data.objects.remove(obj, do_unlink=True)
+            if mesh.users == 0:  # the last cloud's mesh would stay in the file as an orphan
+                bpy.data.meshes.remove(mesh)
     mesh = bpy.data.meshes.new("AR Points")
     n = len(rec.points_xyz)
     mesh.vertices.add(n)

@@ -25,6 +25,37 @@ def virtual_collection(scene: bpy.types.Scene) -> bpy.types.Collection:
     return coll
 
 
+def append_virtual(scene: bpy.types.Scene, blend_path: str) -> list[bpy.types.Object]:
+    """Append the objects of the "Virtual" collection of another .blend into this scene's, where they stand:
+    a batch run starts from an empty file, so this is how its simulation and preview get content."""
+    from pathlib import Path
+
+    from ..core.errors import ARSceneError
+
+    path = Path(blend_path)
+    if not path.is_file():
+        raise ARSceneError(f"{path}: no such .blend file (--virtual)")
+    try:
+        with bpy.data.libraries.load(str(path.resolve()), link=False) as (source, target):
+            if VIRTUAL_COLLECTION not in source.collections:
+                found = ", ".join(source.collections) or "none"
+                raise ARSceneError(f"{path}: has no {VIRTUAL_COLLECTION!r} collection to append (its collections: "
+                                   f"{found}); put the virtual objects in one")
+            target.collections = [VIRTUAL_COLLECTION]
+    except OSError as exc:  # not a .blend, or unreadable
+        raise ARSceneError(f"{path}: cannot be read as a .blend file ({exc})") from exc
+    appended = target.collections[0]
+    objects = list(appended.all_objects)
+    if appended.name == VIRTUAL_COLLECTION:  # this file had none: the appended collection is its Virtual
+        virtual_collection(scene)
+        return objects
+    into = virtual_collection(scene)
+    for obj in objects:
+        into.objects.link(obj)
+    bpy.data.collections.remove(appended)
+    return objects
+
+
 def virtual_objects(scene: bpy.types.Scene) -> list[bpy.types.Object]:
     coll = bpy.data.collections.get(VIRTUAL_COLLECTION)
     return [o for o in coll.all_objects if o.type == "MESH"] if coll else []

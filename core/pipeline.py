@@ -523,7 +523,11 @@ def prepare(footage_path: str | Path, options: ProcessOptions) -> CoreResult:
             result.imu = loaded
         else:
             result.phone_track, result.imu = loaded.track, loaded.imu
-        result.sidecar = {"source": f"sidecar {options.sidecar}"}
+        kind = "poses" if isinstance(loaded, PhoneTrack) else "IMU" if isinstance(loaded, ImuLog) else "poses and IMU"
+        source = f"sidecar {options.sidecar}"
+        if result.sidecar:  # a capture folder's: the report keeps it, and says which of its logs the file replaces
+            source = f"{result.sidecar['source']}; {source} (replaces its {kind})"
+        result.sidecar = {**(result.sidecar or {}), "source": source}
     result.stages["footage"] = StageStatus("done", seconds=time.perf_counter() - t0)
     return result
 

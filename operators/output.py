@@ -55,8 +55,12 @@ class AR_SCENE_OT_render_preview(bpy.types.Operator):
         if context.scene.active_clip is None:
             cls.poll_message_set("Import footage first")
             return False
-        if not context.scene.ar_scene.output_dir:
+        folder = context.scene.ar_scene.output_dir
+        if not folder:
             cls.poll_message_set("Set an output folder")
+            return False
+        if folder.startswith("//") and not bpy.data.filepath:  # relative to nothing: it would land in Blender's cwd
+            cls.poll_message_set("Save the file first, or set an absolute Output folder")
             return False
         return True
 

@@ -267,3 +267,34 @@ def test_gallery_check_hint_rebuilds_the_same_entry(cli, tmp_path, capsys, ycb_d
     assert after[0]["size_m"] == pytest.approx(0.25)
     assert cli("gallery", "check", "--gallery", gallery) == 0
     assert cli("gallery", "add", banana, ORBIT, "--gallery", gallery, "--id", "x") == 2  # one FILE per --id
+
+
+def test_process_simulates_the_virtual_objects_of_another_file(bpy, cli, tmp_path):
+    """A batch run starts from an empty file, so --simulate had nothing to drop unless it was the demo; --virtual
+    appends another file's 'Virtual' collection, and a file without one is refused with what it holds."""
+    bpy.ops.wm.read_homefile(use_empty=True)
+    coll = bpy.data.collections.new("Virtual")
+    bpy.context.scene.collection.children.link(coll)
+    cube = bpy.data.objects.new("Drop Me", bpy.data.meshes.new("Drop Me"))
+    import bmesh
+
+    bm = bmesh.new()
+    bmesh.ops.create_cube(bm, size=0.06)
+    bm.to_mesh(cube.data)
+    bm.free()
+    cube.location = (0.0, 0.0, 1.5)
+    coll.objects.link(cube)
+    content = tmp_path / "content.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(content), copy=True)
+    out = tmp_path / "out"
+    assert cli("process", ORBIT, "--out", out, "--simulate", "--virtual", content) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["stages"]["physics"]["status"] == "done" and "1 virtual object" in report["stages"]["physics"]["reason"]
+    bpy.ops.wm.open_mainfile(filepath=str(out / "scene.blend"))
+    scene = bpy.context.scene
+    dropped = bpy.data.objects["Drop Me"]
+    scene.frame_set(scene.frame_end)
+    assert dropped.matrix_world.translation.z < 1.4  # it fell
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "bare.blend"), copy=True)
+    assert cli("process", ORBIT, "--out", tmp_path / "o2", "--virtual", tmp_path / "bare.blend") == 1

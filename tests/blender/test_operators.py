@@ -50,6 +50,9 @@ def test_rerun_is_undo_safe_and_keeps_user_objects(bpy):
     cams = [o for o in bpy.data.objects if o.get("ar_scene_generated") and o.type == "CAMERA"]
     points = [o for o in bpy.data.objects if o.get("ar_scene_generated") == "points"]
     assert len(cams) == 1 and len(points) == 1
+    # nor orphans: the last run's cloud mesh and camera action go with the objects that used them
+    assert [m.name for m in bpy.data.meshes if m.name.startswith("AR Points")] == [points[0].data.name]
+    assert not [a.name for a in bpy.data.actions if a.users == 0]
 
 
 def test_cancel_leaves_the_file_unchanged(bpy):
@@ -277,14 +280,17 @@ def test_occluders_simulate_and_preview_operators(bpy, tmp_path):
     assert any("occluders" in t for t in labels)
 
 
-def test_fit_another_entry_to_a_wrongly_fitted_object(bpy):
-    """An object fitted as the wrong entry is refitted as the right one, resting on the table."""
-    jobs = import_module(f"{PKG}.addon.jobs")
-    session = import_module(f"{PKG}.addon.session")
-    fitting = import_module(f"{PKG}.core.fitting")
+def _oriented(bpy):
+    """(jobs, session, fitting modules, scene, the orbit clip's result oriented, not applied to the scene)."""
+    jobs, session, fitting = (import_module(f"{PKG}.{m}") for m in ("addon.jobs", "addon.session", "core.fitting"))
     _import(bpy)
     scene = bpy.context.scene
-    result = jobs.compute_steps(str(ORBIT), session.options_from_scene(scene), "orient")
+    return jobs, session, fitting, scene, jobs.compute_steps(str(ORBIT), session.options_from_scene(scene), "orient")
+
+
+def test_fit_another_entry_to_a_wrongly_fitted_object(bpy):
+    """An object fitted as the wrong entry is refitted as the right one, resting on the table."""
+    jobs, session, fitting, scene, result = _oriented(bpy)
     table = next(p for p in result.planes if p.label == "table")
     gallery = import_module(f"{PKG}.core.gallery").Gallery.open(jobs.SAMPLE_GALLERY)
     model = gallery.load_model("ycbcrackerbox")
@@ -523,12 +529,7 @@ def test_hand_edits_survive_a_reopen_and_later_steps(bpy):
 def test_a_retrack_leaves_nothing_of_the_old_world(bpy):
     """Fitted objects and physics proxies of an earlier run go when Track runs again (it has neither), and a
     fitted object left from an earlier fit is not verified against the new fits' list."""
-    jobs = import_module(f"{PKG}.addon.jobs")
-    session = import_module(f"{PKG}.addon.session")
-    fitting = import_module(f"{PKG}.core.fitting")
-    _import(bpy)
-    scene = bpy.context.scene
-    result = jobs.compute_steps(str(ORBIT), session.options_from_scene(scene), "orient")
+    jobs, session, fitting, scene, result = _oriented(bpy)
     result.gallery = import_module(f"{PKG}.core.gallery").Gallery.open(jobs.SAMPLE_GALLERY)
     result.objects = [fitting.FittedObject("ycbcrackerbox", np.eye(4), 1.0, 1.0, 0.0, np.arange(10))]
     session.put(scene, result)
@@ -567,3 +568,13 @@ def test_resimulating_starts_from_the_objects_start_pose(bpy):
     assert bpy.ops.ar_scene.simulate() == {"FINISHED"}
     scene.frame_set(scene.frame_start)
     assert ball.matrix_world.translation.z == pytest.approx(1.5, abs=1e-4)
+
+
+def test_preview_into_a_relative_folder_of_an_unsaved_file_is_refused(bpy, tmp_path):
+    """'//ar_scene' in a file never saved resolved to Blender's working folder."""
+    _import(bpy)
+    assert bpy.context.scene.ar_scene.output_dir.startswith("//") and not bpy.data.filepath
+    with pytest.raises(RuntimeError, match="Save the file first"):
+        bpy.ops.ar_scene.render_preview()
+    bpy.context.scene.ar_scene.output_dir = str(tmp_path)
+    assert bpy.ops.ar_scene.render_preview.poll()

@@ -33,3 +33,13 @@ def test_frame_ranges_the_tracker_cannot_use_are_refused_with_why():
     with pytest.raises(FootageError, match=r"frame range 39:40 holds 2 frame\(s\); at least 3 are needed"):
         pipeline.resolve_frame_range(info, (39, 0))
     assert pipeline.resolve_frame_range(info, (38, 0)) == (38, 40)  # the tracker's minimum (core.tracking)
+
+
+def test_a_sidecar_given_with_a_capture_folder_keeps_the_captures_report():
+    """`--sidecar` on a capture folder replaced the report's record of the capture (its source and warnings)."""
+    sidecars = CLIP.parents[2] / "sidecars" / "orbit_320"
+    capture_only = pipeline.prepare(sidecars / "stray", pipeline.ProcessOptions())
+    both = pipeline.prepare(sidecars / "stray", pipeline.ProcessOptions(sidecar=str(sidecars / "imu.csv")))
+    assert both.sidecar["source"] == f"{capture_only.sidecar['source']}; sidecar {sidecars / 'imu.csv'} (replaces its IMU)"
+    assert both.sidecar["warnings"] == capture_only.sidecar["warnings"]
+    assert both.imu is not capture_only.imu and both.phone_track is not None
