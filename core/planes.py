@@ -438,8 +438,7 @@ def _msac_planes(sub, owner, knn, normals, found, sigma0, rng, opts: PlaneOption
     already found (a table top parallel to the floor, walls upright on it). Each plane
     measures its own noise (`_adapt_scale`) and is kept only if it is a peak in point
     density (`_accept`); a plane tilted to every family found so far must also agree with
-    its points' own normals (`_tilted_slab`), and one parallel to a found plane must not be a slice of that
-    plane's noise (`_parallel_slab`); a few rejected searches in a row end the search.
+    its points' own normals (`_tilted_slab`); a few rejected searches in a row end the search.
     `owner` is updated in place.
     """
     out: list[tuple[np.ndarray, float, np.ndarray, float]] = []
@@ -456,9 +455,8 @@ def _msac_planes(sub, owner, knn, normals, found, sigma0, rng, opts: PlaneOption
         normal, offset, inliers, sigma = _adapt_scale(sub, free, normal, offset, sigma0)
         inliers = _accept(sub, free, inliers, normal, offset, sigma, min_points)
         largest = max(found + out, key=lambda f: len(f[2]))[0] if families else None
-        slab = inliers is not None and (_tilted_slab(normals[inliers], normal, families, largest)
-                                        or _parallel_slab(sub, owner, found + out, inliers, normal, offset, sigma))
-        if slab:  # clutter cut at a slant, or a found plane's noise: not a failed search, the surfaces beside it remain
+        slab = inliers is not None and _tilted_slab(normals[inliers], normal, families, largest)
+        if slab:  # clutter cut at a slant: not a failed search, the surfaces beside it are still there
             inliers, slabs = None, slabs + 1
         if inliers is None:
             failures += 0 if slab and slabs <= 10 else 1
@@ -584,44 +582,13 @@ def _accept(sub, free, inliers, normal, offset, sigma, min_points):
     if keep.sum() < 0.6 * len(inliers):
         return None  # mostly strays: a slab through clutter, not a surface
     inliers, pts = inliers[keep], pts[keep]
-    if _crowded_shell(sub, free, pts, normal, offset, sigma, link):
-        return None
+    resid = np.abs(sub[free] @ normal + offset)
+    shell = free[(resid >= 3.0 * sigma) & (resid < 6.0 * sigma)]
+    if len(shell):
+        gap, _ = cKDTree(pts).query(sub[shell], k=1, distance_upper_bound=link)
+        if np.isfinite(gap).sum() > 0.5 * len(inliers):
+            return None
     return inliers if _is_planar(pts, normal, offset, 3.0 * sigma) else None
-
-
-def _in_plane_link(pts: np.ndarray, normal: np.ndarray) -> float:
-    """A few times the points' own spacing in the plane: how far apart two points of one surface may be."""
-    uv = pts @ _plane_basis(normal).T
-    nn, _ = cKDTree(uv).query(uv, k=min(5, len(uv)))
-    return 3.0 * float(np.median(nn[:, -1]))
-
-
-def _crowded_shell(sub, candidates, pts, normal, offset, sigma, link) -> bool:
-    """Whether more of `candidates` lie in the shell 3-6 sigma off the plane, next to its points `pts`, than half
-    as many as `pts`: the plane is then no peak in point density."""
-    resid = np.abs(sub[candidates] @ normal + offset)
-    shell = candidates[(resid >= 3.0 * sigma) & (resid < 6.0 * sigma)]
-    if not len(shell):
-        return False
-    gap, _ = cKDTree(pts).query(sub[shell], k=1, distance_upper_bound=link)
-    return bool(np.isfinite(gap).sum() > 0.5 * len(pts))
-
-
-#: Planes within this angle of a found one count as parallel to it for `_parallel_slab`.
-PARALLEL_SLAB_DEG = 10.0
-
-
-def _parallel_slab(sub, owner, planes, inliers, normal, offset, sigma) -> bool:
-    """Whether an accepted plane is a slice of the noise of a parallel plane found before: that plane's own points
-    crowd its shell (`_crowded_shell` over them). A noisy wall's points 3-5 cm in front of it made a second
-    'wall', and a table's under- and overshoots 'tables' at a tilt (demo_640d's phone-refined cloud: 3 of 7
-    planes); a real surface near a parallel one (a mat 1 cm over a floor seen at 1 mm noise) has an empty shell."""
-    parallel = [i for i, f in enumerate(planes) if abs(float(f[0] @ normal)) > np.cos(np.radians(PARALLEL_SLAB_DEG))]
-    if not parallel:
-        return False
-    pts = sub[inliers]
-    return _crowded_shell(sub, np.flatnonzero(np.isin(owner, parallel)), pts, normal, offset, sigma,
-                          _in_plane_link(pts, normal))
 
 
 def _components(n: int, src: np.ndarray, dst: np.ndarray) -> tuple[int, np.ndarray]:
@@ -673,9 +640,7 @@ def _merge(sub, found, spacing, opts: PlaneOptions):
     """Join planes that are one surface: parallel, touching, and either both inside the band of the plane fitted
     to the two, or less than 1.5 bands apart (a tracked floor bends by about a band, and the points just beyond
     one piece's band form a second, parallel 'plane' next to it; a mat a few bands over the floor stays a plane
-    of its own). The band is the tighter piece's: through a diffuse slab's wide band, a sharp table top 21 cm
-    above it was 'one surface' with it (a 320 px orbit), and the joined plane's points then failed the
-    agreement test that keeps planes."""
+    of its own)."""
     cos_merge = np.cos(np.radians(opts.merge_angle_deg))
     found = list(found)
     merged = True
@@ -687,12 +652,12 @@ def _merge(sub, found, spacing, opts: PlaneOptions):
                 nb, ob, ib, band_b = found[b]
                 if abs(na @ nb) < cos_merge:
                     continue
-                band, tight = max(band_a, band_b), min(band_a, band_b)
+                band = max(band_a, band_b)
                 normal, offset = fit_plane(sub[np.concatenate([ia, ib])])
                 separation = max(abs(np.median(sub[ib] @ na + oa)), abs(np.median(sub[ia] @ nb + ob)))
                 # pieces further apart must each lie in the joint band (a mat 1 cm over the floor does not)
-                if separation > 1.5 * tight and min(np.mean(np.abs(sub[ia] @ normal + offset) < tight),
-                                                    np.mean(np.abs(sub[ib] @ normal + offset) < tight)) < 0.9:
+                if separation > 1.5 * band and min(np.mean(np.abs(sub[ia] @ normal + offset) < band),
+                                                   np.mean(np.abs(sub[ib] @ normal + offset) < band)) < 0.9:
                     continue
                 gap, _ = cKDTree(sub[ia]).query(sub[ib], k=1, distance_upper_bound=4.0 * spacing)
                 if not np.isfinite(gap).any():

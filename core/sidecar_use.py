@@ -93,13 +93,13 @@ def phone_from_tracker(track, rec, alignment: Alignment | None = None) -> tuple[
 
     The phone's centres are smoothed first (`smoothed_centres`). Two passes: the second drops frames more than
     3× the median residual off (tracking glitches)."""
-    _, ours, phone_centres, _, _ = _smoothed_pairs(track, rec, alignment)
+    _, ours, phone_centres = _smoothed_pairs(track, rec, alignment)
     return _centre_similarity(ours[:, :3, 3], phone_centres)
 
 
 def _smoothed_pairs(track, rec, alignment: Alignment | None):
-    """(frame numbers, tracker poses, smoothed phone centres, raw phone centres, phone times) of the frames both
-    have; raises the reasons a track cannot be matched to the phone's."""
+    """(frame numbers, tracker poses, smoothed phone centres) of the frames both have; raises the reasons a
+    track cannot be matched to the phone's."""
     if rec.mode != "full":
         raise SidecarError("the camera track is rotation-only (tripod): its scale cannot be matched to the phone's")
     frames, ours, phone, times = _matched_pairs(track, rec, alignment)
@@ -108,7 +108,7 @@ def _smoothed_pairs(track, rec, alignment: Alignment | None):
     src = ours[:, :3, 3]
     if np.linalg.norm(src - src.mean(axis=0), axis=1).max() < 1e-9:
         raise SidecarError("the tracked camera did not move: no scale can be matched to the phone's")
-    return frames, ours, smoothed_centres(times, phone[:, :3, 3]), phone[:, :3, 3], times
+    return frames, ours, smoothed_centres(times, phone[:, :3, 3])
 
 
 def metric_scale_from_phone(track, rec, alignment: Alignment | None = None) -> tuple[float, float]:
@@ -269,39 +269,11 @@ def _unit(v) -> np.ndarray:
 
 #: The priors' σ over the RMS residual of the phone-onto-track similarity (smoothed centres). That residual is
 #: both tracks' errors together, so σ near it weighs the phone about as much as it deserves. Measured on the
-#: sidecar benchmark's 320 px clips, seeds 0-2: smaller factors help them (0.75 ×: orbit_320 0.46-0.58 mm
-#: against 0.61-0.68 at 1.25 ×) but leave orbit_960d worse than its image-only track on two seeds; the 3 × used
-#: before (a weak prior) was 10-25 % worse on the 320 px clips.
+#: sidecar benchmark's three clips and seeds 0-2: smaller factors help the 320 px clips (0.75 ×: orbit_320
+#: 0.46-0.58 mm against 0.61-0.68 at 1.25 ×) but leave orbit_960d worse than its image-only track on two
+#: seeds (0.25-0.31 against 0.22 mm); 1.25 × is the smallest tried that keeps every clip no worse than
+#: image-only. The 3 × used before (a weak prior) was 10-25 % worse on the 320 px clips.
 PRIOR_STD_PER_RESIDUAL = 1.25
-
-#: Where the track's own frame-to-frame jitter is under this share of the phone's, the images pin the cameras
-#: better than the phone does, and the priors' σ grows by the square of (this share ÷ the measured one).
-#: Full-weight priors pulled such tracks toward the phone's drift: on the sidecar benchmark's 640 and 960 px
-#: clips (jitter shares 0.05-0.08) demo_640d came out at 0.33-0.39 mm against 0.23 mm image-only, seeds 0-2;
-#: weakened, 0.232-0.233 mm, and orbit_960d 0.14 mm (image-only 0.17). The 320 px clips (0.19-0.36) keep full
-#: weight, where the priors take 35-45 % off the image-only ATE.
-JITTER_SHARE_FOR_FULL_PRIORS = 0.2
-#: Half the window whose quadratic a path's jitter departs from (±3 frames at 30 fps).
-JITTER_HALF_S = 0.1
-#: The most the priors are weakened (σ × 100): a track of exact poses has no jitter at all.
-MAX_PRIOR_WEAKENING = 100.0
-
-
-def jitter_m(times_s: np.ndarray, centres: np.ndarray, half_window_s: float = JITTER_HALF_S) -> float:
-    """RMS distance (metres) of camera centres (N, 3) from the local quadratic through them: frame-to-frame
-    noise, which a smooth camera motion does not contribute to."""
-    centres = np.asarray(centres, dtype=np.float64)
-    return float(np.sqrt(np.mean(np.sum((centres - smoothed_centres(times_s, centres, half_window_s)) ** 2,
-                                        axis=1))))
-
-
-def prior_weakening(jitter_share: float) -> float:
-    """Factor on the priors' σ for a track whose jitter is `jitter_share` of the phone's
-    (`JITTER_SHARE_FOR_FULL_PRIORS`)."""
-    if not np.isfinite(jitter_share):
-        return 1.0
-    ratio = JITTER_SHARE_FOR_FULL_PRIORS / max(jitter_share, 1e-12)
-    return float(min(max(1.0, ratio) ** 2, MAX_PRIOR_WEAKENING))
 
 
 def refine_with_phone_priors(track, rec, alignment: Alignment | None = None, min_std_m: float = 0.001):
@@ -312,16 +284,12 @@ def refine_with_phone_priors(track, rec, alignment: Alignment | None = None, min
     result keeps the phone's metric scale and world; each prior then weighs with σ = PRIOR_STD_PER_RESIDUAL ×
     that fit's RMS residual (at least min_std_m): the phone's drift and jitter are most of what the residual
     measures, and the images, which see them as reprojection error, correct them as far as a prior of that
-    weight lets them. A track much steadier than the phone gets weaker priors (`prior_weakening`).
+    weight lets them.
     """
     from .tracking.bundle import CameraModel, bundle_adjust_with_position_priors  # pycolmap: only when refining
 
-    frames, ours, phone_centres, raw_centres, times = _smoothed_pairs(track, rec, alignment)
+    frames, ours, phone_centres = _smoothed_pairs(track, rec, alignment)
     m, residual, used = _centre_similarity(ours[:, :3, 3], phone_centres)
-    phone_jitter = jitter_m(times, raw_centres)
-    track_jitter = jitter_m(times, ours[:, :3, 3] @ m[:3, :3].T + m[:3, 3])
-    share = track_jitter / phone_jitter if phone_jitter > 0 else np.inf
-    weakening = prior_weakening(share)
     moved = rec.transformed(m)
     prior = np.full((len(rec.frames), 3), np.nan)
     index = {int(f): i for i, f in enumerate(rec.frames)}
@@ -333,7 +301,7 @@ def refine_with_phone_priors(track, rec, alignment: Alignment | None = None, min
     cam_from_world = invert_rigid(moved.world_from_cv_cam)
     obs = moved.observations
     frame_index = np.searchsorted(moved.frames, obs[:, 1].astype(np.int64))
-    std = max(PRIOR_STD_PER_RESIDUAL * weakening * residual, min_std_m)
+    std = max(PRIOR_STD_PER_RESIDUAL * residual, min_std_m)
     _, R, t, X = bundle_adjust_with_position_priors(
         cam, cam_from_world[:, :3, :3], cam_from_world[:, :3, 3], moved.points_xyz, frame_index,
         obs[:, 0].astype(np.int64), obs[:, 2:4], prior, std)
@@ -343,8 +311,6 @@ def refine_with_phone_priors(track, rec, alignment: Alignment | None = None, min
                              moved.mode, dict(moved.quality), moved.moving_observations)
     report = {"prior_std_m": round(std, 4), "prior_frames": int(np.isfinite(prior[:, 0]).sum()),
               "phone_fit_residual_m": round(residual, 4), "phone_fit_frames": used,
-              "track_jitter_share": round(float(share), 4) if np.isfinite(share) else None,
-              "prior_weakening": round(weakening, 3),
               "phone_smoothing_half_s": PHONE_SMOOTH_HALF_S}
     refined.quality["phone_priors"] = report
     return refined, m, report
