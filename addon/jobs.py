@@ -58,6 +58,8 @@ def compute_steps(footage_path: str, options: pipeline.ProcessOptions, upto: str
     footage and settings are unchanged), so a cancelled or failed step leaves nothing half-updated."""
     level = STEPS.index(upto)
     result = pipeline.prepare(footage_path, options)
+    if level >= 2:  # a gallery fit will run
+        pipeline.check_gallery(options)
     pipeline.run_tracking(result, options, sub_progress(progress, 0.0, 0.7), should_cancel)
     if level >= 1:
         check_cancel(should_cancel)

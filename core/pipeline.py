@@ -532,15 +532,20 @@ def prepare(footage_path: str | Path, options: ProcessOptions) -> CoreResult:
     return result
 
 
+def check_gallery(options: ProcessOptions) -> None:
+    """Refuse a missing, empty or entry-less gallery before the minutes of tracking, not after them."""
+    if options.gallery_dir and not Gallery.open(options.gallery_dir).entries:
+        raise GalleryError(f"gallery {options.gallery_dir} has no entries to fit")
+
+
 def run_core(footage_path: str | Path, options: ProcessOptions | None = None,
              progress: ProgressFn = no_progress, should_cancel: CancelFn = never_cancel) -> CoreResult:
     """Every core stage in order: footage, tracking, orient + gallery fit, occluders."""
     options = options or ProcessOptions()
     progress(0.0, "Reading footage")
     result = prepare(footage_path, options)
-    if options.gallery_dir and not options.track_only:  # a bad gallery is refused before the minutes of tracking
-        if not Gallery.open(options.gallery_dir).entries:
-            raise GalleryError(f"gallery {options.gallery_dir} has no entries to fit")
+    if not options.track_only:
+        check_gallery(options)
     check_cancel(should_cancel)
     run_tracking(result, options, sub_progress(progress, 0.02, 0.7), should_cancel)
     if options.track_only:

@@ -578,3 +578,18 @@ def test_preview_into_a_relative_folder_of_an_unsaved_file_is_refused(bpy, tmp_p
         bpy.ops.ar_scene.render_preview()
     bpy.context.scene.ar_scene.output_dir = str(tmp_path)
     assert bpy.ops.ar_scene.render_preview.poll()
+
+
+def test_fit_gallery_refuses_a_bad_gallery_before_tracking(bpy, tmp_path, monkeypatch):
+    """The batch command checked the gallery before the minutes of tracking; the UI's steps found it after."""
+    pipeline = import_module(f"{PKG}.core.pipeline")
+
+    def must_not_track(*args, **kwargs):
+        raise AssertionError("tracked before the gallery was checked")
+
+    monkeypatch.setattr(pipeline, "run_tracking", must_not_track)
+    _import(bpy)
+    (tmp_path / "empty").mkdir()
+    bpy.context.scene.ar_scene.gallery_dir = str(tmp_path / "empty")
+    with pytest.raises(RuntimeError, match="no gallery at"):
+        bpy.ops.ar_scene.fit_gallery()
