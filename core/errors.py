@@ -29,6 +29,14 @@ class GallerySizeError(GalleryError):
         self.size_m = size_m
 
 
+class GalleryEntryExistsError(GalleryError):
+    """An add would overwrite an entry; `entry_id` and `name` (the existing one's) let each front end name its remedy."""
+
+    def __init__(self, message: str, entry_id: str, name: str):
+        super().__init__(message)
+        self.entry_id, self.name = entry_id, name
+
+
 class SidecarError(ARSceneError):
     """A phone capture sidecar is malformed or does not match the footage."""
 

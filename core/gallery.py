@@ -36,7 +36,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from . import atomic
-from .errors import GalleryError
+from .errors import GalleryEntryExistsError, GalleryError
 from .gallery_mesh import (SolidGrid, clean_mesh, default_up, make_occluder, metres_per_unit, physics_proxy, read_source,
                            up_rotation)
 from .gallery_render import render_thumbnail
@@ -280,8 +280,8 @@ class Gallery:
             raise GalleryError(f"bad entry id {entry_id!r}: use lowercase letters, digits, '-' and '_'")
         old = self._entries.get(entry_id)
         if old is not None and not replace:
-            raise GalleryError(f"gallery already has an entry {entry_id!r} ({old.name}): pass --replace to rebuild it "
-                               "or choose another --name/--id")
+            raise GalleryEntryExistsError(f"gallery already has an entry {entry_id!r} ({old.name}): pass --replace to "
+                                          "rebuild it or choose another --name/--id", entry_id, old.name)
         symmetry = normalise_symmetry(symmetry)
         rot = up_rotation(up)
         progress(0.0, f"{name}: reading mesh")

@@ -5,7 +5,7 @@ import bpy
 import numpy as np
 
 from ..addon import gallery_browser
-from ..core.errors import ARSceneError, GallerySizeError
+from ..core.errors import ARSceneError, GalleryEntryExistsError, GallerySizeError
 from ..core.gallery import Gallery
 
 
@@ -77,6 +77,10 @@ class AR_SCENE_OT_gallery_add(bpy.types.Operator):
             self.report({"ERROR"}, f"{obj.name} is {exc.size_m:.3g} m across at the scene's Unit Scale ({metres:g}), "
                                    "not a plausible object size: set Real Size to its real largest extent, "
                                    "or correct the Unit Scale")
+            return {"CANCELLED"}
+        except GalleryEntryExistsError as exc:  # core's message names the command line's options too
+            self.report({"ERROR"}, f"The gallery already has an entry {exc.entry_id!r} ({exc.name}): tick Replace to "
+                                   "rebuild it, or give another Name")
             return {"CANCELLED"}
         except ARSceneError as exc:
             self.report({"ERROR"}, str(exc))

@@ -139,8 +139,9 @@ def test_gallery_add_from_blender_objects(bpy, tmp_path):
     assert entry.name == "TestBox"
     assert sorted(entry.extents_m) == pytest.approx(sorted([0.1, 0.05, 0.2]), abs=1e-3)
     assert len(bpy.context.scene.ar_scene_gallery) == 1
-    with pytest.raises(RuntimeError, match="already has an entry"):
+    with pytest.raises(RuntimeError, match="already has an entry 'testbox' .TestBox.: tick Replace") as err:
         bpy.ops.ar_scene.gallery_add(gallery_dir=str(gallery_dir))
+    assert "--" not in str(err.value)  # the operator's own options, not the command line's
 
 
 def test_gallery_add_honours_the_scene_unit_scale(bpy, tmp_path):
