@@ -438,8 +438,9 @@ def _msac_planes(sub, owner, knn, normals, found, sigma0, rng, opts: PlaneOption
     already found (a table top parallel to the floor, walls upright on it). Each plane
     measures its own noise (`_adapt_scale`) and is kept only if it is a peak in point
     density (`_accept`); a plane tilted to every family found so far must also agree with
-    its points' own normals (`_tilted_slab`); a few rejected searches in a row end the search.
-    `owner` is updated in place.
+    its points' own normals (`_tilted_slab`); one that is a slice of a parallel found plane's noise joins that
+    plane (`_noise_of`); a few rejected searches in a row end the search. `owner` and `found` are updated in
+    place.
     """
     out: list[tuple[np.ndarray, float, np.ndarray, float]] = []
     seedable = owner < 0
@@ -454,6 +455,13 @@ def _msac_planes(sub, owner, knn, normals, found, sigma0, rng, opts: PlaneOption
         normal, offset = _msac_hypotheses(sub, free, seeds, knn, families, 3.0 * sigma0, rng)
         normal, offset, inliers, sigma = _adapt_scale(sub, free, normal, offset, sigma0)
         inliers = _accept(sub, free, inliers, normal, offset, sigma, min_points)
+        parent = None if inliers is None else _noise_of(sub, owner, found + out, inliers, normal, offset, sigma)
+        if parent is not None:  # not a surface of its own, nor a failed search: the points are that plane's
+            planes = found if parent < len(found) else out
+            k = parent if parent < len(found) else parent - len(found)
+            planes[k] = _joined(sub, planes[k], inliers, 3.0 * sigma)
+            owner[inliers] = parent
+            continue
         largest = max(found + out, key=lambda f: len(f[2]))[0] if families else None
         slab = inliers is not None and _tilted_slab(normals[inliers], normal, families, largest)
         if slab:  # clutter cut at a slant: not a failed search, the surfaces beside it are still there
@@ -582,13 +590,51 @@ def _accept(sub, free, inliers, normal, offset, sigma, min_points):
     if keep.sum() < 0.6 * len(inliers):
         return None  # mostly strays: a slab through clutter, not a surface
     inliers, pts = inliers[keep], pts[keep]
-    resid = np.abs(sub[free] @ normal + offset)
-    shell = free[(resid >= 3.0 * sigma) & (resid < 6.0 * sigma)]
-    if len(shell):
-        gap, _ = cKDTree(pts).query(sub[shell], k=1, distance_upper_bound=link)
-        if np.isfinite(gap).sum() > 0.5 * len(inliers):
-            return None
+    if _crowded_shell(sub, free, pts, normal, offset, sigma, link) > 0.5 * len(inliers):
+        return None
     return inliers if _is_planar(pts, normal, offset, 3.0 * sigma) else None
+
+
+def _crowded_shell(sub, candidates, pts, normal, offset, sigma, link) -> int:
+    """How many of `candidates` lie in the shell 3-6 sigma off the plane next to its points `pts` (within link):
+    more than half as many as `pts`, and the plane is no peak in point density."""
+    resid = np.abs(sub[candidates] @ normal + offset)
+    shell = candidates[(resid >= 3.0 * sigma) & (resid < 6.0 * sigma)]
+    if not len(shell):
+        return 0
+    gap, _ = cKDTree(pts).query(sub[shell], k=1, distance_upper_bound=link)
+    return int(np.isfinite(gap).sum())
+
+
+#: Planes within this angle of each other count as parallel for `_noise_of`.
+PARALLEL_DEG = 10.0
+
+
+def _noise_of(sub, owner, planes, inliers, normal, offset, sigma) -> int | None:
+    """The found plane (index into `planes`) whose noise an accepted plane is a slice of, or None: a parallel
+    plane whose own points crowd its shell. A noisy wall's points 3-5 cm in front of it made a second 'wall',
+    and a table's under- and overshoots two tilted 'tables' (demo_640d's image-only cloud in the phone's
+    world: 7 planes for 4); a real surface near a parallel one (a mat 1 cm over a floor seen at 1 mm noise)
+    has an empty shell."""
+    pts = sub[inliers]
+    uv = pts @ _plane_basis(normal).T
+    link = 3.0 * float(np.median(cKDTree(uv).query(uv, k=min(5, len(uv)))[0][:, -1]))
+    best, most = None, 0.5 * len(inliers)
+    for i, plane in enumerate(planes):
+        if abs(float(plane[0] @ normal)) > np.cos(np.radians(PARALLEL_DEG)):
+            crowd = _crowded_shell(sub, np.flatnonzero(owner == i), pts, normal, offset, sigma, link)
+            if crowd > most:
+                best, most = i, crowd
+    return best
+
+
+def _joined(sub, plane, inliers, band):
+    """`plane` with a slice of its own noise joined: refitted on both, its band wide enough for both, as `_merge`
+    joins two pieces of one surface."""
+    _, _, own, own_band = plane
+    both = np.concatenate([own, inliers])
+    normal, offset = fit_plane(sub[both])
+    return normal, offset, both, max(own_band, band)
 
 
 def _components(n: int, src: np.ndarray, dst: np.ndarray) -> tuple[int, np.ndarray]:

@@ -299,3 +299,45 @@ def test_view_directions_are_the_mean_lines_of_sight():
     assert np.allclose(dirs[0], [0.0, 0.0, 1.0])  # seen from either side: the two sight lines average to +z
     assert np.allclose(dirs[1], [0.0, 0.0, 1.0])
     assert np.isnan(dirs[2]).all()
+
+
+def _room_with_a_noisy_wall(seed: int) -> np.ndarray:
+    """A floor, a table top and a wall whose points scatter heavy-tailed (60 % at 6 mm, 40 % at 5 cm), as a far
+    wall's triangulated points do."""
+    rng = np.random.default_rng(seed)
+    floor = np.column_stack([rng.uniform(-2, 2, 900), rng.uniform(-2, 2, 900), rng.normal(0, 0.005, 900)])
+    depth = np.where(rng.random(600) < 0.6, rng.normal(0, 0.006, 600), rng.normal(0, 0.05, 600))
+    wall = np.column_stack([rng.uniform(-2, 2, 600), 2.0 + depth, rng.uniform(0.05, 2.5, 600)])
+    table = np.column_stack([rng.uniform(-0.5, 0.5, 250), rng.uniform(-0.5, 0.3, 250),
+                             0.75 + rng.normal(0, 0.004, 250)])
+    return np.concatenate([floor, wall, table])
+
+
+def test_a_slice_of_a_noisy_walls_scatter_joins_the_wall(monkeypatch):
+    """The search over a sparse cloud found the noisy wall, then slices of its scatter a few centimetres in front
+    of and behind it as more 'walls' (seed 4). A plane whose shell is crowded by a parallel found plane's own
+    points is that plane's noise, and its points join that plane."""
+    import core.planes as planes_module
+
+    for seed in range(10):
+        points = _room_with_a_noisy_wall(seed)
+        planes = detect_planes(points)
+        assert sorted(p.label for p in planes) == ["floor", "table", "wall"], seed
+        wall = next(p for p in planes if p.label == "wall")
+        assert abs(abs(wall.normal[1]) - 1.0) < 1e-3 and abs(abs(wall.offset) - 2.0) < 0.01
+    monkeypatch.setattr(planes_module, "_noise_of", lambda *args: None)
+    assert len(detect_planes(_room_with_a_noisy_wall(4))) > 3  # the slices come back as planes
+
+
+def test_a_phone_refined_320px_cloud_keeps_its_table_apart_from_the_noise():
+    """A 320 px orbit's phone-refined cloud (tests/data/clouds: points and directions of sight, phone world, y
+    up): the floor's scatter 22 cm over it, once a 'plane' of its own merged back into the floor, and a diffuse
+    slab under the table top got merged into the table, which then came out as 'other'."""
+    from pathlib import Path
+
+    cloud = np.load(Path(__file__).resolve().parents[1] / "data" / "clouds" / "orbit_320_phone_refined.npz")
+    planes = detect_planes(cloud["points_xyz"].astype(np.float64), view_dirs=cloud["view_dirs"].astype(np.float64))
+    assert sorted(p.label for p in planes) == ["floor", "table", "wall", "wall"]
+    table = next(p for p in planes if p.label == "table")
+    heights = cloud["points_xyz"][table.inlier_indices].astype(np.float64) @ table.normal + table.offset
+    assert np.std(heights) < 0.03
