@@ -59,10 +59,15 @@ def clear_generated(collection: bpy.types.Collection) -> None:
     """Remove the objects this add-on generated in `collection`; leave anything else alone."""
     for obj in list(collection.objects):
         if generated_kind(obj):
-            data = obj.data
-            bpy.data.objects.remove(obj, do_unlink=True)
-            if data is not None and data.users == 0:
-                getattr(bpy.data, _data_collection(data)).remove(data)
+            _remove(obj)
+
+
+def _remove(obj: bpy.types.Object) -> None:
+    """Remove the object, and its data once nothing else uses it (else it stays in the file as an orphan)."""
+    data = obj.data
+    bpy.data.objects.remove(obj, do_unlink=True)
+    if data is not None and data.users == 0:
+        getattr(bpy.data, _data_collection(data)).remove(data)
 
 
 def _data_collection(data) -> str:
@@ -190,10 +195,7 @@ def write_points(scene: bpy.types.Scene, rec: Reconstruction) -> bpy.types.Objec
     coll = generated_collection(scene, "tracking")
     for obj in list(coll.objects):
         if generated_kind(obj) == "points":
-            mesh = obj.data
-            bpy.data.objects.remove(obj, do_unlink=True)
-            if mesh.users == 0:  # the last cloud's mesh would stay in the file as an orphan
-                bpy.data.meshes.remove(mesh)
+            _remove(obj)
     mesh = bpy.data.meshes.new("AR Points")
     n = len(rec.points_xyz)
     mesh.vertices.add(n)

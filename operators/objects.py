@@ -6,7 +6,7 @@ from dataclasses import replace
 import bpy
 import numpy as np
 
-from ..addon import jobs, scene_writer, session
+from ..addon import jobs, session
 from ..core.fit_check import check_pose
 from ..core.fitting import FitOptions, fit_gallery
 
@@ -113,8 +113,7 @@ class AR_SCENE_OT_refit_object(bpy.types.Operator):
         own = new.point_indices[new.point_indices < len(old.point_indices)]
         new.point_indices = old.point_indices[own]
         result.objects[index] = new
-        scene_writer.write_fitted_objects(context.scene, result.objects, result.gallery)
-        jobs.apply_to_scene(context.scene, result)
+        jobs.apply_to_scene(context.scene, result)  # rewrites the fitted objects with the rest
         self.report({"INFO"}, f"{self.entry}: score {new.score:.2f}")
         return {"FINISHED"}
 
