@@ -419,6 +419,12 @@ def fit_gallery(points_xyz, planes: list, gallery: Gallery, cameras: list | None
                     best_total, best_scale, best_second = total, scale, second
             for i, (view, _, obj) in best_second.items():
                 results[i] = _refine_scale(fitter, view, obj, best_scale) if obj.gallery_id is not None else obj
+            # Every object is then posed at the one scale the scene will take: its own free scale only votes
+            # for it (demo_480: a mustard bottle kept its 5 % oversize through the rescale, 7 mm longer).
+            scene = scene_scale_m_per_unit(list(results.values()))
+            for i, (view, _, obj) in best_second.items():
+                if obj.gallery_id is not None:
+                    _pose_at_scale(fitter, view, obj, 1.0 / scene)
     if cameras is not None and moving_observations is not None and len(moving_observations):
         for obj in results.values():
             _flag_moving(obj, fitter, cameras, moving_observations)
@@ -531,23 +537,43 @@ def _rank_at(fit: PlaneFit, units_per_m: float, tau_m: float) -> float:
     return truncated_score(fit.dist_units / units_per_m, tau_m) * fit.coverage
 
 
+def _plane_parameters(fitter: _ClusterFitter, view: _View, obj: FittedObject) -> tuple[float, np.ndarray, float]:
+    """(yaw, t_xy, scale) of a fit on its support plane, read back from its transform (rest frame → plane)."""
+    rest = fitter.models[obj.gallery_id].stable_transforms[obj.stable_pose]
+    plane_from_object = invert_rigid(view.world_from_plane) @ obj.world_from_object
+    scale = float(np.cbrt(np.linalg.det(plane_from_object[:3, :3])))
+    turn = plane_from_object[:3, :3] @ rest[:3, :3].T / scale
+    yaw = float(np.arctan2(turn[1, 0], turn[0, 0]))
+    return yaw, plane_from_object[:2, 3] - scale * (turn @ rest[:3, 3])[:2], scale
+
+
+def _set_fit(view: _View, obj: FittedObject, f: PlaneFit) -> None:
+    obj.world_from_object = view.world_from_plane @ f.plane_from_object
+    obj.score, obj.inlier_ratio, obj.residual_m = f.score, f.inlier_ratio, f.residual_m
+    obj.point_indices = view.idx[f.dist_m < 2.0 * f.noise_tau_m]
+
+
 def _refine_scale(fitter: _ClusterFitter, view: _View, obj: FittedObject, scene_scale: float) -> FittedObject:
     """Free the scale of a fit made at the scene's consensus scale, to report the scale this object implies."""
     model = fitter.models[obj.gallery_id]
     tau = fitter.opts.inlier_m
-    plane_from_object = invert_rigid(view.world_from_plane) @ obj.world_from_object
-    scale = float(np.cbrt(np.linalg.det(plane_from_object[:3, :3])))
     rest = model.stable_transforms[obj.stable_pose]
-    # yaw and position of the current fit, read back from its transform (rest frame → plane frame)
-    turn = plane_from_object[:3, :3] @ rest[:3, :3].T / scale
-    yaw0 = float(np.arctan2(turn[1, 0], turn[0, 0]))
-    t0 = plane_from_object[:2, 3] - scale * (turn @ rest[:3, 3])[:2]
+    yaw0, t0, scale = _plane_parameters(fitter, view, obj)
     fixed = evaluate_fit(model, view.data, obj.stable_pose, yaw0, t0, scale, tau, scene_scale, view.cams_plane)
     yaw, t_xy, s = icp_on_plane(model, view.data, rest, yaw0, t0, scale, True, tau, 10)
     free = evaluate_fit(model, view.data, obj.stable_pose, yaw, t_xy, s, tau, scene_scale, view.cams_plane)
     f = free if free.score > fixed.score else fixed  # both measured at the scene's scale
-    obj.world_from_object = view.world_from_plane @ f.plane_from_object
-    obj.score, obj.inlier_ratio, obj.residual_m = f.score, f.inlier_ratio, f.residual_m
-    obj.point_indices = view.idx[f.dist_m < 2.0 * f.noise_tau_m]
+    _set_fit(view, obj, f)
     obj.scale_m_per_unit = 1.0 / f.scale
     return obj
+
+
+def _pose_at_scale(fitter: _ClusterFitter, view: _View, obj: FittedObject, units_per_m: float) -> None:
+    """Refit an object's yaw and position with its scale held at the scene's `units_per_m`, from its pose."""
+    model = fitter.models[obj.gallery_id]
+    tau = fitter.opts.inlier_m
+    yaw0, t0, _ = _plane_parameters(fitter, view, obj)
+    yaw, t_xy, s = icp_on_plane(model, view.data, model.stable_transforms[obj.stable_pose], yaw0, t0,
+                                units_per_m, False, tau, 10)
+    f = evaluate_fit(model, view.data, obj.stable_pose, yaw, t_xy, s, tau, units_per_m, view.cams_plane)
+    _set_fit(view, obj, f)
