@@ -311,6 +311,7 @@ def detect_planes(points_xyz, options: PlaneOptions | None = None, up=None,
     seeds = [int(r) for r in np.argsort(-region_sizes) if region_sizes[r] >= min_seed]
 
     owner = np.full(len(sub), -1)
+    graph = _Neighbours(len(sub), src, dst)
     found: list[tuple[np.ndarray, float, np.ndarray, float]] = []
     # A region may hold several planes (a 1 cm step can blur into a smooth chain of
     # normals): after each plane taken from it, it is tried again.
@@ -322,7 +323,7 @@ def detect_planes(points_xyz, options: PlaneOptions | None = None, up=None,
         members = np.flatnonzero((region_of == region) & (owner < 0))
         if len(members) < min_seed:
             continue
-        plane = _grow_plane(sub, normals, owner, members, threshold, src, dst, rng, opts, sub_support)
+        plane = _grow_plane(sub, normals, owner, members, threshold, graph, rng, opts, sub_support)
         if plane is not None:
             owner[plane[2]] = len(found)
             found.append(plane)
@@ -393,7 +394,8 @@ def _band(opts: PlaneOptions, rms: np.ndarray, spacing: float, extent: float) ->
     return max(3.0 * sigma, 0.05 * spacing, 1e-9 * extent)
 
 
-def _grow_plane(sub, normals, owner, members, threshold, src, dst, rng, opts: PlaneOptions, min_points: int):
+def _grow_plane(sub, normals, owner, members, threshold, graph: "_Neighbours", rng, opts: PlaneOptions,
+                min_points: int):
     """Fit a region, grow it over free connected points of the band, and accept it only if
     it is a plane at that band: (normal, offset, inliers, band) or None.
 
@@ -410,7 +412,7 @@ def _grow_plane(sub, normals, owner, members, threshold, src, dst, rng, opts: Pl
         for _ in range(3):
             resid = np.abs(sub @ normal + offset)
             facing = np.abs(normals @ normal) > cos_normal
-            grown = _connected_to(free & (resid < band) & facing, inliers, src, dst)
+            grown = graph.connected_to(free & (resid < band) & facing, inliers)
             if len(grown) < 3:
                 break
             converged = len(grown) == len(inliers) and np.array_equal(grown, inliers)
@@ -421,7 +423,7 @@ def _grow_plane(sub, normals, owner, members, threshold, src, dst, rng, opts: Pl
         if len(inliers) < min_points:
             return None
         resid = np.abs(sub @ normal + offset)
-        shell = len(_connected_to(free & (resid < 2.0 * band), inliers, src, dst)) - len(inliers)
+        shell = len(graph.connected_to(free & (resid < 2.0 * band), inliers)) - len(inliers)
         if shell <= 0.25 * len(inliers):
             return (normal, offset, inliers, band) if _is_planar(sub[inliers], normal, offset, band) else None
         band *= 2.0
@@ -642,17 +644,36 @@ def _components(n: int, src: np.ndarray, dst: np.ndarray) -> tuple[int, np.ndarr
     return connected_components(graph, directed=False)
 
 
-def _connected_to(band: np.ndarray, core: np.ndarray, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """Points of `band` linked through k-NN edges inside the band to any point of `core`."""
-    core = core[band[core]]
-    if not len(core):
-        return core
-    nodes = np.flatnonzero(band)
-    local = np.full(len(band), -1)
-    local[nodes] = np.arange(len(nodes))
-    keep = band[src] & band[dst]
-    _, comp = _components(len(nodes), local[src[keep]], local[dst[keep]])
-    return nodes[np.isin(comp, np.unique(comp[local[core]]))]
+class _Neighbours:
+    """The k-NN graph's edges both ways (CSR), for breadth-first growth from a core.
+
+    Growing walks only the region it reaches; labelling the components of the whole band instead cost
+    a pass over every edge per call, most of the detection time on a 300k-point depth cloud.
+    """
+
+    def __init__(self, n: int, src: np.ndarray, dst: np.ndarray):
+        a, b = np.concatenate([src, dst]), np.concatenate([dst, src])
+        order = np.argsort(a, kind="stable")
+        self.indptr = np.searchsorted(a[order], np.arange(n + 1))
+        self.indices = b[order]
+
+    def connected_to(self, band: np.ndarray, core: np.ndarray) -> np.ndarray:
+        """Points of `band` linked through k-NN edges inside the band to any point of `core` (sorted)."""
+        reached = np.zeros(len(band), dtype=bool)
+        slot = np.empty(len(band), dtype=np.int64)
+        frontier = np.unique(core[band[core]])
+        reached[frontier] = True
+        while len(frontier):
+            starts = self.indptr[frontier]
+            counts = self.indptr[frontier + 1] - starts
+            ends = np.cumsum(counts)
+            nb = self.indices[np.repeat(starts - ends + counts, counts) + np.arange(ends[-1])]
+            nb = nb[band[nb] & ~reached[nb]]
+            order = np.arange(len(nb))
+            slot[nb] = order  # one copy of each point reached twice in this step: the one whose slot stuck
+            frontier = nb[slot[nb] == order]
+            reached[frontier] = True
+        return np.flatnonzero(reached)
 
 
 MAX_BULGE = 0.7  # of the band, at the 90th percentile of the quadratic part of a plane's residuals
