@@ -52,6 +52,13 @@ def _positive(text: str) -> float:
     return value
 
 
+def _column(text: str) -> tuple[str, list[str]]:
+    role, sep, names = text.partition("=")
+    if not sep or not role.strip() or not names.strip():
+        raise argparse.ArgumentTypeError(f"{text!r} is not ROLE=NAME[,NAME...] (e.g. accel=ax,ay,az)")
+    return role.strip().lower(), [n.strip() for n in names.split(",")]
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="ar-scene", description="Turn phone footage into an AR-ready Blender scene.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -80,6 +87,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="unit of an IMU log's accelerations (default: from the header, else the magnitudes)")
     p.add_argument("--sidecar-gyro-unit", choices=("rad/s", "deg/s"),
                    help="unit of an IMU log's rotation rates (default: from the header, else the magnitudes)")
+    p.add_argument("--sidecar-column", metavar="ROLE=NAME[,NAME...]", type=_column, action="append",
+                   help="the log's column(s) for a role where its header is not recognised, repeatable: time, "
+                        "accel/gyro/gravity (x,y,z) for an IMU log; time, frame, position (x,y,z), "
+                        "quaternion (x,y,z,w) for a pose log")
 
     t = sub.add_parser("track", help="solve the camera only", description="Track the camera; write report.json, points.ply, scene.blend.")
     t.add_argument("footage")
@@ -187,6 +198,12 @@ def cmd_process(args) -> int:
 
         append_virtual(bpy.context.scene, args.virtual)
     sidecar_options = {k: v for k in _SIDECAR_OPTIONS if (v := getattr(args, f"sidecar_{k}"))}
+    if args.sidecar_column:
+        roles = [role for role, _ in args.sidecar_column]
+        twice = sorted({r for r in roles if roles.count(r) > 1})
+        if twice:
+            raise _UsageError(f"ar-scene process: error: --sidecar-column {', '.join(twice)} given twice")
+        sidecar_options["columns"] = dict(args.sidecar_column)
     if sidecar_options and not args.sidecar:
         raise _UsageError("ar-scene process: error: the --sidecar-* options need --sidecar FILE")
     options = pipeline.ProcessOptions(frames=args.frames, focal_mm=args.focal_mm, gallery_dir=args.gallery,

@@ -137,6 +137,37 @@ def find_vector(table: Table, bases: set[str], what: str, required: bool = True,
     return None
 
 
+def given_columns(table: Table, columns: dict | None, role: str, count: int) -> list[int] | None:
+    """Indices of the `count` columns the user named for `role` (`columns[role]`: a name or a list of names,
+    matched as written or in the normalised spelling), or None when the role was not given."""
+    names = (columns or {}).get(role)
+    if names is None:
+        return None
+    names = [names] if isinstance(names, str) else list(names)
+    if len(names) != count:
+        raise SidecarError(f"{table.path}: the {role} column{'s' if count > 1 else ''} given as "
+                           f"{', '.join(names) or 'nothing'}: name {count} column{'s' if count > 1 else ''}")
+    keys = [k for k, _ in table.column_keys()]
+    out = []
+    for name in names:
+        exact = [i for i, h in enumerate(table.header) if h == name.strip()]
+        loose = [i for i, k in enumerate(keys) if k == normalise_name(name)[0]]
+        found = exact or loose
+        if not found:
+            raise SidecarError(f"{table.path}: no column {name!r} (given for {role}; the header has "
+                               f"{', '.join(table.header)})")
+        out.append(found[0])
+    return out
+
+
+def check_column_roles(path, columns: dict | None, roles: tuple[str, ...]) -> None:
+    """A column role the loader does not know is an error, not silently ignored."""
+    unknown = sorted(set(columns or {}) - set(roles))
+    if unknown:
+        raise SidecarError(f"{path}: unknown column role{'s' if len(unknown) > 1 else ''} {', '.join(unknown)} "
+                           f"(this file takes {', '.join(roles)})")
+
+
 def unit_hint(table: Table, index: int) -> str:
     """The unit a header cell names: in parentheses, or a time suffix such as `timestamp_ns`."""
     key, hint = normalise_name(table.header[index])

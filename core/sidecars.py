@@ -20,8 +20,8 @@ from scipy.spatial.transform import Rotation
 
 from .camera import Intrinsics, opencv_from_blender_cam
 from .errors import SidecarError
-from .sidecar_table import (STANDARD_GRAVITY_M_S2, Table, check_timestamps, find_column, find_vector,
-                            read_table, seconds_per_time_unit, unit_hint)
+from .sidecar_table import (STANDARD_GRAVITY_M_S2, Table, check_column_roles, check_timestamps, find_column,
+                            find_vector, given_columns, read_table, seconds_per_time_unit, unit_hint)
 
 #: OpenCV camera axes from other IMU axes. "ios_device": CoreMotion's portrait device axes (x right,
 #: y to the top edge, z out of the screen) with the back camera's ARKit frame (x toward the Home
@@ -34,6 +34,9 @@ CAM_FROM_IMU = {
 #: "specific_force": at rest the accelerometer reads +g up (Android, ROS). "apple": CoreMotion's raw
 #: accelerometer and gravity read the direction of gravity (−1 g on z lying face up).
 ACCEL_CONVENTIONS = ("specific_force", "apple")
+#: What `columns` may name, per loader: vectors take their x y z (quaternion x y z w) columns in order.
+IMU_COLUMN_ROLES = ("time", "accel", "gyro", "gravity")
+POSE_COLUMN_ROLES = ("time", "frame", "position", "quaternion")
 #: Camera conventions of pose files: ARKit/ARCore/OpenGL/Blender cameras look along −Z with y up.
 POSE_CONVENTIONS = {"arkit": "opengl", "arcore": "opengl", "opengl": "opengl", "blender": "opengl",
                     "opencv": "opencv", "colmap": "opencv"}
@@ -140,11 +143,13 @@ class Capture:
 
 
 def load_imu_csv(path, time_unit: str | None = None, accel_unit: str | None = None, gyro_unit: str | None = None,
-                 accel_convention: str = "specific_force", imu_frame: str = "opencv_camera") -> ImuLog:
+                 accel_convention: str = "specific_force", imu_frame: str = "opencv_camera",
+                 columns: dict | None = None) -> ImuLog:
     """A generic IMU CSV: a timestamp, accelerometer x/y/z, gyroscope x/y/z and optionally gravity x/y/z.
 
     Columns are found by name in their common spellings (accel_x, ax, accelerometerAccelerationX(G), gyro_x,
-    wx, rotationRateX, gravity_x, ...). Units are read from the header (`(g)`, `(deg/s)`, `timestamp_ns`),
+    wx, rotationRateX, gravity_x, ...), or given: `columns` maps the roles time, accel, gyro, gravity to header
+    names (three each for the vectors, x y z). Units are read from the header (`(g)`, `(deg/s)`, `timestamp_ns`),
     given (time_unit 's'|'ms'|'us'|'ns', accel_unit 'g'|'m/s2', gyro_unit 'rad/s'|'deg/s') or detected from
     magnitudes: accelerations near 1 are in g, timestamps by their median step, rates above 40 in deg/s.
     """
@@ -152,11 +157,15 @@ def load_imu_csv(path, time_unit: str | None = None, accel_unit: str | None = No
         raise SidecarError(f"unknown accelerometer convention {accel_convention!r} (use {ACCEL_CONVENTIONS})")
     if imu_frame not in CAM_FROM_IMU:
         raise SidecarError(f"unknown IMU frame {imu_frame!r} (use one of {', '.join(CAM_FROM_IMU)})")
+    check_column_roles(path, columns, IMU_COLUMN_ROLES)
     table = read_table(path)
-    t_col = find_column(table, _TIME_KEYS, "timestamp", contains=("time", "stamp"))
-    a_cols = find_vector(table, _ACCEL_BASES, "accelerometer", contains=("acc",), excludes=("user", "grav"))
-    w_cols = find_vector(table, _GYRO_BASES, "gyroscope", contains=("gyro", "rotationrate", "angular"))
-    g_cols = find_vector(table, _GRAVITY_BASES, "gravity", required=False, contains=("grav",))
+    t_col = _time_column(table, columns)
+    a_cols = given_columns(table, columns, "accel", 3) or find_vector(
+        table, _ACCEL_BASES, "accelerometer", contains=("acc",), excludes=("user", "grav"))
+    w_cols = given_columns(table, columns, "gyro", 3) or find_vector(
+        table, _GYRO_BASES, "gyroscope", contains=("gyro", "rotationrate", "angular"))
+    g_cols = given_columns(table, columns, "gravity", 3) or find_vector(
+        table, _GRAVITY_BASES, "gravity", required=False, contains=("grav",))
 
     raw_t = table.floats(t_col, "timestamp")
     check_timestamps(raw_t, table, t_col)
@@ -176,6 +185,11 @@ def load_imu_csv(path, time_unit: str | None = None, accel_unit: str | None = No
         gravity = -sign * gravity  # stored pointing down
     return ImuLog(timestamps, accel, gyro, gravity, CAM_FROM_IMU[imu_frame].copy(),
                   f"{table.path} (IMU CSV, {imu_frame} axes, {accel_convention})")
+
+
+def _time_column(table: Table, columns: dict | None) -> int:
+    given = given_columns(table, columns, "time", 1)
+    return given[0] if given else find_column(table, _TIME_KEYS, "timestamp", contains=("time", "stamp"))
 
 
 def _accel_factor(values: np.ndarray, path: str, unit: str) -> float:
@@ -205,15 +219,17 @@ def _gyro_factor(values: np.ndarray, path: str, unit: str) -> float:
 
 
 def load_pose_file(path, convention: str | None = None, quat_order: str | None = None,
-                   time_unit: str | None = None) -> PhoneTrack:
+                   time_unit: str | None = None, columns: dict | None = None) -> PhoneTrack:
     """A generic pose CSV or JSON: a timestamp, a camera position and an orientation quaternion per row.
 
     convention: "arkit"/"opengl"/"arcore"/"blender" (camera looks along −Z, y up) or "opencv"/"colmap"; a JSON
     file may name it itself ({"convention": ..., "poses": [...]}). The quaternion order is read from the
     column names (qx, qy, qz, qw in any order) or given as quat_order "xyzw" | "wxyz". JSON records are
     flattened: {"position": [x, y, z]} gives position_x..z, {"orientation": {"x":..}} orientation_x...,
-    a 4×4 "transform" (or "world_from_cam") replaces position + quaternion.
+    a 4×4 "transform" (or "world_from_cam") replaces position + quaternion. `columns` maps the roles time,
+    frame, position (x y z) and quaternion (x y z w) to header names where the file's own are not recognised.
     """
+    check_column_roles(path, columns, POSE_COLUMN_ROLES)
     path = Path(path)
     if path.suffix.lower() == ".json":
         table, file_convention = _json_table(path)
@@ -222,27 +238,32 @@ def load_pose_file(path, convention: str | None = None, quat_order: str | None =
         table = read_table(path)
     if convention is None:
         raise SidecarError(f"{path}: name the camera convention of the poses (arkit/opengl or opencv)")
-    return _track_from_table(table, convention, quat_order, time_unit, f"{path} (pose file, {convention})")
+    return _track_from_table(table, convention, quat_order, time_unit, f"{path} (pose file, {convention})",
+                             columns=columns)
 
 
 def _track_from_table(table: Table, convention: str, quat_order: str | None, time_unit: str | None,
-                      source: str, intrinsics_size: tuple[int, int] | None = None) -> PhoneTrack:
+                      source: str, intrinsics_size: tuple[int, int] | None = None,
+                      columns: dict | None = None) -> PhoneTrack:
     key = POSE_CONVENTIONS.get(convention.lower())
     if key is None:
         raise SidecarError(f"{table.path}: unknown camera convention {convention!r} "
                            f"(use one of {', '.join(POSE_CONVENTIONS)})")
-    t_col = find_column(table, _TIME_KEYS, "timestamp", contains=("time", "stamp"))
+    t_col = _time_column(table, columns)
     raw_t = table.floats(t_col, "timestamp")
     check_timestamps(raw_t, table, t_col)
     timestamps = raw_t * seconds_per_time_unit(raw_t, table.path, time_unit or unit_hint(table, t_col) or None)
-    f_col = find_column(table, _FRAME_KEYS, "frame", required=False)
+    f_given = given_columns(table, columns, "frame", 1)
+    f_col = f_given[0] if f_given else find_column(table, _FRAME_KEYS, "frame", required=False)
     frames = None if f_col is None else table.floats(f_col, "frame number").astype(np.int64)
 
-    poses = _matrix_columns(table)
+    pos_cols = given_columns(table, columns, "position", 3)
+    q_cols = given_columns(table, columns, "quaternion", 4)
+    poses = None if pos_cols or q_cols else _matrix_columns(table)
     if poses is None:
-        pos_cols = find_vector(table, _POSITION_BASES, "position")
+        pos_cols = pos_cols or find_vector(table, _POSITION_BASES, "position")
         position = np.stack([table.floats(i, "position") for i in pos_cols], axis=1)
-        rotation = _quaternions(table, quat_order)
+        rotation = _quaternions(table, quat_order, q_cols)
         poses = np.tile(np.eye(4), (len(timestamps), 1, 1))
         poses[:, :3, :3] = rotation
         poses[:, :3, 3] = position
@@ -259,11 +280,14 @@ def _track_from_table(table: Table, convention: str, quat_order: str | None, tim
     return PhoneTrack(timestamps, poses, intrinsics, frames, source, up)
 
 
-def _quaternions(table: Table, quat_order: str | None) -> np.ndarray:
-    """(N, 3, 3) rotations from quaternion columns, named (qx..qw) or numbered (q0..q3) with `quat_order`."""
+def _quaternions(table: Table, quat_order: str | None, given: list[int] | None = None) -> np.ndarray:
+    """(N, 3, 3) rotations from quaternion columns: `given` (x y z w), named (qx..qw) or numbered (q0..q3)
+    with `quat_order`."""
     names = [k for k, _ in table.column_keys()]
     named = {axis: next((i for i, k in enumerate(names) if k in _QUAT_NAMES[axis]), None) for axis in "xyzw"}
-    if all(v is not None for v in named.values()):
+    if given:
+        cols = given
+    elif all(v is not None for v in named.values()):
         cols = [named[a] for a in "xyzw"]
     else:
         cols = None
@@ -467,6 +491,9 @@ def load_sidecar(path, kind: str | None = None, **options):
     that the detected kind's loader does not take is an error, not silently dropped.
     """
     p = Path(path)
+    roles = set(options.get("columns") or {})
+    if kind is None and roles - {"time"}:
+        kind = "poses" if roles & {"frame", "position", "quaternion"} else "imu"
     if kind is None:
         if p.is_dir():
             kind = "capture"

@@ -206,6 +206,23 @@ def test_pose_sidecar_with_its_convention_named(cli, tmp_path, capsys):
     assert report["scale"]["source"] == "sidecar_poses" and report["sidecar"]["phone_priors"]["prior_frames"] > 30
 
 
+def test_sidecar_columns_named_on_the_command_line(cli, tmp_path, capsys):
+    src = (DATA / "sidecars" / "orbit_320" / "poses.csv").read_text().splitlines()
+    names = {h: f"c{i}" for i, h in enumerate(src[0].split(","))}
+    poses = tmp_path / "renamed.csv"
+    poses.write_text("\n".join([",".join(names.values())] + src[1:]) + "\n")
+    args = ("process", ORBIT, "--sidecar", poses, "--sidecar-convention", "arkit", "--out", tmp_path / "o")
+    assert cli(*args) == 1 and "renamed.csv" in capsys.readouterr().err
+    given = ["--sidecar-column", f"time={names['time']}",
+             "--sidecar-column", "position=" + ",".join(names["pos_" + a] for a in "xyz"),
+             "--sidecar-column", "quaternion=" + ",".join(names["q" + a] for a in "xyzw")]
+    assert cli(*args, *given[:2], *given[:2]) == 2 and "--sidecar-column time given twice" in capsys.readouterr().err
+    assert cli(*args, "--sidecar-column", "time") == 2
+    assert cli(*args, *given) == 0
+    report = json.loads((tmp_path / "o" / "report.json").read_text())
+    assert report["scale"]["source"] == "sidecar_poses"
+
+
 def test_variable_frame_rate_clip_plays_at_its_base_rate(bpy):
     assert bpy.ops.ar_scene.import_footage(filepath=str(DATA / "vfr.mp4")) == {"FINISHED"}
     scene = bpy.context.scene

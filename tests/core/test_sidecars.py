@@ -99,6 +99,38 @@ def test_imu_column_spellings_and_units(tmp_path):
     assert imu.timestamps_s[1] == pytest.approx(1e-5) and imu.gyro_rad_s[0, 0] == pytest.approx(90.0)
 
 
+def test_imu_columns_given_by_name(tmp_path):
+    # a logger with its own names: nothing says which triple is the accelerometer
+    rows = [f"{0.01 * k:.2f},{0.1 * k:.2f},0,0,0,-1.0,0.0,{k}" for k in range(50)]
+    p = _write(tmp_path, "logger.csv", ["clock,s1,s2,s3,s4,s5,s6,n"] + rows)
+    with pytest.raises(SidecarError, match="no timestamp column"):
+        load_imu_csv(p)
+    columns = {"time": "clock", "accel": ["s4", "s5", "s6"], "gyro": ["s1", "s2", "s3"]}
+    imu = load_imu_csv(p, columns=columns)
+    assert imu.timestamps_s[1] == pytest.approx(0.01)
+    assert imu.accel_m_s2[0] == pytest.approx([0.0, -9.80665, 0.0])  # in g, from s5
+    assert imu.gyro_rad_s[3, 0] == pytest.approx(0.3)
+    assert type(load_sidecar(p, columns=columns)).__name__ == "ImuLog"  # the roles say it is an IMU log
+    with pytest.raises(SidecarError, match="logger.csv: no column 'S7' \\(given for gyro"):
+        load_imu_csv(p, columns={**columns, "gyro": ["s1", "s2", "S7"]})
+    with pytest.raises(SidecarError, match="the accel columns given as s4, s5: name 3 columns"):
+        load_imu_csv(p, columns={**columns, "accel": ["s4", "s5"]})
+    with pytest.raises(SidecarError, match="unknown column role quaternion \\(this file takes time, accel"):
+        load_imu_csv(p, columns={**columns, "quaternion": ["s1", "s2", "s3", "n"]})
+
+
+def test_pose_columns_given_by_name(tmp_path):
+    track = load_pose_file(FIXTURE / "poses.csv", convention="arkit")
+    rows = [[t, *m[:3, 3], *_quat_xyzw(m)] for t, m in zip(track.timestamps_s, opencv_from_blender_cam(track.world_from_cam))]
+    p = _write(tmp_path, "odd.csv", ["when,east,north,height,i,j,k,real"] +
+               [",".join(f"{v:.9f}" for v in r) for r in rows])
+    columns = {"time": "when", "position": ["east", "north", "height"], "quaternion": ["i", "j", "k", "real"]}
+    again = load_sidecar(p, convention="arkit", columns=columns)  # the roles say it is a pose file
+    np.testing.assert_allclose(again.world_from_cam, track.world_from_cam, atol=1e-6)
+    with pytest.raises(SidecarError, match="no column 'w'"):
+        load_pose_file(p, convention="arkit", columns={**columns, "quaternion": ["i", "j", "k", "w"]})
+
+
 def test_pose_csv_and_json_agree(tmp_path, truth):
     track = load_pose_file(FIXTURE / "poses.csv", convention="arkit")  # qw first: order read from names
     assert len(track) > 60 and track.world_up is not None
