@@ -7,6 +7,17 @@ import bpy
 class ARSceneSettings(bpy.types.PropertyGroup):
     footage_path: bpy.props.StringProperty(
         name="Footage", subtype="FILE_PATH", description="The imported phone clip or image sequence")
+    sidecar_path: bpy.props.StringProperty(
+        name="Phone Data", subtype="FILE_PATH",
+        description="The phone's own tracking recorded with the clip: its capture folder (Stray Scanner: poses, "
+                    "IMU, LiDAR depth; set by Import Footage), or a pose CSV/JSON or IMU CSV. Its poses refine the "
+                    "solve and set the metric scale, its gravity the up direction")
+    sidecar_convention: bpy.props.EnumProperty(
+        name="Pose Convention", default="AUTO",
+        items=[("AUTO", "From the File", "A JSON pose file names its own; a CSV needs one of the others"),
+               ("arkit", "ARKit / ARCore / OpenGL", "Cameras look along −Z with Y up"),
+               ("opencv", "OpenCV / COLMAP", "Cameras look along +Z with Y down")],
+        description="Camera convention of a pose file's orientations")
     focal_mm: bpy.props.FloatProperty(
         name="Focal Length Prior", default=0.0, min=0.0, soft_max=200.0, unit="CAMERA",
         description="35 mm-equivalent focal length to start the solve from; 0 uses the phone default (26 mm)")

@@ -29,7 +29,10 @@ def options_from_scene(scene: bpy.types.Scene, **overrides) -> pipeline.ProcessO
                                    gallery_dir=bpy.path.abspath(gallery) if gallery else None,
                                    dilation_mm=s.dilation_mm, cache_dir=cache_dir(),
                                    proxy_max_side=prefs.proxy_max_side if prefs else 960,
-                                   threads=prefs.worker_threads if prefs else 0)
+                                   threads=prefs.worker_threads if prefs else 0,
+                                   sidecar=bpy.path.abspath(s.sidecar_path) if s.sidecar_path else None,
+                                   sidecar_options={} if s.sidecar_convention == "AUTO"
+                                   else {"convention": s.sidecar_convention})
     for key, value in overrides.items():
         setattr(opts, key, value)
     return opts

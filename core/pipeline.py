@@ -36,7 +36,8 @@ from .focal_from_planes import square_room_focal
 from .planes import detect_planes
 from .sidecar_align import Alignment, align_to_frames, align_track, angular_speed_from_gyro
 from .sidecar_use import metric_scale_from_phone, refine_with_phone_priors, scale_hint_centres, sidecar_gravity
-from .sidecars import DepthFrames, ImuLog, PhoneTrack, is_capture_folder, load_capture, load_sidecar
+from .sidecars import (DepthFrames, ImuLog, PhoneTrack, check_loader_options, is_capture_folder, load_capture,
+                       load_sidecar)
 from .tracking import TrackOptions, track
 
 
@@ -505,6 +506,10 @@ def prepare(footage_path: str | Path, options: ProcessOptions) -> CoreResult:
     with the prior intrinsics (the footage stage)."""
     t0 = time.perf_counter()
     capture = load_capture(footage_path) if is_capture_folder(footage_path) else None
+    sidecar = options.sidecar
+    if capture is None and sidecar and _holds_video(sidecar, footage_path):
+        check_loader_options(sidecar, "capture", options.sidecar_options)
+        capture, sidecar = load_capture(sidecar), None  # the video's own capture folder: used whole, depth too
     info = open_footage(capture.footage_path if capture else footage_path)
     frame_range = resolve_frame_range(info, options.frames)
     intrinsics = Intrinsics.phone_default(info.width, info.height, options.focal_mm)
@@ -515,8 +520,8 @@ def prepare(footage_path: str | Path, options: ProcessOptions) -> CoreResult:
     if capture is not None:
         result.phone_track, result.imu, result.depth = capture.track, capture.imu, capture.depth
         result.sidecar = {"source": f"capture folder {capture.folder}", "warnings": list(capture.warnings)}
-    if options.sidecar:
-        loaded = load_sidecar(options.sidecar, **options.sidecar_options)
+    if sidecar:
+        loaded = load_sidecar(sidecar, **options.sidecar_options)
         if isinstance(loaded, PhoneTrack):
             result.phone_track = loaded
         elif isinstance(loaded, ImuLog):
@@ -524,12 +529,18 @@ def prepare(footage_path: str | Path, options: ProcessOptions) -> CoreResult:
         else:
             result.phone_track, result.imu = loaded.track, loaded.imu
         kind = "poses" if isinstance(loaded, PhoneTrack) else "IMU" if isinstance(loaded, ImuLog) else "poses and IMU"
-        source = f"sidecar {options.sidecar}"
+        source = f"sidecar {sidecar}"
         if result.sidecar:  # a capture folder's: the report keeps it, and says which of its logs the file replaces
             source = f"{result.sidecar['source']}; {source} (replaces its {kind})"
         result.sidecar = {**(result.sidecar or {}), "source": source}
     result.stages["footage"] = StageStatus("done", seconds=time.perf_counter() - t0)
     return result
+
+
+def _holds_video(sidecar: str | Path, footage_path: str | Path) -> bool:
+    """Whether `sidecar` is the capture folder `footage_path` (its rgb.mp4) came from. Another capture's logs
+    attached to a video (a re-encode, say) are only its poses and IMU, aligned by their timestamps."""
+    return is_capture_folder(sidecar) and (Path(sidecar) / "rgb.mp4").resolve() == Path(footage_path).resolve()
 
 
 def check_gallery(options: ProcessOptions) -> None:

@@ -503,14 +503,19 @@ def load_sidecar(path, kind: str | None = None, **options):
             table = read_table(p)
             has_quat = _quaternion_like(table)
             kind = "poses" if has_quat or _matrix_columns(table) is not None else "imu"
+    return check_loader_options(p, kind, options)(p, **options)
+
+
+def check_loader_options(path, kind: str, options: dict):
+    """The loader of `kind`, once it is clear it takes every one of `options`."""
     loader = {"capture": load_capture, "imu": load_imu_csv, "poses": load_pose_file}.get(kind)
     if loader is None:
-        raise SidecarError(f"{p}: unknown sidecar kind {kind!r} (use one of {', '.join(SIDECAR_KINDS)})")
+        raise SidecarError(f"{path}: unknown sidecar kind {kind!r} (use one of {', '.join(SIDECAR_KINDS)})")
     unused = sorted(set(options) - set(inspect.signature(loader).parameters))
     if unused:
-        raise SidecarError(f"{p} is {_KIND_NAMES[kind]}: its {' or '.join(u.replace('_', ' ') for u in unused)} "
+        raise SidecarError(f"{path} is {_KIND_NAMES[kind]}: its {' or '.join(u.replace('_', ' ') for u in unused)} "
                            "cannot be given")
-    return loader(p, **options)
+    return loader
 
 
 _KIND_NAMES = {"capture": "a capture folder", "imu": "an IMU log", "poses": "a pose file"}

@@ -22,6 +22,10 @@ def draw_footage(layout, context) -> None:
         _numbers(layout, [(bpy.path.basename(s.footage_path), "SEQUENCE"),
                           (f"Frames {scene.frame_start}–{scene.frame_end}, {scene.render.resolution_x}×"
                            f"{scene.render.resolution_y}", "TIME")])
+        col = layout.column(align=True)
+        col.prop(s, "sidecar_path")
+        if s.sidecar_path:
+            col.prop(s, "sidecar_convention", text="")
     else:
         layout.label(text="No footage: import a clip or drop one here", icon="INFO")
 

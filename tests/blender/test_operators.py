@@ -39,6 +39,27 @@ def test_track_then_orient_builds_on_it(bpy):
     assert "planes" in s.status
 
 
+def test_phone_data_from_a_capture_folder_or_a_pose_file(bpy):
+    stray = DATA / "sidecars" / "orbit_320" / "stray"
+    s = bpy.context.scene.ar_scene
+    _import(bpy, stray / "odometry.csv")  # any file of the capture (or its folder) imports the capture
+    assert Path(s.footage_path) == (stray / "rgb.mp4").resolve() and Path(s.sidecar_path) == stray.resolve()
+    assert "phone's capture data" in s.status
+    assert bpy.ops.ar_scene.orient() == {"FINISHED"}
+    assert s.scale_source == "sidecar_poses"
+    _import(bpy)  # another clip: the capture's data would not align with it
+    assert s.sidecar_path == ""
+    s.sidecar_path = str(DATA / "sidecars" / "orbit_320" / "poses.csv")
+    with pytest.raises(RuntimeError, match="name the camera convention"):
+        bpy.ops.ar_scene.orient()
+    s.sidecar_convention = "arkit"
+    assert bpy.ops.ar_scene.orient() == {"FINISHED"}
+    assert s.scale_source == "sidecar_poses"
+    s.sidecar_path = ""
+    assert bpy.ops.ar_scene.orient() == {"FINISHED"}
+    assert s.scale_source != "sidecar_poses"
+
+
 def test_rerun_is_undo_safe_and_keeps_user_objects(bpy):
     _import(bpy)
     bpy.ops.mesh.primitive_cube_add(location=(0.5, 0.25, 2.0))

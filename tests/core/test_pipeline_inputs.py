@@ -4,7 +4,7 @@ from pathlib import Path
 import pytest
 
 from core import pipeline
-from core.errors import FootageError, GalleryError
+from core.errors import FootageError, GalleryError, SidecarError
 from core.footage import open_footage
 from core.gallery import Gallery
 
@@ -43,3 +43,17 @@ def test_a_sidecar_given_with_a_capture_folder_keeps_the_captures_report():
     assert both.sidecar["source"] == f"{capture_only.sidecar['source']}; sidecar {sidecars / 'imu.csv'} (replaces its IMU)"
     assert both.sidecar["warnings"] == capture_only.sidecar["warnings"]
     assert both.imu is not capture_only.imu and both.phone_track is not None
+
+
+def test_a_capture_folder_as_the_sidecar_of_its_own_video_is_the_capture(tmp_path):
+    """The UI imports a capture as its rgb.mp4 with the folder as phone data: that is the whole capture (depth and
+    calibration too); another video's sidecar it is only poses and IMU, aligned by timestamps."""
+    stray = CLIP.parents[2] / "sidecars" / "orbit_320" / "stray"
+    whole = pipeline.prepare(stray, pipeline.ProcessOptions())
+    own = pipeline.prepare(stray / "rgb.mp4", pipeline.ProcessOptions(sidecar=str(stray)))
+    assert own.depth is not None and own.intrinsics_source == "capture" and own.sidecar == whole.sidecar
+    other = pipeline.prepare(CLIP, pipeline.ProcessOptions(sidecar=str(stray)))
+    assert other.depth is None and other.intrinsics_source == "phone_default" and other.phone_track is not None
+    with pytest.raises(SidecarError, match="is a capture folder: its convention cannot be given"):
+        pipeline.prepare(stray / "rgb.mp4", pipeline.ProcessOptions(sidecar=str(stray),
+                                                                    sidecar_options={"convention": "arkit"}))
