@@ -47,6 +47,9 @@ def test_phone_data_from_a_capture_folder_or_a_pose_file(bpy):
     assert "phone's capture data" in s.status
     assert bpy.ops.ar_scene.orient() == {"FINISHED"}
     assert s.scale_source == "sidecar_poses"
+    s.sidecar_path = str(stray / "odometry.csv")  # a file of the capture picked as Phone Data: the capture
+    assert bpy.ops.ar_scene.orient() == {"FINISHED"}
+    assert s.scale_source == "sidecar_poses"
     _import(bpy)  # another clip: the capture's data would not align with it
     assert s.sidecar_path == ""
     s.sidecar_path = str(DATA / "sidecars" / "orbit_320" / "poses.csv")
