@@ -76,6 +76,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "--preview composites (in the scene's metres, Z up, floor at z = 0)")
     p.add_argument("--frames", metavar="A:B", type=_frames, help="only footage frames A..B (1-based)")
     p.add_argument("--focal-mm", metavar="F", type=_positive, help="35 mm-equivalent focal length prior")
+    p.add_argument("--camera-height-m", metavar="H", type=_positive,
+                   help="the camera's height over the floor while filming, for the metric scale when nothing "
+                        "better sets it (a fitted gallery object, the phone's poses); default 1.4")
     p.add_argument("--sidecar", metavar="FILE",
                    help="phone IMU or pose log (CSV/JSON) recorded with the video (capture folders need none)")
     p.add_argument("--sidecar-convention", choices=tuple(POSE_CONVENTIONS),
@@ -206,7 +209,8 @@ def cmd_process(args) -> int:
         sidecar_options["columns"] = dict(args.sidecar_column)
     if sidecar_options and not args.sidecar:
         raise _UsageError("ar-scene process: error: the --sidecar-* options need --sidecar FILE")
-    options = pipeline.ProcessOptions(frames=args.frames, focal_mm=args.focal_mm, gallery_dir=args.gallery,
+    options = pipeline.ProcessOptions(frames=args.frames, focal_mm=args.focal_mm,
+                                      camera_height_m=args.camera_height_m, gallery_dir=args.gallery,
                                       preview=args.preview, simulate=args.simulate, sidecar=args.sidecar,
                                       sidecar_options=sidecar_options)
     with _blender_output_to_stderr():

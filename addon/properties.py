@@ -32,6 +32,10 @@ class ARSceneSettings(bpy.types.PropertyGroup):
         description="Grow fitted-object and unknown-object occluders by this many millimetres (conservative edges)")
     preview_samples: bpy.props.IntProperty(name="Preview Samples", default=4, min=1, soft_max=256,
                                            description="Cycles samples per pixel for the preview render")
+    camera_height_m: bpy.props.FloatProperty(
+        name="Camera Height", default=0.0, min=0.0, soft_max=3.0, unit="LENGTH",
+        description="The camera's height over the floor while filming, for the metric scale when nothing better "
+                    "sets it (a fitted gallery object, the phone's data); 0 uses the 1.4 m default")
     scale_distance_m: bpy.props.FloatProperty(
         name="Distance", default=1.0, min=1e-4, unit="LENGTH",
         description="Real distance between the two selected points, for Set Scale")

@@ -29,6 +29,7 @@ def options_from_scene(scene: bpy.types.Scene, **overrides) -> pipeline.ProcessO
     frames = (s.frame_start, s.frame_end) if s.frame_end else ((s.frame_start, 0) if s.frame_start > 1 else None)
     gallery = s.gallery_dir or next((g.path for g in prefs.galleries if g.path), "") if prefs else s.gallery_dir
     opts = pipeline.ProcessOptions(frames=frames, focal_mm=s.focal_mm or None,
+                                   camera_height_m=s.camera_height_m or None,
                                    gallery_dir=bpy.path.abspath(gallery) if gallery else None,
                                    dilation_mm=s.dilation_mm, cache_dir=cache_dir(),
                                    proxy_max_side=prefs.proxy_max_side if prefs else 960,

@@ -20,7 +20,8 @@ from .planes import Plane, label_planes, plane_height, up_from_planes
 #: Average height of a hand-held phone above the floor, used only when nothing else sets the scale.
 DEFAULT_CAMERA_HEIGHT_M = 1.4
 
-SCALE_SOURCES = ("gallery_object", "user_distance", "plane_size", "sidecar_poses", "default_camera_height")
+SCALE_SOURCES = ("gallery_object", "user_distance", "plane_size", "sidecar_poses", "camera_height",
+                 "default_camera_height")
 
 
 @dataclass
@@ -31,6 +32,7 @@ class ScaleHint:
     point_a, point_b, distance_m: two points in reconstruction units and their true distance.
     plane_index, plane_area_m2: a detected plane (index into `planes`) of known area.
     sidecar_cam_centres_m: (F, 3) metric camera centres from the phone, one per pose.
+    camera_height_m: the cameras' mean height over the floor as the user knows it (the default's place).
     """
 
     gallery_m_per_unit: float | None = None
@@ -40,6 +42,7 @@ class ScaleHint:
     plane_index: int | None = None
     plane_area_m2: float | None = None
     sidecar_cam_centres_m: np.ndarray | None = None
+    camera_height_m: float | None = None
 
 
 @dataclass
@@ -249,9 +252,12 @@ def _scale(hint: ScaleHint | None, planes: list[Plane], poses, up, floor_h, warn
             spread = float(np.sqrt(np.sum((ours - ours.mean(axis=0)) ** 2)))
             if usable(spread, "sidecar poses (the cameras did not move)"):
                 return float(np.sqrt(np.sum((metric - metric.mean(axis=0)) ** 2))) / spread, "sidecar_poses"
+    given = hint.camera_height_m is not None and usable(hint.camera_height_m, "camera height")
     if len(poses):
         height = float(np.mean(poses[:, :3, 3] @ up) - floor_h)
         if height > 1e-12:
+            if given:
+                return float(hint.camera_height_m) / height, "camera_height"
             return DEFAULT_CAMERA_HEIGHT_M / height, "default_camera_height"
         warnings.append("the cameras are not above the floor: scale left at 1 m per unit")
     else:

@@ -7,7 +7,7 @@ job layer then writes Blender data from it on the main thread. Cancelling raises
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -59,6 +59,7 @@ UNKNOWN_MIN_POINTS = 20
 class ProcessOptions:
     frames: tuple[int, int] | None = None  # inclusive, 1-based; None = the whole clip
     focal_mm: float | None = None  # 35 mm-equivalent prior; None = phone default
+    camera_height_m: float | None = None  # the user's camera height over the floor, in place of the 1.4 m default
     gallery_dir: str | None = None
     dilation_mm: float = 0.0  # grow occluders at the silhouette (conservative occlusion)
     cache_dir: str | None = None  # reuse reconstructions keyed by footage and settings
@@ -193,6 +194,8 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
             if squared.applied:
                 detection = detect_planes(rec.points_xyz, should_cancel=should_cancel, view_dirs=rec.view_directions())
     gravity, scale_hint = _sidecar_hints(result, rec, alignment)
+    if options.camera_height_m:
+        scale_hint = replace(scale_hint or ScaleHint(), camera_height_m=options.camera_height_m)
     orientation = orient_scene(rec.points_xyz, list(detection), rec.world_from_cv_cam, scale=scale_hint,
                                gravity=gravity)
     rec = rec.transformed(orientation.new_from_old)

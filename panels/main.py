@@ -47,6 +47,7 @@ def draw_track(layout, context) -> None:
 
 def draw_orient(layout, context) -> None:
     s = context.scene.ar_scene
+    layout.prop(s, "camera_height_m")
     layout.operator("ar_scene.orient", icon="ORIENTATION_GLOBAL")
     if s.planes_found or s.scale_source:
         _numbers(layout, [(f"{s.planes_found} planes", "MESH_PLANE"), (f"Scale from {s.scale_source}", "EMPTY_ARROWS")])

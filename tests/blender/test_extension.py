@@ -42,9 +42,12 @@ def test_cli_help_and_usage_errors(cli, capsys):
 
 def test_process_writes_report_and_blend(bpy, cli, tmp_path):
     out = tmp_path / "out"
-    assert cli("process", ORBIT, "--out", out) == 0
+    assert cli("process", ORBIT, "--camera-height-m", "1.1", "--out", out) == 0
     report = json.loads((out / "report.json").read_text())
     assert report["schema_version"] == 1
+    assert report["scale"]["source"] == "camera_height"
+    heights = [f["world_from_cam"][2][3] for f in report["frames"]]
+    assert np.mean(heights) == pytest.approx(1.1, rel=0.01)  # the given height, not the 1.4 m default
     assert report["footage"]["frame_count"] == 40 and report["footage"]["codec"] == "h264"
     assert [f["frame"] for f in report["frames"]] == list(range(1, 41))
     assert all(f["registered"] for f in report["frames"])

@@ -81,19 +81,25 @@ def test_scale_sources_in_order(scene):
     noisy = true_distance * 1.01
     floor = next(i for i, p in enumerate(planes) if p.label == "floor")
     hint = ScaleHint(gallery_m_per_unit=SCALE, point_a=a, point_b=b, distance_m=noisy,
-                     plane_index=floor, plane_area_m2=16.0, sidecar_cam_centres_m=cams_m[:, :3, 3])
+                     plane_index=floor, plane_area_m2=16.0, sidecar_cam_centres_m=cams_m[:, :3, 3],
+                     camera_height_m=1.1)
     expected = [("gallery_object", 1e-12), ("user_distance", 0.011), ("plane_size", 0.02),
-                ("sidecar_poses", 1e-9)]
+                ("sidecar_poses", 1e-9), ("camera_height", None)]
     for source, tol in expected:
         o = orient_scene(pts, planes, poses, hint)
         assert o.scale_source == source
-        assert abs(o.scale_m_per_unit / SCALE - 1) < tol, (source, o.scale_m_per_unit)
+        if tol is not None:
+            assert abs(o.scale_m_per_unit / SCALE - 1) < tol, (source, o.scale_m_per_unit)
         if source == "gallery_object":
             hint.gallery_m_per_unit = None
         elif source == "user_distance":
             hint.distance_m = None
         elif source == "plane_size":
             hint.plane_index = None
+        elif source == "sidecar_poses":
+            hint.sidecar_cam_centres_m = None
+    new_centres = poses[:, :3, 3] @ o.new_from_old[:3, :3].T + o.new_from_old[:3, 3]
+    assert np.mean(new_centres[:, 2]) == pytest.approx(1.1, rel=0.01)  # the given camera height
     o = orient_scene(pts, planes, poses, ScaleHint())
     assert o.scale_source == "default_camera_height"
     new_centres = poses[:, :3, 3] @ o.new_from_old[:3, :3].T + o.new_from_old[:3, 3]
@@ -103,11 +109,12 @@ def test_scale_sources_in_order(scene):
 def test_bad_hints_fall_through_with_warnings(scene):
     pts, planes, poses, _ = scene
     hint = ScaleHint(gallery_m_per_unit=-1.0, point_a=pts[0], point_b=pts[0], distance_m=2.0,
-                     plane_index=99, plane_area_m2=1.0, sidecar_cam_centres_m=np.zeros((2, 3)))
+                     plane_index=99, plane_area_m2=1.0, sidecar_cam_centres_m=np.zeros((2, 3)),
+                     camera_height_m=float("nan"))
     o = orient_scene(pts, planes, poses, hint)
     assert o.scale_source == "default_camera_height"
     text = " ".join(o.warnings)
-    for word in ("gallery", "coincide", "no plane 99", "sidecar"):
+    for word in ("gallery", "coincide", "no plane 99", "sidecar", "camera height"):
         assert word in text
 
 
