@@ -8,6 +8,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import bpy
+import numpy as np
 
 from ..core import pipeline
 from ..core.sidecars import is_capture_folder
@@ -37,6 +38,9 @@ def options_from_scene(scene: bpy.types.Scene, **overrides) -> pipeline.ProcessO
                                    sidecar=_phone_data(s.sidecar_path),
                                    sidecar_options={} if s.sidecar_convention == "AUTO"
                                    else {"convention": s.sidecar_convention})
+    if s.user_scale_distance_m > 0.0:  # Set Scale: a measured scale, which the gallery is then fitted at
+        pts = np.array(s.user_scale_points, dtype=np.float64)
+        opts.user_distance = (pts[:3], pts[3:], float(s.user_scale_distance_m))
     for key, value in overrides.items():
         setattr(opts, key, value)
     return opts

@@ -45,7 +45,7 @@ from .tracking import TrackOptions, track
 #: Scale sources the gallery is fitted at rather than refining them: the phone's poses are metric to a fraction
 #: of a percent (its IMU measured them; the sidecar benchmark: 0.01–0.6 %), what a free-scale fit implies only to
 #: a few (demo_640d's cracker box 1.7 %, orbit_960d's foam brick 6 %), and a look-alike of another size not at all.
-MEASURED_SCALES = ("sidecar_poses",)
+MEASURED_SCALES = ("user_distance", "sidecar_poses")
 #: One object alone rescaling the scene by more than this is flagged for the user to check.
 LONE_RESCALE_WARNING = 1.5
 #: How far off the oriented scene's metres may be (its scale from the default camera height assumes a phone held
@@ -60,6 +60,8 @@ class ProcessOptions:
     frames: tuple[int, int] | None = None  # inclusive, 1-based; None = the whole clip
     focal_mm: float | None = None  # 35 mm-equivalent prior; None = phone default
     camera_height_m: float | None = None  # the user's camera height over the floor, in place of the 1.4 m default
+    # a known distance (Set Scale): (point a, point b) in the tracker's frame and their distance in metres
+    user_distance: tuple[np.ndarray, np.ndarray, float] | None = None
     gallery_dir: str | None = None
     dilation_mm: float = 0.0  # grow occluders at the silhouette (conservative occlusion)
     cache_dir: str | None = None  # reuse reconstructions keyed by footage and settings
@@ -175,8 +177,8 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
                        should_cancel: CancelFn = never_cancel) -> None:
     """Planes → Z-up metric world → gallery fits; a fitted known-size object sets the final scale.
 
-    The first orientation uses the best scale known without the gallery (the phone's poses, else the
-    default camera height). With the phone's metric scale the gallery is fitted at it; otherwise fits are
+    The first orientation uses the best scale known without the gallery (the user's distance, the phone's
+    poses, else the camera height). With a measured scale (MEASURED_SCALES) the gallery is fitted at it; otherwise fits are
     made with unknown scale in that frame, and the scale they imply is then applied about the origin (which
     lies on the floor, so the floor stays at z = 0).
     """
@@ -196,6 +198,10 @@ def run_orient_and_fit(result: CoreResult, options: ProcessOptions, progress: Pr
     gravity, scale_hint = _sidecar_hints(result, rec, alignment)
     if options.camera_height_m:
         scale_hint = replace(scale_hint or ScaleHint(), camera_height_m=options.camera_height_m)
+    if options.user_distance is not None:
+        a, b = (phone_from_tracked[:3, :3] @ np.asarray(p, dtype=np.float64) + phone_from_tracked[:3, 3]
+                for p in options.user_distance[:2])
+        scale_hint = replace(scale_hint or ScaleHint(), point_a=a, point_b=b, distance_m=options.user_distance[2])
     orientation = orient_scene(rec.points_xyz, list(detection), rec.world_from_cv_cam, scale=scale_hint,
                                gravity=gravity)
     rec = rec.transformed(orientation.new_from_old)

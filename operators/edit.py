@@ -120,7 +120,11 @@ class AR_SCENE_OT_set_scale(bpy.types.Operator):
         if context.active_object is not None and context.active_object.mode == "EDIT":
             bpy.ops.object.mode_set(mode="OBJECT")
         jobs.apply_to_scene(context.scene, result)
-        self.report({"INFO"}, f"Scaled by {factor:.4f}")
+        fitted = sum(o.gallery_id is not None for o in result.objects)
+        # a gallery object has its real size: scaled with the scene it no longer does, until fitted at this scale
+        self.report({"WARNING"} if fitted else {"INFO"}, f"Scaled by {factor:.4f}" + (
+            f"; the {fitted} fitted gallery object(s) were scaled with the scene: Fit Gallery fits them at this "
+            "scale" if fitted else ""))
         return {"FINISHED"}
 
 

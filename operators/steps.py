@@ -37,6 +37,8 @@ class _StepOperator:
         scene = context.scene
         path = bpy.path.abspath(scene.ar_scene.footage_path)
         options = session.options_from_scene(scene)
+        if self.clears_edits:  # oriented afresh: not at the scale of a Set Scale this step drops
+            options.user_distance = None
         step = self.step
         return lambda progress, cancel: jobs.compute_steps(path, options, step, progress, cancel)
 

@@ -44,3 +44,28 @@ def test_focal_length_is_self_calibrated(tracked, truth):
     fx_true = gt["intrinsics"]["fx"]
     assert tracked.reconstruction.intrinsics.fx == pytest.approx(fx_true, rel=0.03)
     assert not any(tracked.reconstruction.intrinsics.distortion_params)  # the renders have no distortion
+
+
+def test_a_known_distance_sets_the_scale_and_the_gallery_is_fitted_at_it(tracked, truth, monkeypatch):
+    """Set Scale's distance is a measured scale: the gallery is fitted at it, not left to rescale the scene."""
+    import copy
+
+    from core import pipeline
+
+    gt, poses = truth
+    rec = tracked.reconstruction
+    a, b = rec.world_from_cv_cam[0, :3, 3], rec.world_from_cv_cam[-1, :3, 3]
+    true_m = float(np.linalg.norm(poses[rec.frames[-1] - 1][:3, 3] - poses[rec.frames[0] - 1][:3, 3]))
+    asked = {}
+
+    def fit_gallery(*args, scale_known, **kwargs):
+        asked["scale_known"] = scale_known
+        return []
+
+    monkeypatch.setattr(pipeline, "fit_gallery", fit_gallery)
+    result = copy.deepcopy(tracked)
+    gallery = str(Path(__file__).resolve().parents[2] / "blend_assets" / "gallery")
+    pipeline.run_orient_and_fit(result, ProcessOptions(gallery_dir=gallery, user_distance=(a, b, true_m)))
+    assert result.orientation["scale"]["source"] == "user_distance" and asked["scale_known"] is True
+    world = result.reconstruction.world_from_cv_cam
+    assert np.linalg.norm(world[-1, :3, 3] - world[0, :3, 3]) == pytest.approx(true_m, rel=1e-6)
