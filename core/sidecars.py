@@ -160,8 +160,7 @@ def load_imu_csv(path, time_unit: str | None = None, accel_unit: str | None = No
     check_column_roles(path, columns, IMU_COLUMN_ROLES)
     table = read_table(path)
     t_col = _time_column(table, columns)
-    a_cols = given_columns(table, columns, "accel", 3) or find_vector(
-        table, _ACCEL_BASES, "accelerometer", contains=("acc",), excludes=("user", "grav"))
+    a_cols = given_columns(table, columns, "accel", 3) or _accel_columns(table)
     w_cols = given_columns(table, columns, "gyro", 3) or find_vector(
         table, _GYRO_BASES, "gyroscope", contains=("gyro", "rotationrate", "angular"))
     g_cols = given_columns(table, columns, "gravity", 3) or find_vector(
@@ -185,6 +184,10 @@ def load_imu_csv(path, time_unit: str | None = None, accel_unit: str | None = No
         gravity = -sign * gravity  # stored pointing down
     return ImuLog(timestamps, accel, gyro, gravity, CAM_FROM_IMU[imu_frame].copy(),
                   f"{table.path} (IMU CSV, {imu_frame} axes, {accel_convention})")
+
+
+def _accel_columns(table: Table, required: bool = True) -> list[int] | None:
+    return find_vector(table, _ACCEL_BASES, "accelerometer", required, contains=("acc",), excludes=("user", "grav"))
 
 
 def _time_column(table: Table, columns: dict | None) -> int:
@@ -487,22 +490,24 @@ SIDECAR_KINDS = ("capture", "imu", "poses")
 def load_sidecar(path, kind: str | None = None, **options):
     """Load whatever `path` is: a capture folder → Capture, an IMU CSV → ImuLog, a pose CSV/JSON → PhoneTrack.
 
-    kind ("capture", "imu", "poses") skips detection; `options` go to the loader (units, conventions); one
-    that the detected kind's loader does not take is an error, not silently dropped.
+    kind ("capture", "imu", "poses") skips detection, else: a folder is a capture, then the column roles given
+    decide, then the file's header. `options` go to the loader (units, conventions); one that the detected
+    kind's loader does not take is an error, not silently dropped.
     """
     p = Path(path)
     roles = set(options.get("columns") or {})
-    if kind is None and roles - {"time"}:
-        kind = "poses" if roles & {"frame", "position", "quaternion"} else "imu"
     if kind is None:
         if p.is_dir():
             kind = "capture"
+        elif roles - {"time"}:
+            kind = "poses" if roles & {"frame", "position", "quaternion"} else "imu"
         elif p.suffix.lower() == ".json":
             kind = "poses"
         else:
             table = read_table(p)
-            has_quat = _quaternion_like(table)
-            kind = "poses" if has_quat or _matrix_columns(table) is not None else "imu"
+            posed = _quaternion_like(table) or _matrix_columns(table) is not None
+            # a pose convention given says poses, unless the header is an IMU log's
+            kind = "poses" if posed or ("convention" in options and _accel_columns(table, False) is None) else "imu"
     return check_loader_options(p, kind, options)(p, **options)
 
 

@@ -164,6 +164,16 @@ def test_load_sidecar_detects_kinds():
     assert type(load_sidecar(FIXTURE / "poses.csv", convention="arkit")).__name__ == "PhoneTrack"
 
 
+def test_load_sidecar_kind_from_a_folder_or_a_pose_convention(tmp_path):
+    """A folder is a capture whatever columns are given (they were read as a CSV: 'Is a directory'); a pose
+    convention makes a header the loaders do not recognise a pose file's (it was 'an IMU log')."""
+    with pytest.raises(SidecarError, match="stray is a capture folder: its columns cannot be given"):
+        load_sidecar(str(FIXTURE / "stray") + "/", columns={"accel": ["a_x", "a_y", "a_z"]})
+    p = _write(tmp_path, "odd.csv", ["when,east,north,height,i,j,k,real", "0.0,0,0,0,0,0,0,1", "0.1,0,0,0,0,0,0,1"])
+    with pytest.raises(SidecarError, match="odd.csv: no timestamp column"):
+        load_sidecar(p, convention="arkit")
+
+
 def test_load_sidecar_refuses_options_the_kind_does_not_take():
     imu = load_sidecar(FIXTURE / "imu.csv", time_unit="ns", gyro_unit="rad/s")
     assert np.allclose(imu.timestamps_s, load_imu_csv(FIXTURE / "imu.csv").timestamps_s)
