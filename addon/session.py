@@ -5,13 +5,10 @@ the on-disk cache, later steps are cheap to redo.
 """
 from __future__ import annotations
 
-from pathlib import Path
-
 import bpy
 import numpy as np
 
 from ..core import pipeline
-from ..core.sidecars import is_capture_folder
 from . import preferences
 
 _results: dict[str, pipeline.CoreResult] = {}
@@ -35,7 +32,7 @@ def options_from_scene(scene: bpy.types.Scene, **overrides) -> pipeline.ProcessO
                                    dilation_mm=s.dilation_mm, cache_dir=cache_dir(),
                                    proxy_max_side=prefs.proxy_max_side if prefs else 960,
                                    threads=prefs.worker_threads if prefs else 0,
-                                   sidecar=_phone_data(s.sidecar_path),
+                                   sidecar=bpy.path.abspath(s.sidecar_path) if s.sidecar_path else None,
                                    sidecar_options={} if s.sidecar_convention == "AUTO"
                                    else {"convention": s.sidecar_convention})
     if s.user_scale_distance_m > 0.0:  # Set Scale: a measured scale, which the gallery is then fitted at
@@ -44,15 +41,6 @@ def options_from_scene(scene: bpy.types.Scene, **overrides) -> pipeline.ProcessO
     for key, value in overrides.items():
         setattr(opts, key, value)
     return opts
-
-
-def _phone_data(path: str) -> str | None:
-    """The Phone Data path as the pipeline takes it: a file picked inside a capture folder means the capture,
-    as it does for Import Footage."""
-    if not path:
-        return None
-    p = Path(bpy.path.abspath(path))
-    return str(p.parent if not is_capture_folder(p) and is_capture_folder(p.parent) else p)
 
 
 def get(scene: bpy.types.Scene) -> pipeline.CoreResult | None:

@@ -36,8 +36,8 @@ from .focal_from_planes import square_room_focal
 from .planes import detect_planes
 from .sidecar_align import Alignment, align_to_frames, align_track, angular_speed_from_gyro
 from .sidecar_use import metric_scale_from_phone, refine_with_phone_priors, scale_hint_centres, sidecar_gravity
-from .sidecars import (DepthFrames, ImuLog, PhoneTrack, check_loader_options, is_capture_folder, load_capture,
-                       load_sidecar)
+from .sidecars import (DepthFrames, ImuLog, PhoneTrack, capture_folder_of, check_loader_options, is_capture_folder,
+                       load_capture, load_sidecar)
 from .tracking import TrackOptions, track
 
 
@@ -515,7 +515,7 @@ def prepare(footage_path: str | Path, options: ProcessOptions) -> CoreResult:
     with the prior intrinsics (the footage stage)."""
     t0 = time.perf_counter()
     capture = load_capture(footage_path) if is_capture_folder(footage_path) else None
-    sidecar = options.sidecar
+    sidecar = options.sidecar and str(capture_folder_of(options.sidecar) or options.sidecar)
     if capture is None and sidecar and _holds_video(sidecar, footage_path):
         check_loader_options(sidecar, "capture", options.sidecar_options)
         capture, sidecar = load_capture(sidecar), None  # the video's own capture folder: used whole, depth too

@@ -389,6 +389,13 @@ def is_capture_folder(path) -> bool:
     return p.is_dir() and (p / "odometry.csv").is_file() and (p / "rgb.mp4").is_file()
 
 
+def capture_folder_of(path) -> Path | None:
+    """The capture folder `path` is or lies in, or None: a file picked in one (its odometry.csv, imu.csv) means
+    the capture, whose logs only its loader reads in the app's conventions."""
+    p = Path(path)
+    return next((f for f in (p, p.parent) if is_capture_folder(f)), None)
+
+
 def load_capture(folder) -> "Capture":
     """Everything in a Stray Scanner folder: rgb.mp4, odometry.csv (ARKit poses), camera_matrix.csv, and when
     present imu.csv (CoreMotion raw: device axes, gravity-direction sign) and depth/ + confidence/ PNGs."""

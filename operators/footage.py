@@ -8,7 +8,7 @@ import bpy
 from ..addon import scene_writer
 from ..core.errors import ARSceneError
 from ..core.footage import open_footage
-from ..core.sidecars import is_capture_folder
+from ..core.sidecars import capture_folder_of
 
 
 class AR_SCENE_OT_import_footage(bpy.types.Operator):
@@ -27,7 +27,7 @@ class AR_SCENE_OT_import_footage(bpy.types.Operator):
 
     def execute(self, context):
         path = Path(bpy.path.abspath(self.filepath))
-        capture = next((p for p in (path, path.parent) if is_capture_folder(p)), None)
+        capture = capture_folder_of(path)
         try:
             info = open_footage(capture / "rgb.mp4" if capture else path)
         except ARSceneError as exc:

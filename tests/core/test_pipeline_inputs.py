@@ -57,3 +57,13 @@ def test_a_capture_folder_as_the_sidecar_of_its_own_video_is_the_capture(tmp_pat
     with pytest.raises(SidecarError, match="is a capture folder: its convention cannot be given"):
         pipeline.prepare(stray / "rgb.mp4", pipeline.ProcessOptions(sidecar=str(stray),
                                                                     sidecar_options={"convention": "arkit"}))
+
+
+def test_a_file_of_a_capture_folder_as_sidecar_is_the_capture():
+    """As the UI reads Phone Data: `--sidecar stray/imu.csv` was loaded as a generic IMU log (specific force, camera
+    axes), not Stray Scanner's CoreMotion one, and turned the scene's up 90 degrees."""
+    stray = CLIP.parents[2] / "sidecars" / "orbit_320" / "stray"
+    imu = pipeline.prepare(CLIP, pipeline.ProcessOptions(sidecar=str(stray / "imu.csv")))
+    assert imu.sidecar == pipeline.prepare(CLIP, pipeline.ProcessOptions(sidecar=str(stray))).sidecar
+    own = pipeline.prepare(stray / "rgb.mp4", pipeline.ProcessOptions(sidecar=str(stray / "odometry.csv")))
+    assert own.depth is not None and own.intrinsics_source == "capture"
