@@ -9,6 +9,7 @@ import bpy
 import numpy as np
 
 from ..core import pipeline
+from ..core.sidecars import capture_folder_of
 from . import preferences
 
 _results: dict[str, pipeline.CoreResult] = {}
@@ -33,14 +34,21 @@ def options_from_scene(scene: bpy.types.Scene, **overrides) -> pipeline.ProcessO
                                    proxy_max_side=prefs.proxy_max_side if prefs else 960,
                                    threads=prefs.worker_threads if prefs else 0,
                                    sidecar=bpy.path.abspath(s.sidecar_path) if s.sidecar_path else None,
-                                   sidecar_options={} if s.sidecar_convention == "AUTO"
-                                   else {"convention": s.sidecar_convention})
+                                   sidecar_options=_phone_data_options(s))
     if s.user_scale_distance_m > 0.0:  # Set Scale: a measured scale, which the gallery is then fitted at
         pts = np.array(s.user_scale_points, dtype=np.float64)
         opts.user_distance = (pts[:3], pts[3:], float(s.user_scale_distance_m))
     for key, value in overrides.items():
         setattr(opts, key, value)
     return opts
+
+
+def _phone_data_options(s) -> dict:
+    """The pose convention, for a pose file only: a capture's poses are in its app's, and the steps would refuse
+    the capture for a convention left set from an earlier file."""
+    if s.sidecar_convention == "AUTO" or capture_folder_of(bpy.path.abspath(s.sidecar_path)):
+        return {}
+    return {"convention": s.sidecar_convention}
 
 
 def get(scene: bpy.types.Scene) -> pipeline.CoreResult | None:

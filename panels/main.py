@@ -6,6 +6,7 @@ from __future__ import annotations
 import bpy
 
 from ..addon import virtual
+from ..core.sidecars import capture_folder_of
 
 
 def _numbers(layout, rows) -> None:
@@ -24,7 +25,7 @@ def draw_footage(layout, context) -> None:
                            f"{scene.render.resolution_y}", "TIME")])
         col = layout.column(align=True)
         col.prop(s, "sidecar_path")
-        if s.sidecar_path:
+        if s.sidecar_path and not capture_folder_of(bpy.path.abspath(s.sidecar_path)):  # a capture's are its app's
             col.prop(s, "sidecar_convention", text="")
     else:
         layout.label(text="No footage: import a clip or drop one here", icon="INFO")

@@ -63,6 +63,20 @@ def test_phone_data_from_a_capture_folder_or_a_pose_file(bpy):
     assert s.scale_source != "sidecar_poses"
 
 
+def test_a_pose_convention_left_set_does_not_refuse_a_capture(bpy):
+    """A pose file's convention, left set, made the steps refuse a capture imported or picked after it ('is a
+    capture folder: its convention cannot be given')."""
+    stray = DATA / "sidecars" / "orbit_320" / "stray"
+    s = bpy.context.scene.ar_scene
+    _import(bpy)
+    s.sidecar_path, s.sidecar_convention = str(DATA / "sidecars" / "orbit_320" / "poses.csv"), "arkit"
+    _import(bpy, stray)
+    _draw_all(bpy)
+    assert bpy.ops.ar_scene.orient() == {"FINISHED"} and s.scale_source == "sidecar_poses"
+    s.sidecar_path = str(stray / "odometry.csv")
+    assert bpy.ops.ar_scene.orient() == {"FINISHED"} and s.scale_source == "sidecar_poses"
+
+
 def test_rerun_is_undo_safe_and_keeps_user_objects(bpy):
     _import(bpy)
     bpy.ops.mesh.primitive_cube_add(location=(0.5, 0.25, 2.0))
