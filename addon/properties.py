@@ -3,12 +3,17 @@ from __future__ import annotations
 
 import bpy
 
+#: For the paths the steps resolve with bpy.path.abspath: Blender 4.5+ shows a "//" path in red unless its
+#: property declares it takes one (4.2 has no such option).
+_RELATIVE = ({"ANIMATABLE", "PATH_SUPPORTS_BLEND_RELATIVE"}
+             if "is_path_supports_blend_relative" in bpy.types.Property.bl_rna.properties else {"ANIMATABLE"})
+
 
 class ARSceneSettings(bpy.types.PropertyGroup):
     footage_path: bpy.props.StringProperty(
-        name="Footage", subtype="FILE_PATH", description="The imported phone clip or image sequence")
+        name="Footage", subtype="FILE_PATH", options=_RELATIVE, description="The imported phone clip or image sequence")
     sidecar_path: bpy.props.StringProperty(
-        name="Phone Data", subtype="FILE_PATH",
+        name="Phone Data", subtype="FILE_PATH", options=_RELATIVE,
         description="The phone's own tracking recorded with the clip: its capture folder (Stray Scanner: poses, "
                     "IMU, LiDAR depth; set by Import Footage), or a pose CSV/JSON or IMU CSV. Its poses refine the "
                     "solve and set the metric scale, its gravity the up direction")
@@ -25,7 +30,7 @@ class ARSceneSettings(bpy.types.PropertyGroup):
                                        description="First footage frame to track (1 = first frame)")
     frame_end: bpy.props.IntProperty(name="End", default=0, min=0,
                                      description="Last footage frame to track; 0 tracks to the end")
-    gallery_dir: bpy.props.StringProperty(name="Gallery", subtype="DIR_PATH",
+    gallery_dir: bpy.props.StringProperty(name="Gallery", subtype="DIR_PATH", options=_RELATIVE,
                                           description="Scan gallery folder used by Gallery Fit")
     dilation_mm: bpy.props.FloatProperty(
         name="Occluder Dilation", default=0.0, min=0.0, soft_max=20.0, precision=1,
@@ -39,7 +44,7 @@ class ARSceneSettings(bpy.types.PropertyGroup):
     scale_distance_m: bpy.props.FloatProperty(
         name="Distance", default=1.0, min=1e-4, unit="LENGTH",
         description="Real distance between the two selected points, for Set Scale")
-    output_dir: bpy.props.StringProperty(name="Output", subtype="DIR_PATH", default="//ar_scene",
+    output_dir: bpy.props.StringProperty(name="Output", subtype="DIR_PATH", default="//ar_scene", options=_RELATIVE,
                                          description="Folder for Render Preview's preview.mp4 (relative to the saved .blend)")
     # State written by the jobs (read-only in the UI).
     status: bpy.props.StringProperty(name="Status", default="", description="Result of the last step")

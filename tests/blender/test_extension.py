@@ -137,6 +137,14 @@ def test_import_footage_operator_sets_up_the_scene(bpy):
     assert scene.ar_scene.footage_path.endswith("portrait_rot90.mov")
 
 
+def test_scene_paths_take_blend_relative_paths(bpy):
+    """The steps resolve "//" paths (bpy.path.abspath), and Output's default is one; Blender 4.5+ shows such a
+    path in red, and warns when one is assigned, unless its property says it takes them."""
+    props = bpy.context.scene.ar_scene.bl_rna.properties
+    for name in ("footage_path", "sidecar_path", "gallery_dir", "output_dir"):
+        assert props[name].is_path_supports_blend_relative, name
+
+
 def test_import_bad_footage_changes_nothing(bpy):
     before = (len(bpy.data.movieclips), len(bpy.data.objects))
     with pytest.raises(RuntimeError, match="not a video"):
