@@ -299,7 +299,8 @@ def _quaternions(table: Table, quat_order: str | None, given: list[int] | None =
             if all(i is not None for i in idx):
                 if quat_order not in ("xyzw", "wxyz"):
                     raise SidecarError(f"{table.path}: quaternion columns {', '.join(table.header[i] for i in idx)} "
-                                       f"do not say their order; give quat_order 'xyzw' or 'wxyz'")
+                                       f"do not say their order: give them as the quaternion columns in x, y, z, w order "
+                                       "(or quat_order 'xyzw' or 'wxyz')")
                 cols = idx if quat_order == "xyzw" else idx[1:] + idx[:1]
                 break
         if cols is None:

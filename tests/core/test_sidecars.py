@@ -144,10 +144,12 @@ def test_pose_csv_and_json_agree(tmp_path, truth):
     # the same poses written as OpenCV cameras with numbered quaternions need the order named
     cv = [[t, *m[:3, 3], _quat_xyzw(m)[3], *_quat_xyzw(m)[:3]] for t, m in zip(track.timestamps_s, track.world_from_cam)]
     p = _write(tmp_path, "cv.csv", ["t,x,y,z,q0,q1,q2,q3"] + [",".join(f"{v:.9f}" for v in r) for r in cv])
-    with pytest.raises(SidecarError, match="quat_order"):
-        load_pose_file(p, convention="opencv")
+    with pytest.raises(SidecarError, match="give them as the quaternion columns in x, y, z, w order"):
+        load_pose_file(p, convention="opencv")  # the command line and the UI take no quat_order: say what they take
     cv_track = load_pose_file(p, convention="opencv", quat_order="wxyz")
     np.testing.assert_allclose(cv_track.world_from_cam, track.world_from_cam, atol=1e-6)
+    given = load_pose_file(p, convention="opencv", columns={"quaternion": ["q1", "q2", "q3", "q0"]})
+    np.testing.assert_allclose(given.world_from_cam, cv_track.world_from_cam)
     with pytest.raises(SidecarError, match="convention"):
         load_pose_file(p, quat_order="wxyz")
 
