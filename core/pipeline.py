@@ -36,8 +36,8 @@ from .focal_from_planes import square_room_focal
 from .planes import detect_planes
 from .sidecar_align import Alignment, align_to_frames, align_track, angular_speed_from_gyro
 from .sidecar_use import metric_scale_from_phone, refine_with_phone_priors, scale_hint_centres, sidecar_gravity
-from .sidecars import (DepthFrames, ImuLog, PhoneTrack, capture_folder_of, check_loader_options, is_capture_folder,
-                       load_capture, load_sidecar)
+from .sidecars import (DepthFrames, ImuLog, PhoneTrack, capture_folder_of, check_loader_options, load_capture,
+                       load_sidecar)
 from .tracking import TrackOptions, track
 
 
@@ -514,11 +514,12 @@ def prepare(footage_path: str | Path, options: ProcessOptions) -> CoreResult:
     """Probe the footage (a phone capture folder's video and sidecars too) and start a result
     with the prior intrinsics (the footage stage)."""
     t0 = time.perf_counter()
-    capture = load_capture(footage_path) if is_capture_folder(footage_path) else None
+    folder = capture_folder_of(footage_path)  # a capture's folder, or its rgb.mp4 as Import Footage takes it
     sidecar = options.sidecar and str(capture_folder_of(options.sidecar) or options.sidecar)
-    if capture is None and sidecar and _holds_video(sidecar, footage_path):
+    if folder is not None and sidecar and Path(sidecar).resolve() == folder.resolve():
         check_loader_options(sidecar, "capture", options.sidecar_options)
-        capture, sidecar = load_capture(sidecar), None  # the video's own capture folder: used whole, depth too
+        sidecar = None  # the footage's own capture, used whole (depth, calibration) as the footage's
+    capture = load_capture(folder) if folder else None
     info = open_footage(capture.footage_path if capture else footage_path)
     frame_range = resolve_frame_range(info, options.frames)
     intrinsics = Intrinsics.phone_default(info.width, info.height, options.focal_mm)
@@ -544,12 +545,6 @@ def prepare(footage_path: str | Path, options: ProcessOptions) -> CoreResult:
         result.sidecar = {**(result.sidecar or {}), "source": source}
     result.stages["footage"] = StageStatus("done", seconds=time.perf_counter() - t0)
     return result
-
-
-def _holds_video(sidecar: str | Path, footage_path: str | Path) -> bool:
-    """Whether `sidecar` is the capture folder `footage_path` (its rgb.mp4) came from. Another capture's logs
-    attached to a video (a re-encode, say) are only its poses and IMU, aligned by their timestamps."""
-    return is_capture_folder(sidecar) and (Path(sidecar) / "rgb.mp4").resolve() == Path(footage_path).resolve()
 
 
 def check_gallery(options: ProcessOptions) -> None:

@@ -20,6 +20,7 @@ from scipy.spatial.transform import Rotation
 
 from .camera import Intrinsics, opencv_from_blender_cam
 from .errors import SidecarError
+from .footage import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS
 from .sidecar_table import (STANDARD_GRAVITY_M_S2, Table, check_column_roles, check_timestamps, find_column,
                             find_vector, given_columns, read_table, seconds_per_time_unit, unit_hint)
 
@@ -391,10 +392,14 @@ def is_capture_folder(path) -> bool:
 
 
 def capture_folder_of(path) -> Path | None:
-    """The capture folder `path` is or lies in, or None: a file picked in one (its odometry.csv, imu.csv) means
-    the capture, whose logs only its loader reads in the app's conventions."""
+    """The capture folder `path` is or lies in, or None: a file picked in one (its rgb.mp4, odometry.csv,
+    imu.csv) means the capture, whose logs only its loader reads in the app's conventions. Another video or
+    image kept there is footage of its own."""
     p = Path(path)
-    return next((f for f in (p, p.parent) if is_capture_folder(f)), None)
+    if is_capture_folder(p):
+        return p
+    own = p.name == "rgb.mp4" or p.suffix.lower() not in VIDEO_EXTENSIONS + IMAGE_EXTENSIONS
+    return p.parent if own and is_capture_folder(p.parent) else None
 
 
 def load_capture(folder) -> "Capture":

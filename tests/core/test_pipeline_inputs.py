@@ -52,6 +52,8 @@ def test_a_capture_folder_as_the_sidecar_of_its_own_video_is_the_capture(tmp_pat
     whole = pipeline.prepare(stray, pipeline.ProcessOptions())
     own = pipeline.prepare(stray / "rgb.mp4", pipeline.ProcessOptions(sidecar=str(stray)))
     assert own.depth is not None and own.intrinsics_source == "capture" and own.sidecar == whole.sidecar
+    alone = pipeline.prepare(stray / "rgb.mp4", pipeline.ProcessOptions())  # its video: the capture, as in the UI
+    assert alone.depth is not None and alone.sidecar == whole.sidecar
     other = pipeline.prepare(CLIP, pipeline.ProcessOptions(sidecar=str(stray)))
     assert other.depth is None and other.intrinsics_source == "phone_default" and other.phone_track is not None
     with pytest.raises(SidecarError, match="is a capture folder: its convention cannot be given"):

@@ -17,8 +17,8 @@ import pytest
 
 from core.camera import opencv_from_blender_cam
 from core.errors import SidecarError
-from core.sidecars import (CAM_FROM_IMU, is_capture_folder, load_capture, load_imu_csv, load_pose_file,
-                           load_sidecar)
+from core.sidecars import (CAM_FROM_IMU, capture_folder_of, is_capture_folder, load_capture, load_imu_csv,
+                           load_pose_file, load_sidecar)
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 FIXTURE = DATA / "sidecars" / "orbit_320"
@@ -256,3 +256,14 @@ def test_bad_capture_folders(tmp_path, monkeypatch):
     assert not is_capture_folder(folder)
     with pytest.raises(SidecarError, match="not a capture folder"):
         load_capture(folder)
+
+
+def test_the_capture_a_path_means(tmp_path):
+    stray = FIXTURE / "stray"
+    for path in (stray, stray / "rgb.mp4", stray / "odometry.csv", stray / "imu.csv"):
+        assert capture_folder_of(path) == stray
+    other = _copy_stray(tmp_path)
+    shutil.copy(other / "rgb.mp4", other / "edited.mp4")
+    # another video kept in the folder is footage of its own; a depth map is no capture's file at all
+    assert capture_folder_of(other / "edited.mp4") is None and capture_folder_of(other / "depth" / "000000.png") is None
+    assert capture_folder_of(FIXTURE / "poses.csv") is None
