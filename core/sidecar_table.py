@@ -157,6 +157,8 @@ def given_columns(table: Table, columns: dict | None, role: str, count: int) -> 
             raise SidecarError(f"{table.path}: no column {name!r} (given for {role}; the header has "
                                f"{', '.join(table.header)})")
         out.append(found[0])
+    if len(set(out)) < len(out):
+        raise SidecarError(f"{table.path}: the {role} columns given as {', '.join(names)} name one column twice")
     return out
 
 

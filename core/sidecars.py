@@ -259,7 +259,7 @@ def _track_from_table(table: Table, convention: str, quat_order: str | None, tim
     timestamps = raw_t * seconds_per_time_unit(raw_t, table.path, time_unit or unit_hint(table, t_col) or None)
     f_given = given_columns(table, columns, "frame", 1)
     f_col = f_given[0] if f_given else find_column(table, _FRAME_KEYS, "frame", required=False)
-    frames = None if f_col is None else table.floats(f_col, "frame number").astype(np.int64)
+    frames = None if f_col is None else _frame_numbers(table, f_col)
 
     pos_cols = given_columns(table, columns, "position", 3)
     q_cols = given_columns(table, columns, "quaternion", 4)
@@ -282,6 +282,15 @@ def _track_from_table(table: Table, convention: str, quat_order: str | None, tim
         intrinsics = [Intrinsics(*vals, w, h) for vals in zip(fx, fy, cx, cy)]
     up = np.array([0.0, 1.0, 0.0]) if convention.lower() in ("arkit", "arcore") else None
     return PhoneTrack(timestamps, poses, intrinsics, frames, source, up)
+
+
+def _frame_numbers(table: Table, col: int) -> np.ndarray:
+    values = table.floats(col, "frame number")
+    bad = np.flatnonzero(values != np.round(values))
+    if len(bad):
+        raise SidecarError(f"{table.path}, {table.row_word} {table.lines[bad[0]]}: frame number "
+                           f"({table.header[col]!r}) is {values[bad[0]]:g}, not a whole number")
+    return values.astype(np.int64)
 
 
 def _quaternions(table: Table, quat_order: str | None, given: list[int] | None = None) -> np.ndarray:

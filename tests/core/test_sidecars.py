@@ -115,6 +115,8 @@ def test_imu_columns_given_by_name(tmp_path):
         load_imu_csv(p, columns={**columns, "gyro": ["s1", "s2", "S7"]})
     with pytest.raises(SidecarError, match="the accel columns given as s4, s5: name 3 columns"):
         load_imu_csv(p, columns={**columns, "accel": ["s4", "s5"]})
+    with pytest.raises(SidecarError, match="the accel columns given as s4, s4, s6 name one column twice"):
+        load_imu_csv(p, columns={**columns, "accel": ["s4", "s4", "s6"]})
     with pytest.raises(SidecarError, match="unknown column role quaternion \\(this file takes time, accel"):
         load_imu_csv(p, columns={**columns, "quaternion": ["s1", "s2", "s3", "n"]})
 
@@ -129,6 +131,9 @@ def test_pose_columns_given_by_name(tmp_path):
     np.testing.assert_allclose(again.world_from_cam, track.world_from_cam, atol=1e-6)
     with pytest.raises(SidecarError, match="no column 'w'"):
         load_pose_file(p, convention="arkit", columns={**columns, "quaternion": ["i", "j", "k", "w"]})
+    # a clock given as the frame column: the frame numbers must be whole
+    with pytest.raises(SidecarError, match=r"odd.csv, line 2: frame number \('when'\) is [0-9.]+, not a whole number"):
+        load_pose_file(p, convention="arkit", columns={**columns, "frame": "when"})
 
 
 def test_pose_csv_and_json_agree(tmp_path, truth):
