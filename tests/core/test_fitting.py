@@ -178,7 +178,10 @@ def test_unknown_scale_recovers_the_scene_scale(gallery):
         f = by_id[model.entry.id]
         assert f.scale_m_per_unit == pytest.approx(1 / units, rel=0.05)  # a flat banana pins its scale less
         _assert_pose(model, f, truth, units, trans_m=0.006)
-    assert scene_scale_m_per_unit(fits) == pytest.approx(1 / units, rel=0.02)
+    scene = scene_scale_m_per_unit(fits)
+    assert scene == pytest.approx(1 / units, rel=0.02)
+    for f in fits:  # every object at the scene's one scale, so the rescale makes each its real size
+        assert np.cbrt(np.linalg.det(f.world_from_object[:3, :3])) * scene == pytest.approx(1.0, rel=1e-9)
 
 
 def test_a_look_alike_of_another_size_is_not_fitted_outside_the_scale_range(gallery):
