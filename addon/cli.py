@@ -13,9 +13,9 @@ import sys
 from pathlib import Path
 
 from ..core import pipeline
-from ..core.errors import ARSceneError, Cancelled
+from ..core.errors import ARSceneError, Cancelled, SidecarError
 from ..core.gallery_mesh import UNITS_M
-from ..core.sidecar_table import TIME_UNITS
+from ..core.sidecar_table import TIME_UNITS, parse_column, parse_columns
 from ..core.sidecars import POSE_CONVENTIONS
 
 
@@ -52,11 +52,12 @@ def _positive(text: str) -> float:
     return value
 
 
-def _column(text: str) -> tuple[str, list[str]]:
-    role, sep, names = text.partition("=")
-    if not sep or not role.strip() or not names.strip():
-        raise argparse.ArgumentTypeError(f"{text!r} is not ROLE=NAME[,NAME...] (e.g. accel=ax,ay,az)")
-    return role.strip().lower(), [n.strip() for n in names.split(",")]
+def _column(text: str) -> str:
+    try:
+        parse_column(text)
+    except SidecarError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -202,11 +203,10 @@ def cmd_process(args) -> int:
         append_virtual(bpy.context.scene, args.virtual)
     sidecar_options = {k: v for k in _SIDECAR_OPTIONS if (v := getattr(args, f"sidecar_{k}"))}
     if args.sidecar_column:
-        roles = [role for role, _ in args.sidecar_column]
-        twice = sorted({r for r in roles if roles.count(r) > 1})
-        if twice:
-            raise _UsageError(f"ar-scene process: error: --sidecar-column {', '.join(twice)} given twice")
-        sidecar_options["columns"] = dict(args.sidecar_column)
+        try:
+            sidecar_options["columns"] = parse_columns(args.sidecar_column)
+        except SidecarError as exc:
+            raise _UsageError(f"ar-scene process: error: --sidecar-column: {exc}") from None
     if sidecar_options and not args.sidecar:
         raise _UsageError("ar-scene process: error: the --sidecar-* options need --sidecar FILE")
     options = pipeline.ProcessOptions(frames=args.frames, focal_mm=args.focal_mm,

@@ -23,6 +23,11 @@ class ARSceneSettings(bpy.types.PropertyGroup):
                ("arkit", "ARKit / ARCore / OpenGL", "Cameras look along −Z with Y up"),
                ("opencv", "OpenCV / COLMAP", "Cameras look along +Z with Y down")],
         description="Camera convention of a pose file's orientations")
+    sidecar_columns: bpy.props.StringProperty(
+        name="Columns", default="",
+        description="Only for a log whose header names its columns in a way not recognised: ROLE=NAME[,NAME...] "
+                    "separated by ';', e.g. 'time=clock; accel=s4,s5,s6'. Roles: time, accel, gyro, gravity "
+                    "(x,y,z) for an IMU log; time, frame, position (x,y,z), quaternion (x,y,z,w) for a pose file")
     focal_mm: bpy.props.FloatProperty(
         name="Focal Length Prior", default=0.0, min=0.0, soft_max=200.0, unit="CAMERA",
         description="35 mm-equivalent focal length to start the solve from; 0 uses the phone default (26 mm)")

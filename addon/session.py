@@ -9,6 +9,7 @@ import bpy
 import numpy as np
 
 from ..core import pipeline
+from ..core.sidecar_table import parse_columns
 from ..core.sidecars import capture_folder_of
 from . import preferences
 
@@ -44,11 +45,15 @@ def options_from_scene(scene: bpy.types.Scene, **overrides) -> pipeline.ProcessO
 
 
 def _phone_data_options(s) -> dict:
-    """The pose convention, for a pose file only: a capture's poses are in its app's, and the steps would refuse
-    the capture for a convention left set from an earlier file."""
-    if s.sidecar_convention == "AUTO" or capture_folder_of(bpy.path.abspath(s.sidecar_path)):
+    """The pose convention and column names, for a log file only: a capture's are its app's, and the steps would
+    refuse the capture for a convention left set from an earlier file."""
+    if capture_folder_of(bpy.path.abspath(s.sidecar_path)):
         return {}
-    return {"convention": s.sidecar_convention}
+    options = {} if s.sidecar_convention == "AUTO" else {"convention": s.sidecar_convention}
+    items = [item for item in s.sidecar_columns.split(";") if item.strip()]
+    if items:
+        options["columns"] = parse_columns(items)
+    return options
 
 
 def get(scene: bpy.types.Scene) -> pipeline.CoreResult | None:

@@ -137,6 +137,24 @@ def find_vector(table: Table, bases: set[str], what: str, required: bool = True,
     return None
 
 
+def parse_column(text: str) -> tuple[str, list[str]]:
+    """('accel', ['ax', 'ay', 'az']) from 'accel=ax,ay,az': one role of a log's `columns`."""
+    role, sep, names = text.partition("=")
+    if not sep or not role.strip() or not names.strip():
+        raise SidecarError(f"{text.strip()!r} is not ROLE=NAME[,NAME...] (e.g. accel=ax,ay,az)")
+    return role.strip().lower(), [n.strip() for n in names.split(",")]
+
+
+def parse_columns(items: list[str]) -> dict[str, list[str]]:
+    """A log's `columns` from its roles (each 'ROLE=NAME[,NAME...]'); a role given twice is an error."""
+    pairs = [parse_column(item) for item in items]
+    roles = [role for role, _ in pairs]
+    twice = sorted({r for r in roles if roles.count(r) > 1})
+    if twice:
+        raise SidecarError(f"column role {', '.join(twice)} given twice")
+    return dict(pairs)
+
+
 def given_columns(table: Table, columns: dict | None, role: str, count: int) -> list[int] | None:
     """Indices of the `count` columns the user named for `role` (`columns[role]`: a name or a list of names,
     matched as written or in the normalised spelling), or None when the role was not given."""

@@ -75,7 +75,11 @@ class _StepOperator:
         return {"FINISHED"}
 
     def invoke(self, context, event):
-        job = BackgroundJob(self._job(context), name=f"ar_scene.{self.step}")
+        try:
+            work = self._job(context)
+        except ARSceneError as exc:  # settings that cannot be used (Phone Data columns), before any work
+            return self._fail(context, exc)
+        job = BackgroundJob(work, name=f"ar_scene.{self.step}")
         self._driver = ModalDriver(job, context.window_manager, context.window, context.workspace)
         context.window_manager.modal_handler_add(self)
         return {"RUNNING_MODAL"}

@@ -227,7 +227,7 @@ def test_sidecar_columns_named_on_the_command_line(cli, tmp_path, capsys):
     given = ["--sidecar-column", f"time={names['time']}",
              "--sidecar-column", "position=" + ",".join(names["pos_" + a] for a in "xyz"),
              "--sidecar-column", "quaternion=" + ",".join(names["q" + a] for a in "xyzw")]
-    assert cli(*args, *given[:2], *given[:2]) == 2 and "--sidecar-column time given twice" in capsys.readouterr().err
+    assert cli(*args, *given[:2], *given[:2]) == 2 and "--sidecar-column: column role time given twice" in capsys.readouterr().err
     assert cli(*args, "--sidecar-column", "time") == 2
     assert cli(*args, *given) == 0
     report = json.loads((tmp_path / "o" / "report.json").read_text())

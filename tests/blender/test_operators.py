@@ -58,6 +58,16 @@ def test_phone_data_from_a_capture_folder_or_a_pose_file(bpy):
     s.sidecar_convention = "arkit"
     assert bpy.ops.ar_scene.orient() == {"FINISHED"}
     assert s.scale_source == "sidecar_poses"
+    s.sidecar_columns = "time"  # not ROLE=NAMES
+    with pytest.raises(RuntimeError, match="'time' is not ROLE=NAME"):
+        bpy.ops.ar_scene.orient()
+    s.sidecar_columns = "time=nope"
+    with pytest.raises(RuntimeError, match="no column 'nope'"):
+        bpy.ops.ar_scene.orient()
+    s.sidecar_columns = "time=time; position=pos_x,pos_y,pos_z"  # the file's own names, given
+    assert bpy.ops.ar_scene.orient() == {"FINISHED"}
+    assert s.scale_source == "sidecar_poses"
+    s.sidecar_columns = ""
     s.sidecar_path = ""
     assert bpy.ops.ar_scene.orient() == {"FINISHED"}
     assert s.scale_source != "sidecar_poses"
