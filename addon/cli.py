@@ -120,6 +120,8 @@ def build_parser() -> argparse.ArgumentParser:
     ga.add_argument("--up", choices=("X", "Y", "Z", "-X", "-Y", "-Z"),
                     help="up axis of the file (default: Y for glTF/GLB, else Z; a negative one as --up=-Y)")
     ga.add_argument("--replace", action="store_true", help="rebuild an entry that already exists")
+    ga.add_argument("--proxy", choices=("vhacd", "hull"), default="vhacd",
+                    help="physics proxy: convex parts by V-HACD (default; the hull where it fails) or one convex hull")
     ga.add_argument("--symmetry", default="none",
                     help="none | n-fold:AXIS:N | rotational:AXIS, comma-separated (AXIS: X, Y, Z or a direction x/y/z)")
     for name, helptext in (("list", "list the entries"), ("check", "verify every file and hash")):
@@ -268,7 +270,7 @@ def cmd_gallery(args) -> int:
         gallery = Gallery.open_or_create(args.gallery)
         for path in args.files:
             entry = gallery.add(path, name=args.name, size_m=args.size_m, unit=args.unit, up=args.up,
-                                symmetry=args.symmetry, entry_id=args.id, replace=args.replace,
+                                symmetry=args.symmetry, entry_id=args.id, replace=args.replace, proxy=args.proxy,
                                 progress=_print_progress)
             print(f"added {entry.summary()}")
     elif args.gallery_command == "list":

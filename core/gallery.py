@@ -413,7 +413,8 @@ class Gallery:
         return problems
 
     def repair_hint(self, e: GalleryEntry) -> str:
-        """The `gallery add` that rebuilds `e` as it is (same id, name, size, up axis and symmetry), or its removal."""
+        """The `gallery add` that rebuilds `e` as it is (same id, name, size, up axis, symmetry and proxy), or its
+        removal."""
         found = Path(e.source_file).is_file()
         args = ["gallery", "add", e.source_file if found else "FILE", "--gallery", str(self.root), "--name", e.name,
                 "--id", e.id]
@@ -421,6 +422,8 @@ class Gallery:
         args.append(f"--up={e.up_axis}")  # argparse takes `--up -Y` for two flags
         if e.symmetry != "none":
             args += ["--symmetry", e.symmetry]
+        if e.proxy_method == "convex-hull":  # chosen, or V-HACD's fallback: either way what the rebuild gives
+            args += ["--proxy", "hull"]
         args.append("--replace")
         source = "" if found else f", FILE being its source mesh ({e.source_file!r} is not a file here)"
         return (f"re-run {shlex.join(args)}{source}; "

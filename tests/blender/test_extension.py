@@ -279,7 +279,7 @@ def test_gallery_check_hint_rebuilds_the_same_entry(cli, tmp_path, capsys, ycb_d
     gallery = tmp_path / "gallery"
     banana = ycb_dir / "YcbBanana" / "model.obj"
     assert cli("gallery", "add", banana, "--gallery", gallery, "--name", "Ripe banana", "--id", "banana-1",
-               "--size-m", "0.25", "--up=-Y", "--symmetry", "n-fold:Z:2") == 0
+               "--size-m", "0.25", "--up=-Y", "--symmetry", "n-fold:Z:2", "--proxy", "hull") == 0
     before = json.loads((gallery / "gallery.json").read_text())["entries"]
     (gallery / "entries" / "banana-1" / "thumbnail.png").unlink()
     capsys.readouterr()
@@ -289,7 +289,8 @@ def test_gallery_check_hint_rebuilds_the_same_entry(cli, tmp_path, capsys, ycb_d
     assert cli(*shlex.split(command)) == 0
     after = json.loads((gallery / "gallery.json").read_text())["entries"]
     assert len(after) == 1
-    for key in ("id", "name", "source_file", "unit", "up_axis", "symmetry"):
+    assert before[0]["proxy_method"] == "convex-hull"
+    for key in ("id", "name", "source_file", "unit", "up_axis", "symmetry", "proxy_method"):
         assert after[0][key] == before[0][key], key
     np.testing.assert_allclose(after[0]["mesh_from_source"], before[0]["mesh_from_source"], rtol=1e-8)
     assert after[0]["size_m"] == pytest.approx(0.25)
