@@ -402,11 +402,13 @@ def is_capture_folder(path) -> bool:
 
 def capture_folder_of(path) -> Path | None:
     """The capture folder `path` is or lies in, or None: a file picked in one (its rgb.mp4, odometry.csv,
-    imu.csv) means the capture, whose logs only its loader reads in the app's conventions. Another video or
-    image kept there is footage of its own."""
+    imu.csv, a depth map) means the capture, whose logs only its loader reads in the app's conventions.
+    Another video or image kept there is footage of its own."""
     p = Path(path)
     if is_capture_folder(p):
         return p
+    if p.parent.name in ("depth", "confidence") and is_capture_folder(p.parent.parent):
+        return p.parent.parent  # one of its depth or confidence maps: never footage of its own
     own = p.name == "rgb.mp4" or p.suffix.lower() not in VIDEO_EXTENSIONS + IMAGE_EXTENSIONS
     return p.parent if own and is_capture_folder(p.parent) else None
 

@@ -265,10 +265,10 @@ def test_bad_capture_folders(tmp_path, monkeypatch):
 
 def test_the_capture_a_path_means(tmp_path):
     stray = FIXTURE / "stray"
-    for path in (stray, stray / "rgb.mp4", stray / "odometry.csv", stray / "imu.csv"):
+    for path in (stray, stray / "rgb.mp4", stray / "odometry.csv", stray / "imu.csv", stray / "depth" / "000000.png",
+                 stray / "confidence" / "000000.png"):
         assert capture_folder_of(path) == stray
     other = _copy_stray(tmp_path)
     shutil.copy(other / "rgb.mp4", other / "edited.mp4")
-    # another video kept in the folder is footage of its own; a depth map is no capture's file at all
-    assert capture_folder_of(other / "edited.mp4") is None and capture_folder_of(other / "depth" / "000000.png") is None
+    assert capture_folder_of(other / "edited.mp4") is None  # another video kept there is footage of its own
     assert capture_folder_of(FIXTURE / "poses.csv") is None
