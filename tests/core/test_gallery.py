@@ -278,9 +278,10 @@ def test_repair_hint_is_the_add_that_rebuilds_the_entry_as_it_is(tmp_path):
         return shlex.split(g.repair_hint(e).removeprefix("re-run ").split("; or remove it: ")[0])
 
     assert command(sized) == ["gallery", "add", str(src), "--gallery", str(g.root), "--name", "Tea box", "--id",
-                              "box-7", "--size-m", "0.3", "--up=Y", "--symmetry", "n-fold:Z:2", "--replace"]
+                              "box-7", "--size-m", "0.3", "--up=Y", "--symmetry", "n-fold:Z:2", "--proxy", "hull",
+                              "--replace"]
     assert command(inch)[3:] == ["--gallery", str(g.root), "--name", "box", "--id", "box", "--unit", "in", "--up=Z",
-                                 "--replace"]
+                                 "--proxy", "hull", "--replace"]
     assert g.repair_hint(inch).endswith(f"or remove it: gallery remove box --gallery {g.root}")
     src.unlink()
     assert command(inch)[2] == "FILE" and f"({str(src)!r} is not a file here)" in g.repair_hint(inch)
