@@ -192,8 +192,13 @@ def _accel_columns(table: Table, required: bool = True) -> list[int] | None:
 
 
 def _time_column(table: Table, columns: dict | None) -> int:
-    given = given_columns(table, columns, "time", 1)
-    return given[0] if given else find_column(table, _TIME_KEYS, "timestamp", contains=("time", "stamp"))
+    return _named_or_found(table, columns, "time", _TIME_KEYS, "timestamp", contains=("time", "stamp"))
+
+
+def _named_or_found(table: Table, columns: dict | None, role: str, keys: set[str], what: str, **find) -> int | None:
+    """The column the user named for `role`, else the one `find_column` finds by its common spellings."""
+    given = given_columns(table, columns, role, 1)
+    return given[0] if given else find_column(table, keys, what, **find)
 
 
 def _accel_factor(values: np.ndarray, path: str, unit: str) -> float:
@@ -257,8 +262,7 @@ def _track_from_table(table: Table, convention: str, quat_order: str | None, tim
     raw_t = table.floats(t_col, "timestamp")
     check_timestamps(raw_t, table, t_col)
     timestamps = raw_t * seconds_per_time_unit(raw_t, table.path, time_unit or unit_hint(table, t_col) or None)
-    f_given = given_columns(table, columns, "frame", 1)
-    f_col = f_given[0] if f_given else find_column(table, _FRAME_KEYS, "frame", required=False)
+    f_col = _named_or_found(table, columns, "frame", _FRAME_KEYS, "frame", required=False)
     frames = None if f_col is None else _frame_numbers(table, f_col)
 
     pos_cols = given_columns(table, columns, "position", 3)
@@ -523,8 +527,8 @@ def load_sidecar(path, kind: str | None = None, **options):
     if kind is None:
         if p.is_dir():
             kind = "capture"
-        elif roles - {"time"}:
-            kind = "poses" if roles & {"frame", "position", "quaternion"} else "imu"
+        elif roles - {"time"}:  # a role only one kind has
+            kind = "poses" if roles & (set(POSE_COLUMN_ROLES) - {"time"}) else "imu"
         elif p.suffix.lower() == ".json":
             kind = "poses"
         else:
