@@ -28,6 +28,21 @@ class ARSceneSettings(bpy.types.PropertyGroup):
         description="Only for a log whose header names its columns in a way not recognised: ROLE=NAME[,NAME...] "
                     "separated by ';', e.g. 'time=clock; accel=s4,s5,s6'. Roles: time, accel, gyro, gravity "
                     "(x,y,z) for an IMU log; time, frame, position (x,y,z), quaternion (x,y,z,w) for a pose file")
+    sidecar_time_unit: bpy.props.EnumProperty(
+        name="Time Unit", default="AUTO",
+        items=[("AUTO", "Time: Auto", "From the header, else the sample rate"), ("s", "s", "Seconds"),
+               ("ms", "ms", "Milliseconds"), ("us", "µs", "Microseconds"), ("ns", "ns", "Nanoseconds")],
+        description="Unit of a log's timestamps")
+    sidecar_accel_unit: bpy.props.EnumProperty(
+        name="Acceleration Unit", default="AUTO",
+        items=[("AUTO", "Accel: Auto", "From the header, else the magnitudes"), ("g", "g", "Standard gravity"),
+               ("m/s2", "m/s²", "Metres per second squared")],
+        description="Unit of an IMU log's accelerations")
+    sidecar_gyro_unit: bpy.props.EnumProperty(
+        name="Rotation Rate Unit", default="AUTO",
+        items=[("AUTO", "Gyro: Auto", "From the header, else the magnitudes"), ("rad/s", "rad/s", "Radians per second"),
+               ("deg/s", "°/s", "Degrees per second")],
+        description="Unit of an IMU log's rotation rates")
     focal_mm: bpy.props.FloatProperty(
         name="Focal Length Prior", default=0.0, min=0.0, soft_max=200.0, unit="CAMERA",
         description="35 mm-equivalent focal length to start the solve from; 0 uses the phone default (26 mm)")

@@ -45,11 +45,13 @@ def options_from_scene(scene: bpy.types.Scene, **overrides) -> pipeline.ProcessO
 
 
 def _phone_data_options(s) -> dict:
-    """The pose convention and column names, for a log file only: a capture's are its app's, and the steps would
-    refuse the capture for a convention left set from an earlier file."""
+    """The pose convention, units and column names, for a log file only: a capture's are its app's, and the steps
+    would refuse the capture for a convention left set from an earlier file."""
     if capture_folder_of(bpy.path.abspath(s.sidecar_path)):
         return {}
-    options = {} if s.sidecar_convention == "AUTO" else {"convention": s.sidecar_convention}
+    chosen = {"convention": s.sidecar_convention, "time_unit": s.sidecar_time_unit,
+              "accel_unit": s.sidecar_accel_unit, "gyro_unit": s.sidecar_gyro_unit}
+    options = {key: value for key, value in chosen.items() if value != "AUTO"}
     items = [item for item in s.sidecar_columns.split(";") if item.strip()]
     if items:
         options["columns"] = parse_columns(items)

@@ -27,6 +27,9 @@ def draw_footage(layout, context) -> None:
         col.prop(s, "sidecar_path")
         if s.sidecar_path and not capture_folder_of(bpy.path.abspath(s.sidecar_path)):  # a capture's are its app's
             col.prop(s, "sidecar_convention", text="")
+            row = col.row(align=True)
+            for unit in ("sidecar_time_unit", "sidecar_accel_unit", "sidecar_gyro_unit"):
+                row.prop(s, unit, text="")
             col.prop(s, "sidecar_columns")
     else:
         layout.label(text="No footage: import a clip or drop one here", icon="INFO")

@@ -73,6 +73,22 @@ def test_phone_data_from_a_capture_folder_or_a_pose_file(bpy):
     assert s.scale_source != "sidecar_poses"
 
 
+def test_phone_data_units_reach_the_log_loader(bpy):
+    _import(bpy)
+    s = bpy.context.scene.ar_scene
+    s.sidecar_path, s.sidecar_convention = str(DATA / "sidecars" / "orbit_320" / "poses.csv"), "arkit"
+    s.sidecar_accel_unit = "g"  # an IMU log's unit, for a pose file
+    with pytest.raises(RuntimeError, match="is a pose file: its accel unit cannot be given"):
+        bpy.ops.ar_scene.orient()
+    s.sidecar_accel_unit = "AUTO"
+    s.sidecar_time_unit = "ms"  # its seconds read as milliseconds: a log that spans 1.3 ms
+    with pytest.raises(RuntimeError, match=r"only 2% of the footage.s frames fall within the sidecar "
+                                           r"\(sidecar 0.094..0.095 s"):
+        bpy.ops.ar_scene.orient()
+    s.sidecar_time_unit = "s"
+    assert bpy.ops.ar_scene.orient() == {"FINISHED"} and s.scale_source == "sidecar_poses"
+
+
 def test_a_pose_convention_left_set_does_not_refuse_a_capture(bpy):
     """A pose file's convention, left set, made the steps refuse a capture imported or picked after it ('is a
     capture folder: its convention cannot be given')."""
