@@ -109,6 +109,15 @@ def apply_to_scene(scene: bpy.types.Scene, result: pipeline.CoreResult) -> Appli
     return applied
 
 
+def apply_edited_objects(scene: bpy.types.Scene, result: pipeline.CoreResult,
+                         options: pipeline.ProcessOptions) -> AppliedScene:
+    """Write `result` after its objects were changed by hand (another entry, a verified pose, a new scale): their
+    occluders are built again first where the occluder step had run, so no holdout stays where an object was."""
+    if result.stages.get("occluders") is not None:
+        pipeline.run_occluders(result, options)
+    return apply_to_scene(scene, result)
+
+
 def _is_distorted(result: pipeline.CoreResult) -> bool:
     rec = result.reconstruction
     return rec is not None and any(abs(k) > 1e-6 for k in rec.intrinsics.distortion_params)

@@ -21,7 +21,7 @@ that rest on no detected plane (they are reported as unknown, with a warning).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -431,6 +431,31 @@ def fit_gallery(points_xyz, planes: list, gallery: Gallery, cameras: list | None
     progress(1.0, f"{sum(o.gallery_id is not None for o in results.values())} gallery objects, "
                   f"{sum(o.gallery_id is None for o in results.values())} unknown")
     return [results[i] for i in sorted(results)]
+
+
+def refit_object(points_xyz, planes: list, gallery: Gallery, point_indices: np.ndarray,
+                 entry_id: str) -> FittedObject | None:
+    """One gallery entry fitted, at the scene's scale, to one object's points (`point_indices` into
+    `points_xyz`): for an artist's "this is that entry", or to size a fit again after the scene's scale changed.
+
+    The fit sees the object's points and every plane's inliers, so it finds the object's support as a whole-scene
+    fit does. Returns the best fit of that entry, its `point_indices` into `points_xyz`, or None where the entry
+    does not fit these points."""
+    point_indices = np.asarray(point_indices, dtype=np.int64)
+    points = np.asarray(points_xyz, dtype=np.float64)
+    chunks, own_planes, start = [points[point_indices]], [], len(point_indices)
+    for plane in planes:
+        inliers = np.asarray(plane.inlier_indices, dtype=np.int64)
+        chunks.append(points[inliers])
+        own_planes.append(replace(plane, inlier_indices=np.arange(start, start + len(inliers))))
+        start += len(inliers)
+    fits = [f for f in fit_gallery(np.concatenate(chunks), own_planes, gallery, scale_known=True,
+                                   options=FitOptions(entries=[entry_id])) if f.gallery_id == entry_id]
+    if not fits:
+        return None
+    best = max(fits, key=lambda f: f.score)
+    best.point_indices = point_indices[best.point_indices[best.point_indices < len(point_indices)]]
+    return best
 
 
 def _fits_at_scale(first: dict, scale: float, votes: np.ndarray, run_at, decide_sized) -> dict:

@@ -6,6 +6,7 @@ import numpy as np
 
 from ..addon import jobs, scene_writer, session, user_edits
 from ..core.errors import ARSceneError
+from ..core.fitting import refit_object
 from ..core.planes import fit_plane
 
 
@@ -85,6 +86,23 @@ class AR_SCENE_OT_set_floor(bpy.types.Operator):
         return {"FINISHED"}
 
 
+def _refit_at_scene_scale(result) -> list[str]:
+    """Fit each fitted object's own entry again at the scene's new scale: scaled with the scene, a gallery object
+    no longer has its real size. An object its entry does not fit at this scale stays as scaled (the distance may
+    be wrong, and it is the artist's to say); returns their names."""
+    unfit = []
+    for i, obj in enumerate(result.objects):
+        if obj.gallery_id is None:
+            continue
+        new = refit_object(result.reconstruction.points_xyz, result.planes, result.gallery, obj.point_indices,
+                           obj.gallery_id)
+        if new is None:
+            unfit.append(result.gallery.get(obj.gallery_id).name)
+        else:
+            result.objects[i] = new
+    return unfit
+
+
 class AR_SCENE_OT_set_scale(bpy.types.Operator):
     """Scale the scene so the two selected points are the given distance apart"""
 
@@ -119,12 +137,16 @@ class AR_SCENE_OT_set_scale(bpy.types.Operator):
         user_edits.replay(context.scene, result)
         if context.active_object is not None and context.active_object.mode == "EDIT":
             bpy.ops.object.mode_set(mode="OBJECT")
-        jobs.apply_to_scene(context.scene, result)
-        fitted = sum(o.gallery_id is not None for o in result.objects)
-        # a gallery object has its real size: scaled with the scene it no longer does, until fitted at this scale
-        self.report({"WARNING"} if fitted else {"INFO"}, f"Scaled by {factor:.4f}" + (
-            f"; the {fitted} fitted gallery object(s) were scaled with the scene: Fit Gallery fits them at this "
-            "scale" if fitted else ""))
+        unfit = _refit_at_scene_scale(result)
+        jobs.apply_edited_objects(context.scene, result, session.options_from_scene(context.scene))
+        refitted = sum(o.gallery_id is not None for o in result.objects) - len(unfit)
+        message = f"Scaled by {factor:.4f}" + (f"; {refitted} fitted object(s) refitted at their real size"
+                                                if refitted else "")
+        if unfit:
+            self.report({"WARNING"}, message + f"; {', '.join(unfit)} do(es) not fit at this scale and stay scaled "
+                                               "with the scene (check the distance)")
+        else:
+            self.report({"INFO"}, message)
         return {"FINISHED"}
 
 

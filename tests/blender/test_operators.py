@@ -309,18 +309,30 @@ def test_verify_a_nudged_fitted_object(bpy):
     result.gallery = gallery
     result.objects = [fitting.FittedObject("ycbcrackerbox", pose, 1.0, 1.0, 0.0,
                                            np.arange(start, start + len(surface)))]
+    pipeline.run_occluders(result, session.options_from_scene(scene))
     session.put(scene, result)
     jobs.apply_to_scene(scene, result)
     obj = next(o for o in scene.objects if o.get("ar_gallery_id") == "ycbcrackerbox")
     bpy.context.view_layer.objects.active = obj
     assert bpy.ops.ar_scene.verify_object() == {"FINISHED"}
-    assert obj["ar_score"] > 0.99
+    obj = bpy.context.view_layer.objects.active  # rewritten, and active again
+    assert obj["ar_gallery_id"] == "ycbcrackerbox" and obj["ar_score"] > 0.99
+    holdout_x = _occluder_centre(bpy, "Cracker")[0]
     obj.location.x += 0.02
     assert bpy.ops.ar_scene.verify_object() == {"FINISHED"}
+    obj = bpy.context.view_layer.objects.active
     assert obj["ar_score"] < 0.5
     assert session.get(scene).objects[0].world_from_object[0, 3] == pytest.approx(0.22)
+    assert _occluder_centre(bpy, "Cracker")[0] == pytest.approx(holdout_x + 0.02, abs=1e-4)  # its holdout followed
     assert isinstance(session.get(scene), pipeline.CoreResult)
     assert any("ycbcrackerbox: score" in t for t in _draw_all(bpy))  # the panels' "fitted" state
+
+
+def _occluder_centre(bpy, name_part: str) -> np.ndarray:
+    """Bounding-box centre (world) of the one occluder whose name holds name_part."""
+    occ, = (o for o in bpy.context.scene.objects if o.get("ar_kind") and name_part in o.name)
+    co = np.array([occ.matrix_world @ v.co for v in occ.data.vertices])
+    return (co.min(axis=0) + co.max(axis=0)) / 2.0
 
 
 def test_occluders_simulate_and_preview_operators(bpy, tmp_path):
@@ -353,8 +365,10 @@ def _oriented(bpy):
     return jobs, session, fitting, scene, jobs.compute_steps(str(ORBIT), session.options_from_scene(scene), "orient")
 
 
-def test_fit_another_entry_to_a_wrongly_fitted_object(bpy):
-    """An object fitted as the wrong entry is refitted as the right one, resting on the table."""
+def _cracker_box_on_the_table(bpy, fitted_as: str, offset_x_m: float = 0.0):
+    """The orbit clip oriented, with a cracker box's surface (the part above the table) added to its cloud where
+    it would rest on the table, fitted as `fitted_as` (at the box's pose, moved by offset_x_m), occluders built,
+    applied to the scene. Returns (jobs, session, scene, result, the box's true world_from_object)."""
     jobs, session, fitting, scene, result = _oriented(bpy)
     table = next(p for p in result.planes if p.label == "table")
     gallery = import_module(f"{PKG}.core.gallery").Gallery.open(jobs.SAMPLE_GALLERY)
@@ -376,19 +390,58 @@ def test_fit_another_entry_to_a_wrongly_fitted_object(bpy):
     rec.points_rgb = np.vstack([rec.points_rgb, np.zeros((len(surface), 3), np.uint8)])
     rec.points_error_px = np.concatenate([rec.points_error_px, np.zeros(len(surface))])
     result.gallery = gallery
-    wrong = truth.copy()
-    wrong[0, 3] += 0.05
-    result.objects = [fitting.FittedObject("ycbmustardbottle", wrong, 0.3, 0.3, 0.01,
-                                           np.arange(start, start + len(surface)))]
+    pose = truth.copy()
+    pose[0, 3] += offset_x_m
+    result.objects = [fitting.FittedObject(fitted_as, pose, 0.3, 0.3, 0.01, np.arange(start, start + len(surface)))]
+    import_module(f"{PKG}.core.pipeline").run_occluders(result, session.options_from_scene(scene))
     session.put(scene, result)
     jobs.apply_to_scene(scene, result)
-    obj = next(o for o in scene.objects if o.get("ar_gallery_id") == "ycbmustardbottle")
+    obj = next(o for o in scene.objects if o.get("ar_gallery_id") == fitted_as)
     bpy.context.view_layer.objects.active = obj
+    return jobs, session, scene, result, truth
+
+
+def _holdout_centre(gallery, entry_id: str, world_from_object: np.ndarray) -> np.ndarray:
+    """Bounding-box centre of the entry's occluder mesh at a pose."""
+    v = gallery.load_model(entry_id).occluder.vertices
+    v = v @ world_from_object[:3, :3].T + world_from_object[:3, 3]
+    return (v.min(axis=0) + v.max(axis=0)) / 2.0
+
+
+def test_fit_another_entry_to_a_wrongly_fitted_object(bpy):
+    """An object fitted as the wrong entry is refitted as the right one, resting on the table; the wrong entry's
+    holdout goes with it."""
+    jobs, session, scene, result, truth = _cracker_box_on_the_table(bpy, "ycbmustardbottle", offset_x_m=0.05)
+    assert _occluder_centre(bpy, "Mustard") is not None
     assert bpy.ops.ar_scene.refit_object(entry="ycbcrackerbox") == {"FINISHED"}
     fitted = session.get(scene).objects[0]
     assert fitted.gallery_id == "ycbcrackerbox"
     assert np.linalg.norm(fitted.world_from_object[:3, 3] - truth[:3, 3]) < 0.01
-    assert any(o.get("ar_gallery_id") == "ycbcrackerbox" for o in scene.objects)
+    assert bpy.context.view_layer.objects.active.get("ar_gallery_id") == "ycbcrackerbox"
+    assert not [o for o in scene.objects if o.get("ar_kind") and "Mustard" in o.name]
+    expected = _holdout_centre(result.gallery, "ycbcrackerbox", fitted.world_from_object)
+    np.testing.assert_allclose(_occluder_centre(bpy, "Cracker"), expected, atol=1e-4)
+
+
+def test_set_scale_refits_gallery_objects_at_their_real_size(bpy):
+    """Scaled with the scene, a fitted object would be 3 % too large; Set Scale fits it again at its real size and
+    its holdout follows. At a scale its entry cannot fit (twice as large) it stays scaled with the scene."""
+    jobs, session, scene, result, truth = _cracker_box_on_the_table(bpy, "ycbcrackerbox")
+    co = _points(bpy)
+    _select_points(bpy, [0, 1])
+    current = float(np.linalg.norm(co[1] - co[0]))
+    assert bpy.ops.ar_scene.set_scale(distance_m=1.03 * current) == {"FINISHED"}
+    fitted = session.get(scene).objects[0]
+    assert fitted.gallery_id == "ycbcrackerbox"
+    assert np.cbrt(np.linalg.det(fitted.world_from_object[:3, :3])) == pytest.approx(1.0, abs=1e-6)
+    scaled_truth = np.diag([1.03, 1.03, 1.03, 1.0]) @ truth  # where the points went
+    assert np.linalg.norm(fitted.world_from_object[:3, 3] - scaled_truth[:3, 3]) < 0.01
+    expected = _holdout_centre(result.gallery, "ycbcrackerbox", fitted.world_from_object)
+    np.testing.assert_allclose(_occluder_centre(bpy, "Cracker"), expected, atol=1e-4)
+    _select_points(bpy, [0, 1])
+    assert bpy.ops.ar_scene.set_scale(distance_m=2.0 * 1.03 * current) == {"FINISHED"}
+    fitted = session.get(scene).objects[0]
+    assert np.cbrt(np.linalg.det(fitted.world_from_object[:3, :3])) == pytest.approx(2.0, rel=1e-4)
 
 
 def test_background_job_runs_reports_progress_and_cancels(bpy):

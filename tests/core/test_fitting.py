@@ -9,7 +9,7 @@ import trimesh
 
 from core.camera import Intrinsics
 from core.errors import Cancelled
-from core.fitting import FitOptions, _fewer_blocked_z, fit_gallery, scene_scale_m_per_unit
+from core.fitting import FitOptions, _fewer_blocked_z, fit_gallery, refit_object, scene_scale_m_per_unit
 from core.fitting_cluster import cluster_radius, find_clusters, object_points
 from core.fitting_search import _distinct_starts, plane_from_object, surface_coverage
 from core.fitting_verify import free_space_violations
@@ -566,3 +566,19 @@ def test_a_tie_in_rank_goes_to_the_entry_whose_points_pile_up_sharper(gallery, r
         assert "ambiguous" in decided.warnings[0]
     else:  # the report says the decision was close, and what settled it
         assert any("about equally well" in w and "2.0x as sharply" in w for w in decided.warnings), decided.warnings
+
+
+def test_refit_object_fits_one_entry_to_one_objects_points(gallery):
+    """The artist's "this is that entry" (and Set Scale's refit): the named entry fitted to the object's own points
+    with the planes' inliers, its point indices into the whole cloud; an entry that cannot explain them gives None."""
+    rng = np.random.default_rng(7)
+    drill, box = gallery.load_model("ycbpowerdrill"), gallery.load_model("ycbgelatinbox")
+    t_drill, t_box = _pose(drill, 0, 20.0, (0.25, 0.1)), _pose(box, 0, -30.0, (-0.2, -0.15))
+    points, planes = _scene([(drill.points, t_drill, 200), (box.points, t_box, 120)], rng)
+    n_floor = len(planes[0].inlier_indices)
+    drill_rows = np.arange(n_floor, n_floor + 200)  # its surface points (its stray points come after them)
+    fit = refit_object(points, planes, gallery, drill_rows, "ycbpowerdrill")
+    assert fit.gallery_id == "ycbpowerdrill" and fit.support_plane == "floor"
+    _assert_pose(drill, fit, t_drill)
+    assert set(fit.point_indices.tolist()) <= set(drill_rows.tolist()) and len(fit.point_indices) > 150
+    assert refit_object(points, planes, gallery, drill_rows, "ycbtomatosoupcan") is None
