@@ -96,8 +96,8 @@ def apply_to_scene(scene: bpy.types.Scene, result: pipeline.CoreResult) -> Appli
     # every generated set is rewritten, empty when its step has not run: a re-run of an earlier step (a new
     # track, a new orientation) leaves nothing of the old world behind
     scene_writer.write_planes(scene, result.planes)
-    scene_writer.write_fitted_objects(scene, result.objects, result.gallery)
-    scene_writer.write_occluders(scene, result.occluders)
+    fitted = scene_writer.write_fitted_objects(scene, result.objects, result.gallery)
+    scene_writer.write_occluders(scene, result.occluders, fitted)
     if result.stages.get("orient") and result.stages["orient"].status != "skipped":
         scene_writer.ensure_lighting(scene)
         applied.passive_bodies = rigid_bodies.build_passive_proxies(scene, result.planes, result.objects,

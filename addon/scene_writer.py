@@ -371,10 +371,13 @@ def write_fitted_objects(scene: bpy.types.Scene, objects: list, gallery) -> list
 
 # --- occluders --------------------------------------------------------------------------------
 
-def write_occluders(scene: bpy.types.Scene, occluders: list) -> list[bpy.types.Object]:
-    """Closed holdout meshes: they hide virtual content behind real things and never render themselves."""
+def write_occluders(scene: bpy.types.Scene, occluders: list, fitted: list | None = None) -> list[bpy.types.Object]:
+    """Closed holdout meshes: they hide virtual content behind real things and never render themselves. A fitted
+    object's holdout is parented to its object (`fitted`, as `write_fitted_objects` wrote them), so it follows the
+    object when the artist moves it."""
     coll = generated_collection(scene, "occluders")
     clear_generated(coll)
+    parents = {int(o["ar_object_index"]): o for o in fitted or []}
     written = []
     for occ in occluders:
         obj = new_object(f"AR Occluder {occ.name}", mesh_from_arrays(f"AR Occluder {occ.name}", occ.vertices,
@@ -384,6 +387,10 @@ def write_occluders(scene: bpy.types.Scene, occluders: list) -> list[bpy.types.O
         obj.display_type = "WIRE"
         obj["ar_kind"] = occ.kind
         obj["ar_dilation_mm"] = float(occ.dilation_m * 1000.0)
+        parent = parents.get(occ.source.get("object", -1))
+        if parent is not None:  # vertices stay in world coordinates: the parent's inverse cancels its pose
+            obj.parent = parent
+            obj.matrix_parent_inverse = parent.matrix_world.inverted()
         written.append(obj)
     return written
 

@@ -357,6 +357,7 @@ def run_occluders(result: CoreResult, options: ProcessOptions) -> None:
             mesh = result.gallery.load_model(obj.gallery_id).occluder
             fitted[i] = gallery_occluder(mesh.vertices, mesh.faces, obj.world_from_object, dilation_m,
                                          name=entry.name, gallery_id=entry.id)
+            fitted[i].source["object"] = i  # which fit it is: a writer can tie the holdout to that object
     # what the depth found where a fit stands is that object: a piece of its cluster left unknown must not
     # fuse it again as a second, looser occluder
     used = {k for occ in fitted.values() for k in boxes_mostly_inside(found, (occ.vertices.min(axis=0),

@@ -319,11 +319,13 @@ def test_verify_a_nudged_fitted_object(bpy):
     assert obj["ar_gallery_id"] == "ycbcrackerbox" and obj["ar_score"] > 0.99
     holdout_x = _occluder_centre(bpy, "Cracker")[0]
     obj.location.x += 0.02
+    bpy.context.view_layer.update()
+    assert _occluder_centre(bpy, "Cracker")[0] == pytest.approx(holdout_x + 0.02, abs=1e-4)  # parented: it follows
     assert bpy.ops.ar_scene.verify_object() == {"FINISHED"}
     obj = bpy.context.view_layer.objects.active
     assert obj["ar_score"] < 0.5
     assert session.get(scene).objects[0].world_from_object[0, 3] == pytest.approx(0.22)
-    assert _occluder_centre(bpy, "Cracker")[0] == pytest.approx(holdout_x + 0.02, abs=1e-4)  # its holdout followed
+    assert _occluder_centre(bpy, "Cracker")[0] == pytest.approx(holdout_x + 0.02, abs=1e-4)  # rebuilt where it is
     assert isinstance(session.get(scene), pipeline.CoreResult)
     assert any("ycbcrackerbox: score" in t for t in _draw_all(bpy))  # the panels' "fitted" state
 
