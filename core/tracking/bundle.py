@@ -2,14 +2,14 @@
 
 The map lives in numpy arrays (cam_from_world rotations/translations, points, observations);
 each call builds a throw-away `pycolmap.Reconstruction`, which keeps the tracker's own state
-simple while the heavy lifting runs in C++.
+simple while the heavy lifting runs in C++. pycolmap is imported by the first adjustment, not with the tracker:
+a tripod solve needs none, and the import is 70 ms of the second a short clip takes to track.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
-import pycolmap
 
 
 @dataclass
@@ -72,6 +72,8 @@ def bundle_adjust(cam: CameraModel, R: np.ndarray, t: np.ndarray, X: np.ndarray,
     constant_cams / constant_points are boolean masks; with no constant camera the gauge is fixed
     by COLMAP's two-camera rule. Cameras without observations and points seen once keep their values.
     """
+    import pycolmap
+
     problem = _Problem(cam, R, t, X, obs_cam, obs_pt, obs_xy, constant_cams, constant_points)
     if fix_gauge and not problem.constant_cams[np.unique(problem.obs_cam)].any():
         problem.config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
@@ -93,6 +95,8 @@ def bundle_adjust_with_position_priors(cam: CameraModel, R: np.ndarray, t: np.nd
     jitter) as far as their weight allows. prior_centres: (n_cams, 3), NaN rows for cameras without one.
     Returns (cam, R, t, X) in the priors' frame.
     """
+    import pycolmap
+
     problem = _Problem(cam, R, t, X, obs_cam, obs_pt, obs_xy)
     priors = []
     cov = np.eye(3) * float(prior_std_m) ** 2
@@ -115,6 +119,8 @@ class _Problem:
     """A throw-away pycolmap.Reconstruction and BundleAdjustmentConfig for one adjustment."""
 
     def __init__(self, cam, R, t, X, obs_cam, obs_pt, obs_xy, constant_cams=None, constant_points=None):
+        import pycolmap
+
         n_cams, n_pts = len(R), len(X)
         self.constant_cams = np.zeros(n_cams, bool) if constant_cams is None else np.asarray(constant_cams, bool)
         constant_points = np.zeros(n_pts, bool) if constant_points is None else np.asarray(constant_points, bool)
@@ -167,6 +173,8 @@ class _Problem:
 
 
 def _options(refine_focal, refine_k1, loss_scale_px, max_iterations, problem: _Problem):
+    import pycolmap
+
     if not (refine_focal or refine_k1):
         problem.config.set_constant_cam_intrinsics(1)
     options = pycolmap.BundleAdjustmentOptions()
