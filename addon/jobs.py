@@ -88,6 +88,7 @@ def apply_to_scene(scene: bpy.types.Scene, result: pipeline.CoreResult) -> Appli
         settings.frames_registered = len(rec.frames)
         settings.solve_error_px = float(rec.quality.get("mean_reprojection_error_px", 0.0) or 0.0)
         settings.solve_mode = rec.mode
+        settings.worst_frame, settings.worst_frame_error_px = _worst_frame(rec, result.footage)
     settings.planes_found = len(result.planes)
     settings.scale_source = (result.orientation or {}).get("scale", {}).get("source", "") if result.orientation else ""
     settings.objects_fitted = sum(o.gallery_id is not None for o in result.objects)
@@ -116,6 +117,15 @@ def apply_edited_objects(scene: bpy.types.Scene, result: pipeline.CoreResult,
     if result.stages.get("occluders") is not None:
         pipeline.run_occluders(result, options)
     return apply_to_scene(scene, result)
+
+
+def _worst_frame(rec, footage) -> tuple[int, float]:
+    """(scene frame, error px) of the registered frame with the largest mean reprojection error; (0, 0) if none."""
+    errors = np.where(np.isfinite(rec.frame_error_px), rec.frame_error_px, -1.0)
+    if not len(errors) or errors.max() < 0:
+        return 0, 0.0
+    i = int(np.argmax(errors))
+    return int(footage.blender_frames()[rec.frames[i] - 1]), float(errors[i])
 
 
 def _is_distorted(result: pipeline.CoreResult) -> bool:

@@ -76,6 +76,10 @@ class ARSceneSettings(bpy.types.PropertyGroup):
                                             description="Mean reprojection error of the solve, in pixels")
     solve_mode: bpy.props.StringProperty(name="Solve Mode", default="",
                                          description="full (6-DoF) or tripod (rotation only)")
+    worst_frame: bpy.props.IntProperty(name="Worst Frame", default=0,
+                                       description="Scene frame the solve fits worst (largest reprojection error)")
+    worst_frame_error_px: bpy.props.FloatProperty(name="Worst Frame Error", default=0.0, precision=3,
+                                                  description="Mean reprojection error of the worst frame, in pixels")
     planes_found: bpy.props.IntProperty(name="Planes", default=0, description="Planes found by Orient")
     scale_source: bpy.props.StringProperty(name="Scale Source", default="",
                                            description="Where the scene's metric scale came from")

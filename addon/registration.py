@@ -5,11 +5,11 @@ import bpy
 
 from . import gallery_browser, preferences, properties
 from ..operators import edit as op_edit, footage as op_footage, gallery as op_gallery, objects as op_objects
-from ..operators import output as op_output, steps as op_steps
+from ..operators import output as op_output, solve_quality as op_solve_quality, steps as op_steps
 from ..panels import main as panel_main
 
-_MODULES = (preferences, properties, gallery_browser, op_footage, op_steps, op_edit, op_output, op_gallery,
-            op_objects, panel_main)
+_MODULES = (preferences, properties, gallery_browser, op_footage, op_steps, op_solve_quality, op_edit, op_output,
+            op_gallery, op_objects, panel_main)
 _cli_handle = None
 
 

@@ -44,8 +44,16 @@ def draw_track(layout, context) -> None:
     row.prop(s, "frame_end")
     layout.operator("ar_scene.track", icon="TRACKER")
     if s.frames_registered:
-        _numbers(layout, [(f"{s.frames_registered} frames registered ({s.solve_mode})", "CHECKMARK"),
-                          (f"Solve error {s.solve_error_px:.3f} px", "DRIVER_DISTANCE")])
+        rows = [(f"{s.frames_registered} frames registered ({s.solve_mode})", "CHECKMARK"),
+                (f"Solve error {s.solve_error_px:.3f} px", "DRIVER_DISTANCE")]
+        cam = context.scene.camera
+        if cam is not None and "ar_reprojection_error_px" in cam:  # animated per frame by the solve
+            rows.append((f"Frame {context.scene.frame_current}: {cam['ar_reprojection_error_px']:.3f} px, "
+                         f"{int(cam['ar_track_count'])} tracks", "TIME"))
+        _numbers(layout, rows)
+        if s.worst_frame:
+            layout.operator("ar_scene.go_to_worst_frame", icon="FRAME_NEXT",
+                            text=f"Worst Frame {s.worst_frame} ({s.worst_frame_error_px:.3f} px)")
     if s.last_error:
         layout.label(text=s.last_error, icon="ERROR")
 

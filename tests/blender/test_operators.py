@@ -34,6 +34,12 @@ def test_track_then_orient_builds_on_it(bpy):
     assert s.frames_registered == 40 and 0 < s.solve_error_px < 1.0 and s.solve_mode == "full"
     cam = bpy.context.scene.camera
     assert cam.animation_data and cam.animation_data.action
+    scene = bpy.context.scene
+    assert scene.frame_start <= s.worst_frame <= scene.frame_end and s.worst_frame_error_px > s.solve_error_px
+    assert bpy.ops.ar_scene.go_to_worst_frame() == {"FINISHED"}
+    assert scene.frame_current == s.worst_frame
+    assert cam["ar_reprojection_error_px"] == pytest.approx(s.worst_frame_error_px, rel=1e-5)  # its keyed value
+    assert any(t.startswith(f"Frame {s.worst_frame}: ") for t in _draw_all(bpy))
     assert bpy.ops.ar_scene.orient() == {"FINISHED"}
     assert s.scale_source  # some scale source was recorded
     assert "planes" in s.status
