@@ -41,6 +41,12 @@ class MapperSettings:
     final_iterations: int = 10  # the final adjustment starts near its optimum: more changed no pose
     final_thin: int = 2  # observations of in-between frames the final adjustment solves with: 1 in final_thin
     final_thin_min_side_px: int = 640  # frames smaller than this are not thinned (each track's noise counts)
+    #: The final adjustment's Cauchy loss scale over the median reprojection error before it. A fixed 1 px is
+    #: several times these footages' typical residual (0.17-0.33 px median), so their outlying observations
+    #: still bent the track; at half the median they are discounted (ATE, % of the path: orbit_320 0.172 ->
+    #: 0.090, walk_320 0.222 -> 0.145, demo_480 0.050 -> 0.028, orbit_960d 0.014 -> 0.011; drift lower on every
+    #: clip, jitter 0.03 -> 0.04 px; shake and photo sets within +-5 %).
+    final_loss_per_median: float = 0.5
 
 
 @dataclass
@@ -105,6 +111,7 @@ class Map:
     keyframes: set = field(default_factory=set)
     selection: dict = field(default_factory=dict)  # which intrinsics model the data supports
     points_per_chunk: int = 2000
+    loss_scale_px: float = 1.0  # Cauchy loss scale of the adjustments (`final_adjust` sets it from the residuals)
 
     def __post_init__(self) -> None:
         self.point_of_track = np.full(self.obs.n_tracks, -1, np.int64)
@@ -252,7 +259,7 @@ class Map:
         cam, R, t, X = bundle_adjust(
             self.cam, R, t, self.X[point_ids], obs_cam[solve], obs_pt[solve], self.obs.xy[rows[solve]],
             constant_cams=constant, refine_focal=refine and s.refine_focal, refine_k1=refine and s.refine_k1,
-            max_iterations=max_iterations, fix_gauge=fix_gauge)
+            max_iterations=max_iterations, fix_gauge=fix_gauge, loss_scale_px=self.loss_scale_px)
         for f, i in frame_index.items():
             self.poses[f] = (R[i], t[i])
         self.X[point_ids] = X
@@ -320,6 +327,19 @@ class Map:
             self.X[point_ids] = geometry.refine_points(self.cam.K, R, t, self.X[point_ids], obs_cam, obs_pt,
                                                        self.xy_und[rows])
             self.filter(rows, obs_cam, obs_pt, point_ids, R, t)
+
+    def median_error_px(self, frames, max_rows: int = 100_000) -> float:
+        """Median reprojection error (px) of the good observations of `frames` (every k-th row of at most about
+        max_rows: a median needs no more, and memory stays bounded on long clips)."""
+        rows = self.rows_with_points(frames)
+        rows = rows[::max(1, len(rows) // max_rows)]
+        frames_arr = np.array(sorted(frames))
+        R = np.stack([self.poses[int(f)][0] for f in frames_arr])
+        t = np.stack([self.poses[int(f)][1] for f in frames_arr])
+        err = reprojection_errors(self.cam, R, t, self.X, np.searchsorted(frames_arr, self.obs.frame[rows]),
+                                  self.point_of_track[self.obs.track[rows]], self.obs.xy[rows])
+        err = err[np.isfinite(err)]
+        return float(np.median(err)) if len(err) else 1.0
 
     def registered(self) -> list[int]:
         return sorted(self.poses)
@@ -477,8 +497,10 @@ def final_adjust(m: Map, frames: list[int]) -> None:
     refinement on all of its observations, which gives back the pose precision thinning cost
     (jitter 0.06 -> 0.03 px on walk_960) at a fraction of the joint solve's time, and every point a
     structure-only one (the cloud: walk_960's worst plane normal 1.20 -> 0.71 deg, for 0.05 s).
+    Its robust loss is scaled to the footage's own residuals (`MapperSettings.final_loss_per_median`).
     """
     s = m.settings
+    m.loss_scale_px = s.final_loss_per_median * m.median_error_px(frames)
     between = [f for f in frames if f not in m.keyframes]
     # Not on photo sets (mostly keyframes, far apart: nothing to gain, and each view's observations count,
     # ATE 0.017 -> 0.022 % thinned) nor on small frames, where a track's pixel noise is a larger share of
