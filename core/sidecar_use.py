@@ -97,9 +97,9 @@ def phone_from_tracker(track, rec, alignment: Alignment | None = None) -> tuple[
     return _centre_similarity(ours[:, :3, 3], phone_centres)
 
 
-def _smoothed_pairs(track, rec, alignment: Alignment | None):
-    """(frame numbers, tracker poses, smoothed phone centres) of the frames both have; raises the reasons a
-    track cannot be matched to the phone's."""
+def _smoothed_pairs(track, rec, alignment: Alignment | None, with_raw: bool = False):
+    """(frame numbers, tracker poses, smoothed phone centres) of the frames both have, and with `with_raw` the
+    raw phone centres and the frames' times too; raises the reasons a track cannot be matched to the phone's."""
     if rec.mode != "full":
         raise SidecarError("the camera track is rotation-only (tripod): its scale cannot be matched to the phone's")
     frames, ours, phone, times = _matched_pairs(track, rec, alignment)
@@ -108,7 +108,8 @@ def _smoothed_pairs(track, rec, alignment: Alignment | None):
     src = ours[:, :3, 3]
     if np.linalg.norm(src - src.mean(axis=0), axis=1).max() < 1e-9:
         raise SidecarError("the tracked camera did not move: no scale can be matched to the phone's")
-    return frames, ours, smoothed_centres(times, phone[:, :3, 3])
+    smooth = smoothed_centres(times, phone[:, :3, 3])
+    return (frames, ours, smooth, phone[:, :3, 3], times) if with_raw else (frames, ours, smooth)
 
 
 def metric_scale_from_phone(track, rec, alignment: Alignment | None = None) -> tuple[float, float]:
@@ -267,33 +268,80 @@ def _unit(v) -> np.ndarray:
     return v / n
 
 
-#: The priors' σ over the RMS residual of the phone-onto-track similarity (smoothed centres). That residual is
-#: both tracks' errors together, so σ near it weighs the phone about as much as it deserves. Measured on the
-#: sidecar benchmark's three clips and seeds 0-2: smaller factors help the 320 px clips (0.75 ×: orbit_320
-#: 0.46-0.58 mm against 0.61-0.68 at 1.25 ×) but leave orbit_960d worse than its image-only track on two
-#: seeds (0.25-0.31 against 0.22 mm); 1.25 × is the smallest tried that keeps every clip no worse than
-#: image-only. The 3 × used before (a weak prior) was 10-25 % worse on the 320 px clips.
-PRIOR_STD_PER_RESIDUAL = 1.25
+#: Cauchy loss scale of the refining adjustment over the track's median reprojection error. The tracker's own
+#: adjustment uses a fixed 1 px, several times the footage's typical residual (0.12-0.24 px median on the
+#: sidecar benchmark), so its outlying observations still bend the track; a scale tied to the footage's own
+#: residuals discounts them. Measured on the benchmark's four clips (a plain adjustment, no priors): image-only
+#: ATE 0.95 -> 0.68 mm (orbit_320), 1.12 -> 0.82 (walk_320), 0.17 -> 0.11 (orbit_960d), 0.23 -> 0.15 (demo_640d)
+#: at 0.3 px; with the phone priors, 0.5 x the median beat 1 x on the 320 px clips (walk_320 0.59 against 0.68 mm
+#: mean over seeds 0-4) at no cost elsewhere.
+LOSS_SCALE_PER_MEDIAN_PX = 0.5
 
 
-def refine_with_phone_priors(track, rec, alignment: Alignment | None = None, min_std_m: float = 0.001):
+def phone_drift(times_s: np.ndarray, phone_centres: np.ndarray, tracked_centres: np.ndarray,
+                up: np.ndarray | None) -> np.ndarray:
+    """(N, 3) the phone's drift at each frame: phone − tracked centres (both in the phone's world, matched by
+    the similarity) fitted by a position drift linear in time and, with the world's up axis, a heading drift
+    linear in time (a rotation about up, growing with time, of the path about its centroid).
+
+    Visual-inertial odometry observes gravity and (through the accelerometer) metric motion, not its global
+    position and heading: those four directions are where its estimate drifts, slowly, over a clip's seconds.
+    What the images see as the phone's error beyond that is its jitter, which the priors' σ measures."""
+    t = np.asarray(times_s, float) - float(np.mean(times_s))
+    y = np.asarray(tracked_centres, float)
+    n = len(t)
+    cols = []
+    for a in range(3):
+        v = np.zeros((n, 3))
+        v[:, a] = t
+        cols.append(v.reshape(-1))
+    if up is not None:
+        u = np.asarray(up, float) / np.linalg.norm(up)
+        cols.append((t[:, None] * np.cross(u, y - y.mean(axis=0))).reshape(-1))
+    basis = np.stack(cols, axis=1)
+    coef, *_ = np.linalg.lstsq(basis, (np.asarray(phone_centres, float) - y).reshape(-1), rcond=None)
+    return (basis @ coef).reshape(n, 3)
+
+
+def phone_jitter_m(times_s: np.ndarray, phone_centres: np.ndarray, tracked_centres: np.ndarray) -> float:
+    """Per-axis σ (metres) of the phone's frame-to-frame jitter: robust spread (MAD) of the second differences
+    in time of phone − tracked centres, over √6 (a white error's second difference has 6 σ² variance). The
+    difference removes what both share; the second difference removes drift and the tracked path's own
+    smooth errors, which change little from frame to frame (benchmark: 0.9-1.26 mm for the simulated 1 mm)."""
+    order = np.argsort(times_s, kind="stable")
+    r = (np.asarray(phone_centres, float) - np.asarray(tracked_centres, float))[order]
+    if len(r) < 3:
+        return 0.0
+    d2 = r[2:] - 2.0 * r[1:-1] + r[:-2]
+    return float(1.4826 * np.median(np.abs(d2 - np.median(d2, axis=0))) / np.sqrt(6.0))
+
+
+def refine_with_phone_priors(track, rec, alignment: Alignment | None = None, min_std_m: float = 0.0001):
     """The camera track bundle-adjusted with the phone's camera centres as weighted priors.
 
     Returns (Reconstruction in the phone's metric world, phone_world_from_tracker_world similarity, report dict).
-    The track is first moved onto the phone's (smoothed) centres by the similarity `phone_from_tracker` fits, so the
-    result keeps the phone's metric scale and world; each prior then weighs with σ = PRIOR_STD_PER_RESIDUAL ×
-    that fit's RMS residual (at least min_std_m): the phone's drift and jitter are most of what the residual
-    measures, and the images, which see them as reprojection error, correct them as far as a prior of that
-    weight lets them.
+    The track is first moved onto the phone's (smoothed) centres by the similarity `phone_from_tracker` fits, so
+    the result keeps the phone's metric scale and world. The priors are the smoothed centres less the phone's
+    drift (`phone_drift`: linear position and heading drift fitted against the moved track), so they carry the
+    path's shape where the phone knows it and leave where it drifts to the images. Both kinds of residual are
+    weighed by their own noise: a prior with σ = the phone's jitter (`phone_jitter_m`, at least min_std_m), a
+    reprojection with the footage's pixel noise (σ_px from the track's median reprojection error; the adjuster
+    counts pixels as σ = 1, so the prior's σ is passed as σ / σ_px), under a Cauchy loss of
+    LOSS_SCALE_PER_MEDIAN_PX × that median. Sharp footage is thus barely pulled by the phone and soft footage
+    more, with no weight tuned per clip.
     """
-    from .tracking.bundle import CameraModel, bundle_adjust_with_position_priors  # pycolmap: only when refining
+    from .tracking.bundle import CameraModel, bundle_adjust_with_position_priors, reprojection_errors
 
-    frames, ours, phone_centres = _smoothed_pairs(track, rec, alignment)
+    frames, ours, phone_centres, raw_centres, times = _smoothed_pairs(track, rec, alignment, with_raw=True)
     m, residual, used = _centre_similarity(ours[:, :3, 3], phone_centres)
     moved = rec.transformed(m)
+    tracked = ours[:, :3, 3] @ m[:3, :3].T + m[:3, 3]
+    up = None if track.world_up is None else np.asarray(track.world_up, float)
+    drift = phone_drift(times, phone_centres, tracked, up)
+    jitter = max(phone_jitter_m(times, raw_centres, tracked), float(min_std_m))
     prior = np.full((len(rec.frames), 3), np.nan)
     index = {int(f): i for i, f in enumerate(rec.frames)}
-    for f, centre in zip(frames, phone_centres):
+    for f, centre in zip(frames, phone_centres - drift):
         prior[index[int(f)]] = centre
     intr = moved.intrinsics
     k1 = float(intr.distortion_params[0]) if intr.distortion_params else 0.0
@@ -301,16 +349,25 @@ def refine_with_phone_priors(track, rec, alignment: Alignment | None = None, min
     cam_from_world = invert_rigid(moved.world_from_cv_cam)
     obs = moved.observations
     frame_index = np.searchsorted(moved.frames, obs[:, 1].astype(np.int64))
-    std = max(PRIOR_STD_PER_RESIDUAL * residual, min_std_m)
+    err = reprojection_errors(cam, cam_from_world[:, :3, :3], cam_from_world[:, :3, 3], moved.points_xyz,
+                              frame_index, obs[:, 0].astype(np.int64), obs[:, 2:4])
+    median_px = float(np.median(err[np.isfinite(err)])) if np.isfinite(err).any() else 1.0
+    median_px = max(median_px, 1e-3)
+    pixel_sigma = median_px / np.sqrt(2.0 * np.log(2.0))  # per axis: the median of a 2-D Gaussian error's norm
+    std = jitter / pixel_sigma
+    loss_px = LOSS_SCALE_PER_MEDIAN_PX * median_px
     _, R, t, X = bundle_adjust_with_position_priors(
         cam, cam_from_world[:, :3, :3], cam_from_world[:, :3, 3], moved.points_xyz, frame_index,
-        obs[:, 0].astype(np.int64), obs[:, 2:4], prior, std)
+        obs[:, 0].astype(np.int64), obs[:, 2:4], prior, std, loss_scale_px=loss_px)
     cam_from_world[:, :3, :3], cam_from_world[:, :3, 3] = R, t
     refined = Reconstruction(moved.intrinsics, moved.frames, invert_rigid(cam_from_world), moved.frame_error_px,
                              moved.frame_track_count, X, moved.points_rgb, moved.points_error_px, moved.observations,
                              moved.mode, dict(moved.quality), moved.moving_observations)
-    report = {"prior_std_m": round(std, 4), "prior_frames": int(np.isfinite(prior[:, 0]).sum()),
+    span = float(np.ptp(times)) if len(times) > 1 else 0.0
+    report = {"prior_std_m": round(jitter, 5), "pixel_noise_px": round(pixel_sigma, 3),
+              "loss_scale_px": round(loss_px, 3), "prior_frames": int(np.isfinite(prior[:, 0]).sum()),
               "phone_fit_residual_m": round(residual, 4), "phone_fit_frames": used,
-              "phone_smoothing_half_s": PHONE_SMOOTH_HALF_S}
+              "phone_drift_m": round(float(np.sqrt(np.mean(np.sum(drift**2, axis=1)))), 4),
+              "phone_drift_span_s": round(span, 3), "phone_smoothing_half_s": PHONE_SMOOTH_HALF_S}
     refined.quality["phone_priors"] = report
     return refined, m, report
