@@ -268,16 +268,6 @@ def _unit(v) -> np.ndarray:
     return v / n
 
 
-#: Cauchy loss scale of the refining adjustment over the track's median reprojection error. The tracker's own
-#: adjustment uses a fixed 1 px, several times the footage's typical residual (0.12-0.24 px median on the
-#: sidecar benchmark), so its outlying observations still bend the track; a scale tied to the footage's own
-#: residuals discounts them. Measured on the benchmark's four clips (a plain adjustment, no priors): image-only
-#: ATE 0.95 -> 0.68 mm (orbit_320), 1.12 -> 0.82 (walk_320), 0.17 -> 0.11 (orbit_960d), 0.23 -> 0.15 (demo_640d)
-#: at 0.3 px; with the phone priors, 0.5 x the median beat 1 x on the 320 px clips (walk_320 0.59 against 0.68 mm
-#: mean over seeds 0-4) at no cost elsewhere.
-LOSS_SCALE_PER_MEDIAN_PX = 0.5
-
-
 def phone_drift(times_s: np.ndarray, phone_centres: np.ndarray, tracked_centres: np.ndarray,
                 up: np.ndarray | None) -> np.ndarray:
     """(N, 3) the phone's drift at each frame: phone − tracked centres (both in the phone's world, matched by
@@ -326,11 +316,12 @@ def refine_with_phone_priors(track, rec, alignment: Alignment | None = None, min
     path's shape where the phone knows it and leave where it drifts to the images. Both kinds of residual are
     weighed by their own noise: a prior with σ = the phone's jitter (`phone_jitter_m`, at least min_std_m), a
     reprojection with the footage's pixel noise (σ_px from the track's median reprojection error; the adjuster
-    counts pixels as σ = 1, so the prior's σ is passed as σ / σ_px), under a Cauchy loss of
-    LOSS_SCALE_PER_MEDIAN_PX × that median. Sharp footage is thus barely pulled by the phone and soft footage
-    more, with no weight tuned per clip.
+    counts pixels as σ = 1, so the prior's σ is passed as σ / σ_px), under the Cauchy loss the tracker's final
+    adjustment uses (`MapperSettings.final_loss_per_median` × that median). Sharp footage is thus barely pulled
+    by the phone and soft footage more, with no weight tuned per clip.
     """
     from .tracking.bundle import CameraModel, bundle_adjust_with_position_priors, reprojection_errors
+    from .tracking.mapper import MapperSettings
 
     frames, ours, phone_centres, raw_centres, times = _smoothed_pairs(track, rec, alignment, with_raw=True)
     m, residual, used = _centre_similarity(ours[:, :3, 3], phone_centres)
@@ -355,7 +346,7 @@ def refine_with_phone_priors(track, rec, alignment: Alignment | None = None, min
     median_px = max(median_px, 1e-3)
     pixel_sigma = median_px / np.sqrt(2.0 * np.log(2.0))  # per axis: the median of a 2-D Gaussian error's norm
     std = jitter / pixel_sigma
-    loss_px = LOSS_SCALE_PER_MEDIAN_PX * median_px
+    loss_px = MapperSettings.final_loss_per_median * median_px
     _, R, t, X = bundle_adjust_with_position_priors(
         cam, cam_from_world[:, :3, :3], cam_from_world[:, :3, 3], moved.points_xyz, frame_index,
         obs[:, 0].astype(np.int64), obs[:, 2:4], prior, std, loss_scale_px=loss_px)

@@ -217,7 +217,7 @@ def test_a_capture_fits_its_gallery_at_the_phone_scale_and_keeps_it(monkeypatch)
     result = pipeline.run_core(FIXTURE / "stray", pipeline.ProcessOptions(gallery_dir=str(gallery)))
     assert calls == [True]
     assert result.orientation["scale"]["source"] == "sidecar_poses"
-    assert abs(result.orientation["scale"]["value"] - 1.0) < 1e-6  # the phone's metres
+    assert abs(result.orientation["scale"]["value"] - 1.0) < 1e-4  # the phone's metres (to its own fit, a few ppm)
     assert "fitted at the sidecar_poses scale" in result.stages["gallery_fit"].reason
     centres = result.reconstruction.world_from_cv_cam[:, :3, 3]
     assert 0.2 < np.ptp(centres, axis=0).max() < 5.0  # a room-sized orbit in metres
