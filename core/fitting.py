@@ -31,8 +31,8 @@ from .depth_views import DepthViews
 from .errors import GalleryError, PointCloudError
 from .fitting_cluster import Cluster, box_corners, find_clusters
 from .fitting_regroup import Regrouping
-from .fitting_search import (SCALE_WINDOW, PlaneFit, evaluate_fit, fit_on_plane, icp_on_plane, truncated_score,
-                             turned_alternatives)
+from .fitting_search import (SCALE_WINDOW, PlaneFit, evaluate_fit, fit_on_plane, icp_on_plane, surface_noise_sigma,
+                             truncated_score, turned_alternatives)
 from .fitting_verify import free_space_violations, moving_frames
 from .gallery import Gallery, GalleryModel
 from .gallery_symmetry import continuous_axes
@@ -593,12 +593,57 @@ def _refine_scale(fitter: _ClusterFitter, view: _View, obj: FittedObject, scene_
     return obj
 
 
+#: Rest poses whose up directions (in the mesh) lie within this of the fitted one are chosen between again at the
+#: end (`_pose_at_scale`): the gallery keeps rests a few degrees apart separate (`gallery_stable`: a domed side
+#: holds a bottle in two ways 5.7° apart), and the search, at the nominal tolerance, picks between such twins on
+#: a difference of a few points. Rests farther apart differ in height or footprint, which the search decided.
+NEIGHBOUR_REST_DEG = 15.0
+
+
+def _neighbour_rests(model: GalleryModel, k: int, max_deg: float = NEIGHBOUR_REST_DEG) -> list[int]:
+    """The rests of `model` (k first) whose up direction in the mesh frame is within `max_deg` of rest k's."""
+    up = model.stable_transforms[:, 2, :3]
+    up = up / np.linalg.norm(up, axis=1, keepdims=True)
+    near = np.flatnonzero(up @ up[k] >= np.cos(np.radians(max_deg)))
+    return [k] + [int(j) for j in near if j != k]
+
+
 def _pose_at_scale(fitter: _ClusterFitter, view: _View, obj: FittedObject, units_per_m: float) -> None:
-    """Refit an object's yaw and position with its scale held at the scene's `units_per_m`, from its pose."""
+    """Refit an object's yaw and position with its scale held at the scene's `units_per_m`, from its pose, after
+    choosing its rest again among the fitted one's near twins (`_rest_at_noise`)."""
     model = fitter.models[obj.gallery_id]
     tau = fitter.opts.inlier_m
     yaw0, t0, _ = _plane_parameters(fitter, view, obj)
-    yaw, t_xy, s = icp_on_plane(model, view.data, model.stable_transforms[obj.stable_pose], yaw0, t0,
-                                units_per_m, False, tau, 10)
-    f = evaluate_fit(model, view.data, obj.stable_pose, yaw, t_xy, s, tau, units_per_m, view.cams_plane)
+    k, yaw0, t0 = _rest_at_noise(model, view.data, obj.stable_pose, yaw0, t0, units_per_m, tau)
+    yaw, t_xy, s = icp_on_plane(model, view.data, model.stable_transforms[k], yaw0, t0, units_per_m, False, tau, 10)
+    f = evaluate_fit(model, view.data, k, yaw, t_xy, s, tau, units_per_m, view.cams_plane)
+    obj.stable_pose = k
     _set_fit(view, obj, f)
+
+
+def _rest_at_noise(model: GalleryModel, data_plane: np.ndarray, k: int, yaw: float, t_xy: np.ndarray,
+                   units_per_m: float, tau_m: float) -> tuple[int, float, np.ndarray]:
+    """(rest, yaw, t_xy): of rest k and its near twins (`_neighbour_rests`), each refitted from the pose
+    (yaw, t_xy) at the cloud's own noise tolerance, the one that scores best there.
+
+    Why the cloud's tolerance: the nominal τ (6 mm) is 2.4σ of SfM-grade noise, but densified tracker clouds
+    scatter by σ = 5–7 mm (`surface_noise_sigma`), and a τ under the noise scores only the core of the spread,
+    where a few biased points decide between twins. demo_480's mustard bottle lies on its side in one of two
+    rests 5.7° apart: at τ the wrong one scored 0.393 against 0.385, wholly thanks to the 80 of its 471 points
+    that lie on the bottle's outline in one of their own views (KLT windows straddling the outline, triangulated
+    ~4 mm outside it; the other 391 points preferred the true rest); at the noise tolerance (σ = 6.6 mm, so the
+    2τ cap of 12 mm) the true rest scores best (0.665 against 0.663), the outline points weighing less. Still a
+    near tie, and the cloud's verdict: with RANSAC seed 2 the wrong rest stays ahead by as little.
+    The pose itself is then refined at τ again: on clouds with stray points a wider tolerance lets them pull
+    (the simulated clouds, 30–60 % strays: rotation p95 1.6° → 2.4° when refined at 2.4σ)."""
+    sigma = surface_noise_sigma(evaluate_fit(model, data_plane, k, yaw, t_xy, units_per_m, tau_m, units_per_m).dist_m,
+                                4.0 * tau_m)
+    noise_tau = float(np.clip(2.4 * sigma, tau_m, 2.0 * tau_m)) if np.isfinite(sigma) else tau_m
+    best, best_score = (k, yaw, t_xy), -1.0
+    for j in _neighbour_rests(model, k):
+        y, t, s = icp_on_plane(model, data_plane, model.stable_transforms[j], yaw, t_xy, units_per_m, False,
+                               noise_tau, 10)
+        score = truncated_score(evaluate_fit(model, data_plane, j, y, t, s, tau_m, units_per_m).dist_m, noise_tau)
+        if score > best_score:
+            best, best_score = (j, y, t), score
+    return best

@@ -9,9 +9,10 @@ import trimesh
 
 from core.camera import Intrinsics
 from core.errors import Cancelled
-from core.fitting import FitOptions, _fewer_blocked_z, fit_gallery, refit_object, scene_scale_m_per_unit
+from core.fitting import (NEIGHBOUR_REST_DEG, FitOptions, _fewer_blocked_z, _neighbour_rests, fit_gallery,
+                          refit_object, scene_scale_m_per_unit)
 from core.fitting_cluster import cluster_radius, find_clusters, object_points
-from core.fitting_search import _distinct_starts, plane_from_object, surface_coverage
+from core.fitting_search import _distinct_starts, plane_from_object, surface_coverage, surface_noise_sigma
 from core.fitting_verify import free_space_violations
 from core.gallery import Gallery
 from core.gallery_symmetry import rotation_error_deg
@@ -582,3 +583,32 @@ def test_refit_object_fits_one_entry_to_one_objects_points(gallery):
     _assert_pose(drill, fit, t_drill)
     assert set(fit.point_indices.tolist()) <= set(drill_rows.tolist()) and len(fit.point_indices) > 150
     assert refit_object(points, planes, gallery, drill_rows, "ycbtomatosoupcan") is None
+
+
+def test_surface_noise_is_measured_apart_from_stray_points():
+    """The EM spread of the points on a surface ignores strays spread evenly over the window (the median-based
+    tolerance reads them as noise)."""
+    rng = np.random.default_rng(0)
+    for sigma in (0.0025, 0.006):
+        on_surface = np.abs(rng.normal(0.0, sigma, 600))
+        strays = rng.uniform(0.0, 0.024, 400)
+        got = surface_noise_sigma(np.r_[on_surface, strays], 0.024)
+        assert abs(got / sigma - 1.0) < 0.15, (sigma, got)
+    assert np.isnan(surface_noise_sigma(np.full(5, 0.001), 0.024))
+
+
+def test_near_twin_rests_are_those_a_few_degrees_apart(ycb_dir, tmp_path):
+    """The rests chosen between again at the cloud's noise are the fitted one (first) and those whose up
+    direction lies within NEIGHBOUR_REST_DEG of it, never a rest on another face."""
+    g = Gallery.create(tmp_path / "g")
+    g.add(ycb_dir / "YcbMustardBottle" / "model.obj", name="YcbMustardBottle", proxy="hull")
+    model = g.load_model("ycbmustardbottle")
+    up = model.stable_transforms[:, 2, :3] / np.linalg.norm(model.stable_transforms[:, 2, :3], axis=1)[:, None]
+    for k in range(len(up)):
+        twins = _neighbour_rests(model, k)
+        assert twins[0] == k
+        angles = np.degrees(np.arccos(np.clip(up[twins] @ up[k], -1, 1)))
+        assert np.all(angles <= NEIGHBOUR_REST_DEG + 1e-6)
+        others = [j for j in range(len(up)) if j not in twins]
+        assert np.all(np.degrees(np.arccos(np.clip(up[others] @ up[k], -1, 1))) > NEIGHBOUR_REST_DEG)
+    assert any(len(_neighbour_rests(model, k)) > 1 for k in range(len(up)))  # the lying bottle's two rests
