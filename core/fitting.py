@@ -55,6 +55,11 @@ class FitOptions:
     # hundred points measure the ratio to about ±15 %, so 1.3 is twice that apart
     concentration_tie_ratio: float = 1.3
     turn_margin: float = 0.02  # a turned pose scoring within this of the best makes the yaw ambiguous
+    # ... and one within this is put to the camera views (`free_space_z`): the surface score can prefer a wrong
+    # turn by more than a tie when the rest is a few degrees off (demo_480's mustard bottle on its side, its
+    # end-to-end flip at 0.457 against 0.398 at the rest next to the true one; 28 sight lines went through the
+    # flip, none through the true pose)
+    turn_check_margin: float = 0.08
     max_blocked_ratio: float = 0.1  # of the sight lines passing the object, at most this many may go through it
     # ... of a capture's depth sight lines, which end at measured surfaces (3 mm noise) rather than at
     # triangulated points (`depth_fit_check.depth_free_space`): the right entries had 0–0.4 % through them
@@ -264,17 +269,20 @@ class _ClusterFitter:
         checks = {}  # turn → (sight lines passing the object, of which seen through it)
         free_space, seen, max_ratio = self._free_space(model, cluster)
         if free_space is not None:
-            for deg, alt in tied:
+            near = [(deg, alt) for deg, alt in poses if alt.score >= f.score - o.turn_check_margin]
+            for deg, alt in near:
                 checks[deg] = free_space(view.world_from_plane @ alt.plane_from_object)
             # Turns the surface cannot tell apart, the camera views can: a pose the cameras saw through
-            # significantly more often than a tied one is refuted by it.
-            z, settled = max((_fewer_blocked_z(checks[deg], checks[turn]), (deg, alt)) for deg, alt in tied)
+            # significantly more often than a near one is refuted by it.
+            z, settled = max((_fewer_blocked_z(checks[deg], checks[turn]), (deg, alt)) for deg, alt in near)
             if z > o.free_space_z:
                 p, b = checks[turn]
                 warnings.append(f"yaw settled by the camera views: turned by {round((turn - settled[0]) % 360)}° it "
-                                f"fits the points as well, but {b} of {p} sight lines went through it")
+                                f"fits the points about as well (score {f.score:.2f} against {settled[1].score:.2f}), "
+                                f"but {b} of {p} sight lines went through it")
                 turn, f = settled
-            tied = [(deg, alt) for deg, alt in tied if _fewer_blocked_z(checks[turn], checks[deg]) <= o.free_space_z]
+            tied = [(deg, alt) for deg, alt in near if alt.score >= f.score - o.turn_margin
+                    and _fewer_blocked_z(checks[turn], checks[deg]) <= o.free_space_z]
         elif self.cameras is not None:
             warnings.append("no observations given: free-space check skipped")
         ties = sorted({round((deg - turn) % 360.0) for deg, alt in tied if alt is not f})
