@@ -292,7 +292,7 @@ class _ClusterFitter:
             warnings.append(f"yaw ambiguous: {model.entry.id} turned by {', '.join(f'{d}°' for d in ties)} about "
                             "the vertical fits the points almost as well")
         if turn in checks:
-            passing, blocked = checks[turn]
+            passing, blocked = free_space(view.world_from_plane @ f.plane_from_object, deep=True)
             if blocked >= max(o.min_blocked, max_ratio * passing):
                 return _unknown(self.points, cluster.indices, cluster, [
                     f"best match {best.entry_id} would hide {blocked} of {passing} {seen} behind it "
@@ -313,16 +313,23 @@ class _ClusterFitter:
         a fit may block), or (None, None, None) without camera views. A capture's depth pixels are the sight
         lines when there are any: thousands, each to a surface the phone measured; those to tracked points
         number hundreds and end at triangulated points a centimetre or more off (demo_640d's mustard bottle,
-        6 mm from the truth: 15 % of the tracked sight lines through it, none of the depth ones)."""
+        6 mm from the truth: 15 % of the tracked sight lines through it, none of the depth ones).
+
+        With `deep`, a tracked sight line counts only where it crosses the solid a voxel deep: the share that
+        refutes a fit outright is read so, since the fit's surface is good to about a voxel and so are the points
+        the lines end at (the demo clip: 11 % of the tracked sight lines passing the cracker box clipped its
+        right pose, 4–5 % crossed it a voxel deep). Turns of one fit are compared on every line: there a thin
+        difference in volume is evidence (the depth check always reads its solid a voxel deep)."""
         o = self.opts
         if self.depth_views is not None:
-            return (lambda pose: depth_free_space(model, pose, self.depth_views, 2.0 * o.inlier_m,
-                                                  rng=np.random.default_rng(o.seed))), \
+            return (lambda pose, deep=False: depth_free_space(model, pose, self.depth_views, 2.0 * o.inlier_m,
+                                                              rng=np.random.default_rng(o.seed))), \
                 "depth pixels the phone measured", o.max_blocked_ratio_depth
         if self.cameras is not None and self.observations is not None:
-            return (lambda pose: free_space_violations(model, pose, self.points, cluster.indices, self.cameras,
-                                                       self.observations, 2.0 * o.inlier_m,
-                                                       rng=np.random.default_rng(o.seed))), \
+            inner = model.solid.interior(model.solid.pitch)
+            return (lambda pose, deep=False: free_space_violations(
+                model, pose, self.points, cluster.indices, self.cameras, self.observations, 2.0 * o.inlier_m,
+                rng=np.random.default_rng(o.seed), solid=inner if deep else None)), \
                 "points the cameras saw", o.max_blocked_ratio
         return None, None, None
 

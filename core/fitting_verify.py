@@ -16,8 +16,10 @@ from .gallery_mesh import SolidGrid
 
 def free_space_violations(model: GalleryModel, world_from_object: np.ndarray, points_world: np.ndarray,
                           own_points: np.ndarray, cameras: list, observations: np.ndarray, margin_m: float,
-                          max_rays: int = 4000, rng: np.random.Generator | None = None) -> tuple[int, int]:
-    """(sight lines that pass the object, of which seen through it). `own_points` are skipped (they lie on it)."""
+                          max_rays: int = 4000, rng: np.random.Generator | None = None,
+                          solid: SolidGrid | None = None) -> tuple[int, int]:
+    """(sight lines that pass the object, of which seen through it). `own_points` are skipped (they lie on it);
+    solid: the volume the lines must not cross (default: the model's)."""
     obs = np.asarray(observations)
     if obs.ndim != 2 or len(obs) == 0:
         return 0, 0
@@ -33,7 +35,7 @@ def free_space_violations(model: GalleryModel, world_from_object: np.ndarray, po
     origin = centres[frame - 1]
     target = points_world[point_idx]
     keep = np.all(np.isfinite(origin), axis=1)
-    return seen_through(model, world_from_object, origin[keep], target[keep], margin_m, max_rays, rng)
+    return seen_through(model, world_from_object, origin[keep], target[keep], margin_m, max_rays, rng, solid)
 
 
 def seen_through(model: GalleryModel, world_from_object: np.ndarray, origins_world: np.ndarray,
