@@ -60,7 +60,10 @@ class FitOptions:
     # end-to-end flip at 0.457 against 0.398 at the rest next to the true one; 28 sight lines went through the
     # flip, none through the true pose)
     turn_check_margin: float = 0.08
-    max_blocked_ratio: float = 0.1  # of the sight lines passing the object, at most this many may go through it
+    # of the tracked sight lines passing the object, at most this many may cross it a voxel deep (`_free_space`):
+    # right fits 4-5 % (the demo clip's cracker box), look-alikes 6-10 % (orbit_960d: a potted meat can for the
+    # master chef can 6.2 %, a foam brick on the capsule 9.6 %)
+    max_blocked_ratio: float = 0.05
     # ... of a capture's depth sight lines, which end at measured surfaces (3 mm noise) rather than at
     # triangulated points (`depth_fit_check.depth_free_space`): the right entries had 0–0.4 % through them
     # (the sidecar captures, exact synthetic maps), look-alikes 1.5–4.6 % (a soup can where a foam brick
