@@ -329,10 +329,9 @@ class _ClusterFitter:
                                                               rng=np.random.default_rng(o.seed))), \
                 "depth pixels the phone measured", o.max_blocked_ratio_depth
         if self.cameras is not None and self.observations is not None:
-            inner = model.solid.interior(model.solid.pitch)
             return (lambda pose, deep=False: free_space_violations(
                 model, pose, self.points, cluster.indices, self.cameras, self.observations, 2.0 * o.inlier_m,
-                rng=np.random.default_rng(o.seed), solid=inner if deep else None)), \
+                rng=np.random.default_rng(o.seed), solid=model.solid.interior(model.solid.pitch) if deep else None)), \
                 "points the cameras saw", o.max_blocked_ratio
         return None, None, None
 
